@@ -1,0 +1,190 @@
+"""The one controller step, shared by the live daemon (E = 1) and the simulator's sweep
+(E experiments at once): ``step(scene, state, params, predictor) -> (output, new state)``.
+
+Pure: numpy in, numpy out; no I/O, no clock, no globals. Every array carries the same leading
+batch dimensions ``...`` (none for the daemon, ``(E,)`` for the sweep).
+
+One tick, in order (shared/DESIGN.md):
+  predictor → companion point now and predicted → ASFM forces + height force
+  → low-pass → velocity limits (speed, accel, jerk) → separation floor → geofence clamp.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from .model import forces as fm
+from .model.companion import companion_point, update_heading
+from .model.guards import geofence_clamp, nearest_person, separation_floor
+from .model.params import ControllerParams
+from .model.shaping import ShapingState, limit_velocity, lowpass
+
+
+class Predictor(Protocol):
+    """What the step needs of a path predictor (see ``asfm.daemon.model.predictor``)."""
+
+    dt_s: float
+
+    @property
+    def n_history(self) -> int: ...
+
+    def predict(self, history: np.ndarray, steps: int = 10) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What the tracker (or the simulator) knows at one tick, ENU metres and m/s.
+
+    drone_pos, drone_vel, human_pos, human_vel: (..., 3).
+    human_history: (..., H, 2) the human's floor positions resampled at the predictor's step,
+    oldest first, the last row being now; H ≥ predictor.n_history.
+    people_pos (..., P, 3) other persons (not the accompanied human), people_mask (..., P).
+    cylinders (..., C, 4) [x, y, radius, height] and boxes (..., K, 6) [min xyz, max xyz],
+    with masks; all masks are False for padding.
+    """
+
+    drone_pos: np.ndarray
+    drone_vel: np.ndarray
+    human_pos: np.ndarray
+    human_vel: np.ndarray
+    human_history: np.ndarray
+    people_pos: np.ndarray
+    people_mask: np.ndarray
+    cylinders: np.ndarray
+    cylinders_mask: np.ndarray
+    boxes: np.ndarray
+    boxes_mask: np.ndarray
+
+
+@dataclass(frozen=True)
+class ControllerState:
+    """Carried from tick to tick: the shaping state and the held human heading θ_h [rad]."""
+
+    shaping: ShapingState
+    heading: np.ndarray
+
+    @classmethod
+    def initial(cls, scene: Scene, params: ControllerParams) -> ControllerState:
+        """Start from the drone's measured velocity; heading from the human's velocity (or the
+        bearing from the human to the drone minus the companion angle, so the first companion
+        point is on the drone's side of a standing human)."""
+        rel = scene.drone_pos[..., :2] - scene.human_pos[..., :2]
+        side = np.arctan2(rel[..., 1], rel[..., 0]) - params.companion.angle_rad
+        heading = update_heading(scene.human_vel[..., :2], side, params.companion.heading_deadband_mps)
+        return cls(ShapingState.initial(scene.drone_vel, params.shaping), heading)
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    """Everything one tick decided, for the vehicle, telemetry and the evaluation."""
+
+    velocity: np.ndarray  # (..., 3) the command sent, ENU m/s
+    yaw: np.ndarray  # (...) rad, ENU (0 = east, CCW), facing the human
+    raw_velocity: np.ndarray  # (..., 3) model velocity before shaping
+    f_goal: np.ndarray
+    f_goal_pred: np.ndarray
+    f_people: np.ndarray
+    f_obstacles: np.ndarray
+    f_height: np.ndarray
+    f_total: np.ndarray
+    f_filtered: np.ndarray
+    prediction: np.ndarray  # (..., steps, 2) the human's forecast floor positions
+    companion: np.ndarray  # (..., 3)
+    companion_pred: np.ndarray  # (..., 3)
+    nearest_person_m: np.ndarray  # (...) including the accompanied human
+    floor_active: np.ndarray  # (...) bool
+    fence_clamped: np.ndarray  # (...) bool
+    fence_outside: np.ndarray  # (...) bool
+
+
+def _with_human(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """People seen by the drone: the accompanied human first, then the others."""
+    human = scene.human_pos[..., None, :]
+    pos = np.concatenate([human, scene.people_pos], axis=-2)
+    mask = np.concatenate([np.ones(human.shape[:-1], dtype=bool), scene.people_mask], axis=-1)
+    return pos, mask
+
+
+def step(
+    scene: Scene, state: ControllerState, params: ControllerParams, predictor: Predictor
+) -> tuple[StepOutput, ControllerState]:
+    """One control tick (pure). See the module docstring for the order of operations."""
+    dt = params.dt_s
+    cp = params.companion
+
+    # Companion point now.
+    heading = update_heading(scene.human_vel[..., :2], state.heading, cp.heading_deadband_mps)
+    g_now = companion_point(scene.human_pos[..., :2], heading, cp)
+
+    # Predicted companion point: the forecast human position at the horizon, heading from the
+    # forecast's own displacement there (held heading if the forecast stands still).
+    steps = max(params.prediction_steps, 1)
+    pred = predictor.predict(scene.human_history, steps)
+    k = int(np.clip(round(params.prediction_horizon_s / predictor.dt_s), 1, steps)) - 1
+    prev_pt = pred[..., k - 1, :] if k > 0 else scene.human_history[..., -1, :]
+    pred_vel = (pred[..., k, :] - prev_pt) / predictor.dt_s
+    heading_pred = update_heading(pred_vel, heading, cp.heading_deadband_mps)
+    g_pred = companion_point(pred[..., k, :], heading_pred, cp)
+
+    # Forces on the drone (unweighted components), thesis ASFM total with height compensation.
+    r, v_model = scene.drone_pos, state.shaping.vel
+    v0, rs, kk = params.desired_speed_mps, params.slow_radius_m, params.drone_person.k
+    f_goal = fm.goal_force(r, v_model, g_now, kk, v0, rs)
+    f_goal_pred = fm.goal_force(r, v_model, g_pred, kk, v0, rs)
+    people, people_mask = _with_human(scene)
+    f_people = fm.person_force_sum(
+        r, v_model, people, params.drone_person, person_height=params.person_height_m,
+        mask=people_mask, still_speed=params.still_speed_mps,
+    )
+    f_obst = fm.obstacle_forces(
+        r[..., None, :], params.obstacle,
+        cylinders=scene.cylinders, cylinders_mask=scene.cylinders_mask,
+        boxes=scene.boxes, boxes_mask=scene.boxes_mask,
+    )[..., 0, :]
+    f_height = fm.height_force(r[..., 2], v_model[..., 2], cp.height_m, params.height.k_h, params.height.c_h)
+    f_total = fm.asfm_total(f_goal_pred, f_goal, f_people, f_obst, f_height, params)
+
+    # Shaping.
+    sp = params.shaping
+    f_lp = lowpass(state.shaping.force_lp, f_total, dt, sp.force_tau_s)
+    raw = fm.clip_speed(v_model + f_lp * dt, sp.max_speed_h_mps, sp.max_speed_v_mps)
+    v_shaped, a_shaped = limit_velocity(state.shaping, raw, dt, sp)
+
+    # Guards: safety beats smoothness.
+    dist, away = nearest_person(r, people, people_mask, params.person_height_m)
+    v_cmd, floor_on = separation_floor(v_shaped, dist, away, params.guards)
+    v_cmd, fenced, outside = geofence_clamp(r, v_cmd, params.guards)
+    overridden = floor_on | fenced | outside
+    # An override breaks the shaper's continuity: restart it from the command actually sent,
+    # at rest acceleration (which keeps its invariant).
+    new_vel = np.where(overridden[..., None], fm.clip_speed(v_cmd, sp.max_speed_h_mps, sp.max_speed_v_mps),
+                       v_shaped)
+    new_acc = np.where(overridden[..., None], 0.0, a_shaped)
+
+    to_human = scene.human_pos[..., :2] - r[..., :2]
+    yaw = np.arctan2(to_human[..., 1], to_human[..., 0])
+
+    out = StepOutput(
+        velocity=v_cmd, yaw=yaw, raw_velocity=raw,
+        f_goal=f_goal, f_goal_pred=f_goal_pred, f_people=f_people, f_obstacles=f_obst,
+        f_height=f_height, f_total=f_total, f_filtered=f_lp,
+        prediction=pred, companion=g_now, companion_pred=g_pred, nearest_person_m=dist,
+        floor_active=floor_on, fence_clamped=fenced, fence_outside=outside,
+    )
+    new_state = ControllerState(ShapingState(force_lp=f_lp, vel=new_vel, acc=new_acc), heading)
+    return out, new_state
+
+
+def empty_scene_arrays(batch: tuple[int, ...] = ()) -> dict[str, np.ndarray]:
+    """Zero-size people/obstacle arrays with the right trailing shapes (for scenes without them)."""
+    return {
+        "people_pos": np.zeros(batch + (0, 3)),
+        "people_mask": np.zeros(batch + (0,), dtype=bool),
+        "cylinders": np.zeros(batch + (0, 4)),
+        "cylinders_mask": np.zeros(batch + (0,), dtype=bool),
+        "boxes": np.zeros(batch + (0, 6)),
+        "boxes_mask": np.zeros(batch + (0,), dtype=bool),
+    }

@@ -1,0 +1,281 @@
+"""Social forces of the 3D Aerial Social Force Model (ASFM).
+
+Every force is an acceleration in m/s² (unit mass), in the ENU world frame. Every function
+takes arrays with any leading batch dimensions ``...`` (experiments, agents) and is
+vectorized over bodies: pairwise terms broadcast to ``(..., A, P, 3)``; there is no Python
+loop over pairs. Notation: r agent position, v its velocity, ê = v/|v|.
+
+Bodies are vertical segments: a person stands on the floor and occupies z ∈ [0, h_p]
+(default h_p = 1.8 m); a drone is a point (z_lo = z_hi = z). The distance between two bodies
+is the distance between the nearest points of their segments.
+
+Sources: Helbing & Molnár's social force model as used in the thesis (goal and interaction
+forces, parameters of Table 6.1); the thesis's future-work "penalizing force" on height
+(here the height-compensation force, eq. ``height_force``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .params import ControllerParams, ObstacleParams, SocialParams
+
+_EPS = 1e-9
+
+
+def norm(v: np.ndarray) -> np.ndarray:
+    """|v| over the last axis."""
+    return np.sqrt(np.sum(v * v, axis=-1))
+
+
+def unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(v/|v|, |v|); the zero vector maps to the zero vector."""
+    n = norm(v)
+    safe = np.where(n > _EPS, n, 1.0)
+    return v / safe[..., None] * (n > _EPS)[..., None], n
+
+
+def goal_force(
+    pos: np.ndarray, vel: np.ndarray, goal: np.ndarray, k: float, v0: float, r_slow: float
+) -> np.ndarray:
+    """Goal attraction (SFM): f_goal(g) = k (v0 · s · ê(g − r) − v), s = min(1, |g − r| / r_slow).
+
+    k [1/s], v0 [m/s] desired speed, r_slow [m] radius inside which the desired speed falls
+    linearly to zero, so the agent settles at the goal instead of orbiting it.
+    Shapes: pos, vel, goal (..., 3) → (..., 3).
+    """
+    e, dist = unit(goal - pos)
+    s = np.minimum(1.0, dist / r_slow) if r_slow > 0 else np.ones_like(dist)
+    return k * (v0 * s[..., None] * e - vel)
+
+
+def segment_offset(
+    agent_pos: np.ndarray,
+    agent_height: float,
+    other_pos: np.ndarray,
+    other_height: float,
+) -> np.ndarray:
+    """Vector from the nearest point of each *other* body to the nearest point of each agent.
+
+    A body of height h > 0 is the vertical segment z ∈ [0, h] at its (x, y); h = 0 is the
+    point at its own z. agent_pos (..., A, 3), other_pos (..., P, 3) → (..., A, P, 3).
+    """
+    a = agent_pos[..., :, None, :]
+    o = other_pos[..., None, :, :]
+    dxy = a[..., :2] - o[..., :2]
+    a_lo = np.zeros_like(a[..., 2]) if agent_height > 0 else a[..., 2]
+    a_hi = np.full_like(a[..., 2], agent_height) if agent_height > 0 else a[..., 2]
+    o_lo = np.zeros_like(o[..., 2]) if other_height > 0 else o[..., 2]
+    o_hi = np.full_like(o[..., 2], other_height) if other_height > 0 else o[..., 2]
+    # Vertical gap between the two z intervals, signed from other to agent (0 when they overlap).
+    dz = np.where(a_lo > o_hi, a_lo - o_hi, np.where(a_hi < o_lo, a_hi - o_lo, 0.0))
+    dxy, dz = np.broadcast_arrays(dxy, dz[..., None])
+    return np.concatenate([dxy, dz[..., :1]], axis=-1)
+
+
+def _direction_with_fallback(offset: np.ndarray, agent_vel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """n̂ = offset/|offset|; for coincident bodies (|offset| = 0) the agent backs off along −ê,
+    or along +x when still, so the force stays finite and defined."""
+    n, dist = unit(offset)
+    e, speed = unit(agent_vel)
+    fallback = np.where((speed > _EPS)[..., None], -e, np.array([1.0, 0.0, 0.0]))
+    fallback = np.broadcast_to(fallback[..., None, :], n.shape)
+    n = np.where((dist > _EPS)[..., None], n, fallback)
+    return n, dist
+
+
+def anisotropy(n_hat: np.ndarray, agent_vel: np.ndarray, lam: float, still_speed: float) -> np.ndarray:
+    """w(φ) = λ + (1 − λ)(1 + cos φ)/2 with cos φ = −n̂ · ê (φ = 0 below ``still_speed`` m/s).
+
+    People ahead of the agent (φ ≈ 0) weigh fully; people behind weigh λ.
+    n_hat (..., A, P, 3), agent_vel (..., A, 3) → (..., A, P).
+    """
+    e, speed = unit(agent_vel)
+    cos_phi = -np.sum(n_hat * e[..., None, :], axis=-1)
+    cos_phi = np.where((speed > still_speed)[..., None], cos_phi, 1.0)
+    return lam + (1.0 - lam) * (1.0 + cos_phi) / 2.0
+
+
+def interaction_forces(
+    agent_pos: np.ndarray,
+    agent_vel: np.ndarray,
+    other_pos: np.ndarray,
+    params: SocialParams,
+    *,
+    agent_height: float,
+    other_height: float,
+    mask: np.ndarray | None = None,
+    still_speed: float = 0.05,
+) -> np.ndarray:
+    """Pairwise interaction forces f_j = A · exp((d − r_j)/B) · w(φ_j) · n̂_j on every agent.
+
+    r_j [m] is the body distance (see :func:`segment_offset`), n̂_j the unit vector from the
+    nearest point of body j to the agent, w the anisotropy (:func:`anisotropy`). A, B, d, λ from
+    ``params`` (thesis Table 6.1). ``mask`` (..., A, P) or (..., P) is False for absent pairs
+    (padding, self-pairs). Returns the per-pair forces (..., A, P, 3); sum over axis -2 for the
+    total on each agent.
+    """
+    offset = segment_offset(agent_pos, agent_height, other_pos, other_height)
+    n_hat, dist = _direction_with_fallback(offset, agent_vel)
+    w = anisotropy(n_hat, agent_vel, params.lam, still_speed)
+    # exp of a large positive number cannot occur for r >= 0, but clip keeps bad inputs finite.
+    mag = params.A * np.exp(np.minimum((params.d - dist) / params.B, 50.0)) * w
+    if mask is not None:
+        if mask.ndim == other_pos.ndim - 1:  # (..., P): broadcast over agents
+            mask = mask[..., None, :]
+        mag = np.where(mask, mag, 0.0)
+    return mag[..., None] * n_hat
+
+
+def person_force_sum(
+    agent_pos: np.ndarray,
+    agent_vel: np.ndarray,
+    people_pos: np.ndarray,
+    params: SocialParams,
+    *,
+    person_height: float,
+    mask: np.ndarray | None = None,
+    still_speed: float = 0.05,
+) -> np.ndarray:
+    """Σ_j f_j on a point agent (a drone): agent (..., 3), people (..., P, 3) → (..., 3)."""
+    f = interaction_forces(
+        agent_pos[..., None, :],
+        agent_vel[..., None, :],
+        people_pos,
+        params,
+        agent_height=0.0,
+        other_height=person_height,
+        mask=mask,
+        still_speed=still_speed,
+    )
+    return f.sum(axis=(-3, -2))
+
+
+def cylinder_offset(pos: np.ndarray, cylinders: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed surface distance r_o [m] and outward normal n̂_o from vertical cylinders.
+
+    cylinders (..., C, 4) rows [x, y, radius, height], standing on the floor. Outside the solid
+    r_o is the distance to its nearest surface point; inside it is minus the depth below the
+    side wall, with n̂_o radial. pos (..., A, 3) → r_o (..., A, C), n̂_o (..., A, C, 3).
+    """
+    p = pos[..., :, None, :]
+    c = cylinders[..., None, :, :]
+    rel = p[..., :2] - c[..., :2]
+    rho = norm(rel)
+    radial = np.where((rho > _EPS)[..., None], rel / np.where(rho > _EPS, rho, 1.0)[..., None], [1.0, 0.0])
+    radius, height = c[..., 2], c[..., 3]
+    near_xy = c[..., :2] + radial * np.minimum(rho, radius)[..., None]
+    near_z = np.clip(p[..., 2], 0.0, height)
+    near = np.concatenate([near_xy, near_z[..., None]], axis=-1)
+    off = p - near
+    n_hat, dist = unit(off)
+    inside = (rho < radius) & (p[..., 2] >= 0.0) & (p[..., 2] <= height)
+    radial3 = np.concatenate([radial, np.zeros_like(radial[..., :1])], axis=-1)
+    n_hat = np.where((inside | (dist <= _EPS))[..., None], radial3, n_hat)
+    r_o = np.where(inside, rho - radius, dist)
+    return r_o, n_hat
+
+
+_BOX_NORMALS = np.array(
+    [[-1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0], [1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]
+)
+
+
+def box_offset(pos: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed surface distance r_o [m] and outward normal n̂_o from axis-aligned boxes.
+
+    boxes (..., K, 6) rows [x_min, y_min, z_min, x_max, y_max, z_max]. Outside, r_o is the
+    distance to the nearest surface point (at a corner n̂_o points diagonally out of it);
+    inside it is minus the depth to the nearest side or top face (never the bottom: the floor).
+    pos (..., A, 3) → r_o (..., A, K), n̂_o (..., A, K, 3).
+    """
+    p = pos[..., :, None, :]
+    lo, hi = boxes[..., None, :, :3], boxes[..., None, :, 3:]
+    off = p - np.clip(p, lo, hi)
+    n_hat, dist = unit(off)
+    depth = np.concatenate([p - lo, hi - p], axis=-1)  # (..., A, K, 6)
+    depth[..., 2] = np.inf  # never push through the floor
+    face = np.argmin(depth, axis=-1)
+    inside = np.all((p >= lo) & (p <= hi), axis=-1)
+    n_in = _BOX_NORMALS[face]
+    n_hat = np.where((inside | (dist <= _EPS))[..., None], n_in, n_hat)
+    r_o = np.where(inside, -np.take_along_axis(depth, face[..., None], axis=-1)[..., 0], dist)
+    return r_o, n_hat
+
+
+def obstacle_forces(
+    pos: np.ndarray,
+    params: ObstacleParams,
+    *,
+    cylinders: np.ndarray | None = None,
+    cylinders_mask: np.ndarray | None = None,
+    boxes: np.ndarray | None = None,
+    boxes_mask: np.ndarray | None = None,
+    horizontal_only: bool = False,
+) -> np.ndarray:
+    """Σ_o f_o with f_o = A_o · exp((d_o − r_o)/B_o) · n̂_o, r_o measured to the obstacle surface.
+
+    pos (..., A, 3); cylinders (..., C, 4), boxes (..., K, 6) with masks (..., C), (..., K)
+    False for padding. ``horizontal_only`` drops the z component (walkers). → (..., A, 3).
+    """
+    total = np.zeros(pos.shape, dtype=float)
+    for geom, mask, fn in ((cylinders, cylinders_mask, cylinder_offset), (boxes, boxes_mask, box_offset)):
+        if geom is None or geom.shape[-2] == 0:
+            continue
+        r_o, n_hat = fn(pos, geom)
+        mag = params.A * np.exp(np.minimum((params.d - r_o) / params.B, 50.0))
+        if mask is not None:
+            mag = np.where(mask[..., None, :], mag, 0.0)
+        if horizontal_only:
+            n_hat = n_hat * np.array([1.0, 1.0, 0.0])
+        total = total + np.sum(mag[..., None] * n_hat, axis=-2)
+    return total
+
+
+def height_force(z: np.ndarray, vz: np.ndarray, z_ref: np.ndarray | float, k_h: float, c_h: float) -> np.ndarray:
+    """Height compensation (the thesis's future-work penalizing force), z only:
+    f_h = −k_h (z − z_ref) − c_h · v_z, k_h [1/s²], c_h [1/s]. Returns (..., 3) with zero x, y."""
+    fz = -k_h * (z - z_ref) - c_h * vz
+    out = np.zeros(np.shape(fz) + (3,))
+    out[..., 2] = fz
+    return out
+
+
+def asfm_total(
+    f_goal_pred: np.ndarray,
+    f_goal: np.ndarray,
+    f_people: np.ndarray,
+    f_obstacles: np.ndarray,
+    f_height: np.ndarray,
+    params: ControllerParams,
+) -> np.ndarray:
+    """Drone total (ASFM): F = α f_goal(g_pred) + β f_goal(g_now) + γ Σ_j f_j + δ Σ_o f_o + f_h.
+
+    "ASFM without prediction" is α = 0. All terms (..., 3) in m/s².
+    """
+    return (
+        params.alpha * f_goal_pred
+        + params.beta * f_goal
+        + params.gamma * f_people
+        + params.delta * f_obstacles
+        + f_height
+    )
+
+
+def clip_speed(vel: np.ndarray, max_h: float, max_v: float) -> np.ndarray:
+    """Limit horizontal speed |v_xy| ≤ max_h and vertical |v_z| ≤ max_v (m/s), separately."""
+    vh = vel[..., :2]
+    sh = norm(vh)
+    scale = np.where(sh > max_h, max_h / np.where(sh > 0, sh, 1.0), 1.0)
+    out = np.empty_like(vel)
+    out[..., :2] = vh * scale[..., None]
+    out[..., 2] = np.clip(vel[..., 2], -max_v, max_v)
+    return out
+
+
+def integrate(
+    pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, dt: float, max_speed_h: float, max_speed_v: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Semi-implicit Euler: v ← clip(v + F·dt), r ← r + v·dt (new v), speed limits separate."""
+    v = clip_speed(vel + acc * dt, max_speed_h, max_speed_v)
+    return pos + v * dt, v

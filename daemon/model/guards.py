@@ -1,0 +1,66 @@
+"""Pure safety guards applied inside the controller step (so the simulator flies them too).
+
+The state machine around them (HOLD, return, land) belongs to the runtime supervisor.
+Batched over leading dimensions like the rest of the model.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .forces import segment_offset, unit
+from .params import GuardParams
+
+
+def nearest_person(
+    drone_pos: np.ndarray, people_pos: np.ndarray, mask: np.ndarray, person_height: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Body distance [m] from the drone (point) to the nearest person (vertical segment) and the
+    unit vector from that person to the drone. drone (..., 3), people (..., P, 3), mask (..., P)
+    → (...), (..., 3); distance is +inf where no person is present."""
+    off = segment_offset(drone_pos[..., None, :], 0.0, people_pos, person_height)[..., 0, :, :]
+    n_hat, dist = unit(off)
+    dist = np.where(mask, dist, np.inf)
+    if dist.shape[-1] == 0:
+        return np.full(dist.shape[:-1], np.inf), np.zeros(dist.shape[:-1] + (3,))
+    j = np.argmin(dist, axis=-1)
+    d = np.take_along_axis(dist, j[..., None], axis=-1)[..., 0]
+    n = np.take_along_axis(n_hat, j[..., None, None], axis=-2)[..., 0, :]
+    # Straight above or coincident: no horizontal direction; climbing away is the safe choice.
+    n = np.where((np.sum(n * n, axis=-1) > 0.5)[..., None], n, np.array([0.0, 0.0, 1.0]))
+    return d, n
+
+
+def separation_floor(
+    vel_cmd: np.ndarray, distance: np.ndarray, away: np.ndarray, params: GuardParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """Hard floor: where the nearest person is closer than ``separation_floor_m`` the command is
+    ``escape_speed_mps`` straight away from that person, whatever the forces say.
+    Returns (command (..., 3), active (...))."""
+    active = distance < params.separation_floor_m
+    escape = away * params.escape_speed_mps
+    return np.where(active[..., None], escape, vel_cmd), active
+
+
+def geofence_clamp(
+    pos: np.ndarray, vel_cmd: np.ndarray, params: GuardParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Keep the drone in the box [fence_min, fence_max].
+
+    Per axis, the component of the command towards a wall is limited to the braking curve
+    v_out ≤ √(2 · a_b · max(0, s − m)), s [m] the distance to that wall, m the margin, a_b
+    ``fence_brake_mps2``: it fades to zero at the margin, so the component that would leave
+    the box is removed before the wall. Outside the box the command on that axis is
+    ``return_speed_mps`` inward. Returns (command, clamped (...), outside (...)).
+    """
+    lo = np.asarray(params.fence_min, dtype=float)
+    hi = np.asarray(params.fence_max, dtype=float)
+    a_b, m = params.fence_brake_mps2, params.fence_margin_m
+    v_hi = np.sqrt(2 * a_b * np.maximum(0.0, hi - pos - m))
+    v_lo = -np.sqrt(2 * a_b * np.maximum(0.0, pos - lo - m))
+    v = np.clip(vel_cmd, v_lo, v_hi)
+    below, above = pos < lo, pos > hi
+    v = np.where(below, params.return_speed_mps, np.where(above, -params.return_speed_mps, v))
+    outside = np.any(below | above, axis=-1)
+    clamped = np.any(np.abs(v - vel_cmd) > 1e-12, axis=-1)
+    return v, clamped, outside

@@ -1,0 +1,129 @@
+"""Model parameters: social-force presets (thesis Table 6.1) and the controller's settings.
+
+All dataclasses are frozen; the daemon config (``asfm.daemon.config``) builds them from
+TOML, naming any bad key.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class SocialParams:
+    """One social-force parameter set (thesis Table 6.1).
+
+    k [1/s] relaxation of the goal force; A [m/s²] interaction strength; B [m] interaction
+    range; d [m] body-contact distance; lam [-] anisotropy λ (1 = isotropic).
+    """
+
+    k: float
+    A: float
+    B: float
+    d: float
+    lam: float
+
+
+# Thesis Table 6.1 (k, A, B, d, λ).
+PER_PER_ZANLUNGO = SocialParams(k=4.9, A=10.0, B=0.34, d=0.16, lam=1.0)
+PER_PER_LUBER = SocialParams(k=2.0, A=1.25, B=0.1, d=0.2, lam=0.5)
+ROBOT_PERSON_FERRER = SocialParams(k=2.3, A=2.66, B=0.79, d=0.4, lam=0.59)
+DRONE_PERSON = SocialParams(k=5.0, A=2.75, B=0.565, d=0.295, lam=0.55)
+
+PRESETS: dict[str, SocialParams] = {
+    "per_per_zanlungo": PER_PER_ZANLUNGO,
+    "per_per_luber": PER_PER_LUBER,
+    "robot_person_ferrer": ROBOT_PERSON_FERRER,
+    "drone_person": DRONE_PERSON,
+}
+
+
+@dataclass(frozen=True)
+class ObstacleParams:
+    """Obstacle repulsion f_o = A·exp((d − r_o)/B)·n̂_o. Project defaults (the thesis gives none
+    for the drone): A [m/s²], B [m], d [m] clearance at which the force equals A."""
+
+    A: float = 4.0
+    B: float = 0.4
+    d: float = 0.3
+
+
+@dataclass(frozen=True)
+class CompanionParams:
+    """Where the drone flies relative to the human (companion point).
+
+    distance_m d_c, angle_rad φ_c (positive = the human's left), height_m h_c above the floor,
+    heading_deadband_mps: below this walking speed the human's heading is held.
+    """
+
+    distance_m: float = 1.2
+    angle_rad: float = math.pi / 2
+    height_m: float = 1.8
+    heading_deadband_mps: float = 0.2
+
+
+@dataclass(frozen=True)
+class HeightParams:
+    """Height compensation f_h = −k_h (z − z_ref) − c_h v_z; z_ref is the companion height."""
+
+    k_h: float = 2.0  # 1/s²
+    c_h: float = 1.0  # 1/s
+
+
+@dataclass(frozen=True)
+class ShapingParams:
+    """Command shaping: force low-pass and velocity-command limits (inf disables a limit)."""
+
+    force_tau_s: float = 0.15
+    max_speed_h_mps: float = 2.5
+    max_speed_v_mps: float = 1.0
+    max_accel_mps2: float = 3.0
+    max_jerk_mps3: float = 20.0
+
+
+@dataclass(frozen=True)
+class GuardParams:
+    """Pure safety guards applied inside the controller step.
+
+    separation_floor_m: hard floor on the drone–person body distance; inside it the command is
+    straight away from the nearest person at escape_speed_mps. Geofence: an axis-aligned box
+    [fence_min, fence_max] (ENU m); the outward velocity component is limited to the braking
+    curve sqrt(2·fence_brake_mps2·(distance to wall − fence_margin_m)); outside the box the
+    command returns inward at return_speed_mps.
+    """
+
+    separation_floor_m: float = 0.5
+    escape_speed_mps: float = 0.8
+    fence_min: tuple[float, float, float] = (-50.0, -50.0, 0.3)
+    fence_max: tuple[float, float, float] = (50.0, 50.0, 4.0)
+    fence_margin_m: float = 0.3
+    fence_brake_mps2: float = 2.0
+    return_speed_mps: float = 0.5
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Everything the pure controller step needs besides the scene and the predictor.
+
+    ASFM weights (thesis eq. for the drone's total force): α on the predicted companion
+    point, β on the current one, γ on people, δ on obstacles.
+    """
+
+    dt_s: float = 0.02
+    alpha: float = 0.4
+    beta: float = 0.6
+    gamma: float = 1.0
+    delta: float = 1.0
+    drone_person: SocialParams = DRONE_PERSON
+    obstacle: ObstacleParams = field(default_factory=ObstacleParams)
+    desired_speed_mps: float = 2.0  # v0 of the drone's goal force
+    slow_radius_m: float = 0.6  # r_slow: inside it the desired speed falls linearly to 0
+    person_height_m: float = 1.8
+    prediction_horizon_s: float = 1.2
+    prediction_steps: int = 10
+    companion: CompanionParams = field(default_factory=CompanionParams)
+    height: HeightParams = field(default_factory=HeightParams)
+    shaping: ShapingParams = field(default_factory=ShapingParams)
+    guards: GuardParams = field(default_factory=GuardParams)
+    still_speed_mps: float = 0.05  # below it the anisotropy angle is taken as 0

@@ -1,0 +1,138 @@
+"""Command shaping: what the drone is told is smooth (the thesis's Fig 8.2 shows raw force
+peaks reaching the drone; its future work asks to smooth them).
+
+Two stages, both pure and batched over leading dimensions:
+
+1. First-order low-pass on the force, exact for a constant input over one tick:
+   f̃ ← f̃ + (1 − e^(−dt/τ)) (F − f̃), τ = ``force_tau_s`` (τ = 0 disables it).
+2. Limits on the velocity command v (ENU m/s): horizontal speed |v_xy| ≤ ``max_speed_h_mps``,
+   vertical |v_z| ≤ ``max_speed_v_mps``, acceleration |a| = |Δv|/dt ≤ ``max_accel_mps2`` and
+   jerk |Δa|/dt ≤ ``max_jerk_mps3`` (inf disables a limit).
+
+All limits hold at every tick, not just on average. The jerk limit is what makes that hard:
+with a bounded jerk the acceleration cannot stop instantly, so the command must start
+easing off before it reaches a speed limit. The shaper keeps the invariant that the
+*rest velocity* — the velocity reached by ramping the current acceleration down to zero at the
+jerk limit — lies inside the speed limits. Ramping down at the jerk limit always keeps that
+invariant (the rest velocity does not move), so a feasible step always exists; each tick
+takes the most aggressive step towards the target on the segment between that safe step and
+the desired one that still keeps the invariant (bisection, fixed iteration count).
+The desired acceleration towards a target velocity follows the braking curve
+m = −J·dt/2 + √((J·dt/2)² + 2·J·|Δv|), the discrete form of a = √(2·J·|Δv|), so the command
+converges to a constant target without overshoot beyond one tick's rounding.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .forces import clip_speed, norm
+from .params import ShapingParams
+
+_BISECT_ITERS = 12
+_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class ShapingState:
+    """Filtered force f̃ (..., 3) m/s², last velocity command v (..., 3) m/s, last command
+    acceleration a (..., 3) m/s²."""
+
+    force_lp: np.ndarray
+    vel: np.ndarray
+    acc: np.ndarray
+
+    @classmethod
+    def initial(cls, vel: np.ndarray, params: ShapingParams) -> ShapingState:
+        """Start from a (measured) velocity, clipped into the speed limits, at rest acceleration."""
+        v = clip_speed(np.asarray(vel, dtype=float), params.max_speed_h_mps, params.max_speed_v_mps)
+        return cls(force_lp=np.zeros_like(v), vel=v, acc=np.zeros_like(v))
+
+
+def lowpass(prev: np.ndarray, x: np.ndarray, dt: float, tau_s: float) -> np.ndarray:
+    """f̃ ← f̃ + (1 − e^(−dt/τ)) (x − f̃); τ ≤ 0 passes x through."""
+    if tau_s <= 0:
+        return np.asarray(x, dtype=float)
+    return prev + (1.0 - math.exp(-dt / tau_s)) * (x - prev)
+
+
+def _clamp_norm(v: np.ndarray, limit: float) -> np.ndarray:
+    if math.isinf(limit):
+        return v
+    n = norm(v)
+    return v * np.where(n > limit, limit / np.where(n > 0, n, 1.0), 1.0)[..., None]
+
+
+def rest_velocity(vel: np.ndarray, acc: np.ndarray, dt: float, max_jerk: float) -> np.ndarray:
+    """Velocity reached if |a| is cut by J·dt per tick until zero (direction kept):
+    v + dt · Σ_{i=1..n} (|a| − i·J·dt) · â, n = ⌊|a| / (J·dt)⌋ (closed form)."""
+    if math.isinf(max_jerk):
+        return vel
+    m = norm(acc)
+    q = max_jerk * dt
+    n = np.floor(m / q)
+    total = n * m - q * n * (n + 1.0) / 2.0
+    a_hat = acc / np.where(m > 0, m, 1.0)[..., None]
+    return vel + dt * total[..., None] * a_hat
+
+
+def within_speed(vel: np.ndarray, params: ShapingParams) -> np.ndarray:
+    h = norm(vel[..., :2]) <= params.max_speed_h_mps * (1 + _TOL) + _TOL
+    v = np.abs(vel[..., 2]) <= params.max_speed_v_mps * (1 + _TOL) + _TOL
+    return h & v
+
+
+def _desired_accel(err: np.ndarray, dt: float, p: ShapingParams) -> np.ndarray:
+    mag = norm(err)
+    want = mag / dt
+    if not math.isinf(p.max_jerk_mps3):
+        h = p.max_jerk_mps3 * dt / 2.0
+        brake = -h + np.sqrt(h * h + 2.0 * p.max_jerk_mps3 * mag)
+        want = np.minimum(want, brake)
+    want = np.minimum(want, p.max_accel_mps2)
+    return err / np.where(mag > 0, mag, 1.0)[..., None] * want[..., None]
+
+
+def limit_velocity(
+    state: ShapingState, target: np.ndarray, dt: float, params: ShapingParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """One tick of the velocity limiter: (new command v (..., 3), its acceleration a (..., 3)).
+
+    ``target`` is the velocity the model asks for (clipped into the speed limits first).
+    """
+    v0, a0 = state.vel, state.acc
+    target = clip_speed(target, params.max_speed_h_mps, params.max_speed_v_mps)
+    a_des = _desired_accel(target - v0, dt, params)
+    jerk_step = params.max_jerk_mps3 * dt
+    # Clamp into the jerk ball around a0, then project onto the accel ball; projection onto a
+    # convex set is non-expansive, so the result stays inside the jerk ball (a0 is inside both).
+    a1 = _clamp_norm(a0 + _clamp_norm(a_des - a0, jerk_step), params.max_accel_mps2)
+    m0 = norm(a0)
+    if math.isinf(jerk_step):
+        a_safe = np.zeros_like(a0)
+    else:
+        a_safe = a0 * (np.maximum(m0 - jerk_step, 0.0) / np.where(m0 > 0, m0, 1.0))[..., None]
+
+    def feasible(a: np.ndarray) -> np.ndarray:
+        v = v0 + a * dt
+        return within_speed(v, params) & within_speed(
+            rest_velocity(v, a, dt, params.max_jerk_mps3), params
+        )
+
+    ok = feasible(a1)
+    if np.all(ok):
+        a = a1
+    else:
+        lo = np.zeros(ok.shape)
+        hi = np.ones(ok.shape)
+        for _ in range(_BISECT_ITERS):
+            mid = (lo + hi) / 2.0
+            good = feasible(a_safe + mid[..., None] * (a1 - a_safe))
+            lo = np.where(good, mid, lo)
+            hi = np.where(good, hi, mid)
+        t = np.where(ok, 1.0, lo)
+        a = a_safe + t[..., None] * (a1 - a_safe)
+    return v0 + a * dt, a

@@ -1,0 +1,1 @@
+"""Floor 2: adapters to the outside world (MAVLink, mocap bridges). Never imports the daemon."""

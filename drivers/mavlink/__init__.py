@@ -1,0 +1,1 @@
+"""MAVLink vehicle link: the only code that knows NED."""

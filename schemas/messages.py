@@ -1,0 +1,233 @@
+"""Wire messages: every message that crosses Zenoh, as frozen msgspec Structs.
+
+The schema is the code. Conventions every field follows:
+
+- World frame ENU (x east, y north, z up), metres, seconds, radians.
+- Quaternions are (x, y, z, w), the order NatNet and ROS use.
+- ``stamp_s`` is the *source's* ``time.monotonic()`` (CLOCK_MONOTONIC, shared by every
+  process on one host, so a receiver on the same machine can compute the age of a message).
+- ``seq`` counts up by one per message from one source; receivers drop repeats and
+  reorderings.
+- ``schema`` is the wire-format version; a receiver rejects versions it does not know.
+
+Messages are encoded as msgpack maps (field names on the wire) so that they stay
+readable from any language and viewable as JSON; ``asfm schemas export DIR`` writes the
+JSON Schema of each.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import msgspec
+from msgspec import Meta, Struct
+
+SCHEMA_VERSION = 1
+
+Vec3 = tuple[float, float, float]
+Vec2 = tuple[float, float]
+Quat = tuple[float, float, float, float]
+NonNeg = Annotated[float, Meta(ge=0)]
+Seq = Annotated[int, Meta(ge=0)]
+
+BodyKind = Literal["human", "pedestrian", "drone", "obstacle"]
+
+SupervisorState = Literal["IDLE", "TAKEOFF", "FOLLOW", "HOLD", "LANDING", "LANDED", "FAILSAFE"]
+
+
+class _Msg(Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Common header: schema version, source timestamp, sequence number."""
+
+    schema: Annotated[int, Meta(ge=1)] = SCHEMA_VERSION
+    seq: Seq = 0
+    stamp_s: float = 0.0
+
+
+# --------------------------------------------------------------------------- mocap
+
+
+class Cylinder(Struct, frozen=True, forbid_unknown_fields=True, tag="cylinder"):
+    """Vertical cylinder standing on the floor (z = 0) with its axis through the body's x, y."""
+
+    radius_m: Annotated[float, Meta(gt=0)]
+    height_m: Annotated[float, Meta(gt=0)] = 3.0
+
+
+class Box(Struct, frozen=True, forbid_unknown_fields=True, tag="box"):
+    """Axis-aligned box centred on the body's x, y, standing on the floor (z from 0 to size z)."""
+
+    size_m: tuple[
+        Annotated[float, Meta(gt=0)], Annotated[float, Meta(gt=0)], Annotated[float, Meta(gt=0)]
+    ]
+
+
+class Body(Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """One tracked rigid body in one capture frame."""
+
+    name: Annotated[str, Meta(min_length=1, max_length=64)]
+    kind: BodyKind
+    position: Vec3
+    orientation: Quat = (0.0, 0.0, 0.0, 1.0)
+    valid: bool = True
+    # Geometry of an obstacle; people are vertical segments whose height the daemon config holds.
+    shape: Cylinder | Box | None = None
+
+
+class MocapFrame(_Msg, frozen=True, kw_only=True):
+    """All bodies seen in one motion-capture frame (positions already in ENU)."""
+
+    source: str = "unknown"
+    bodies: list[Body] = []
+
+
+# --------------------------------------------------------------------------- control
+
+
+class Setpoint(Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """The command sent to the vehicle: ENU velocity and one yaw channel (angle or rate)."""
+
+    velocity: Vec3
+    yaw_rad: float | None = None
+    yaw_rate_radps: float | None = None
+
+
+class Forces(Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """ASFM force components, accelerations in m/s² (unit mass), ENU.
+
+    ``total`` is the weighted sum α·goal_pred + β·goal + γ·people + δ·obstacles + height
+    (the components are reported unweighted); ``filtered`` is the total after the low-pass.
+    """
+
+    goal: Vec3
+    goal_pred: Vec3
+    people: Vec3
+    obstacles: Vec3
+    height: Vec3
+    total: Vec3
+    filtered: Vec3
+
+
+class Prediction(_Msg, frozen=True, kw_only=True):
+    """Forecast of the accompanied human's horizontal path, one point per ``dt_s``."""
+
+    dt_s: Annotated[float, Meta(gt=0)]
+    points: list[Vec2]
+    model: str = ""
+
+
+class Transition(_Msg, frozen=True, kw_only=True):
+    """One supervisor state change, with the reason it happened."""
+
+    from_state: SupervisorState
+    to_state: SupervisorState
+    reason: str
+
+
+class Telemetry(_Msg, frozen=True, kw_only=True):
+    """Published once per control tick."""
+
+    state: SupervisorState
+    reason: str = ""
+    frame_seq: int = -1
+    forces: Forces | None = None
+    prediction: Prediction | None = None
+    setpoint_raw: Vec3 | None = None  # model velocity before shaping
+    setpoint: Setpoint | None = None  # what was sent (None when nothing was sent)
+    drone_position: Vec3 | None = None
+    drone_velocity: Vec3 | None = None
+    human_position: Vec3 | None = None
+    companion_point: Vec3 | None = None
+    companion_point_pred: Vec3 | None = None
+    distance_human_m: float | None = None
+    distance_companion_m: float | None = None
+    nearest_person_m: float | None = None
+    tick_rate_hz: float = 0.0
+    setpoint_rate_hz: float = 0.0
+    latency_ms: float | None = None  # mocap frame stamp to setpoint hand-off
+    mocap_age_ms: float | None = None
+    guards: list[str] = []  # shaping/safety overrides active this tick (floor, geofence)
+    counters: dict[str, int] = {}
+
+
+class VehicleState(_Msg, frozen=True, kw_only=True):
+    """What the MAVLink driver knows of the vehicle, converted to ENU."""
+
+    connected: bool = False
+    autopilot: Literal["px4", "ardupilot", "unknown"] = "unknown"
+    mode: str = ""
+    armed: bool = False
+    landed_state: Literal["unknown", "on_ground", "in_air", "takeoff", "landing"] = "unknown"
+    guided: bool = False  # in OFFBOARD (PX4) / GUIDED (ArduCopter)
+    position: Vec3 | None = None
+    velocity: Vec3 | None = None
+    attitude_rpy: Vec3 | None = None
+    battery_v: float | None = None
+    battery_pct: float | None = None
+    heartbeat_age_s: float | None = None
+    statustext: list[str] = []
+
+
+class DaemonStatus(_Msg, frozen=True, kw_only=True):
+    """Answer to a status query; also what ``asfm ctl status`` prints."""
+
+    site: str
+    drone: str
+    state: SupervisorState
+    reason: str = ""
+    state_since_s: float = 0.0
+    uptime_s: NonNeg = 0.0
+    vehicle_connected: bool = False
+    human_seen: bool = False
+    drone_seen: bool = False
+    counters: dict[str, int] = {}
+
+
+ControlCommand = Literal["takeoff", "follow", "hold", "land", "resume", "status"]
+
+
+class ControlRequest(_Msg, frozen=True, kw_only=True):
+    """Operator command, sent as the payload of a query on the control key."""
+
+    command: ControlCommand
+    operator: str = ""
+
+
+class ControlReply(_Msg, frozen=True, kw_only=True):
+    ok: bool
+    state: SupervisorState
+    message: str = ""
+
+
+MESSAGES: tuple[type[Struct], ...] = (
+    MocapFrame,
+    Setpoint,
+    Forces,
+    Prediction,
+    Transition,
+    Telemetry,
+    VehicleState,
+    DaemonStatus,
+    ControlRequest,
+    ControlReply,
+)
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "MESSAGES",
+    "Body",
+    "Box",
+    "BodyKind",
+    "ControlCommand",
+    "ControlReply",
+    "ControlRequest",
+    "Cylinder",
+    "DaemonStatus",
+    "Forces",
+    "MocapFrame",
+    "Prediction",
+    "Setpoint",
+    "SupervisorState",
+    "Telemetry",
+    "Transition",
+    "VehicleState",
+]
