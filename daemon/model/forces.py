@@ -232,7 +232,9 @@ def obstacle_forces(
     return total
 
 
-def height_force(z: np.ndarray, vz: np.ndarray, z_ref: np.ndarray | float, k_h: float, c_h: float) -> np.ndarray:
+def height_force(
+    z: np.ndarray, vz: np.ndarray, z_ref: np.ndarray | float, k_h: float, c_h: float
+) -> np.ndarray:
     """Height compensation (the thesis's future-work penalizing force), z only:
     f_h = −k_h (z − z_ref) − c_h · v_z, k_h [1/s²], c_h [1/s]. Returns (..., 3) with zero x, y."""
     fz = -k_h * (z - z_ref) - c_h * vz

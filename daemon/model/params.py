@@ -94,7 +94,7 @@ class GuardParams:
     """
 
     separation_floor_m: float = 0.5
-    escape_speed_mps: float = 0.8
+    escape_speed_mps: float = 1.5
     fence_min: tuple[float, float, float] = (-50.0, -50.0, 0.3)
     fence_max: tuple[float, float, float] = (50.0, 50.0, 4.0)
     fence_margin_m: float = 0.3

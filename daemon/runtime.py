@@ -1,0 +1,518 @@
+"""The asyncio control daemon: mocap over Zenoh in, MAVLink out, telemetry on Zenoh.
+
+Threads and the loop:
+- Zenoh callbacks (mocap frames, status/control queries) run on Zenoh's threads and only
+  hand their data to the loop (:class:`BatchHandoff`, ``call_soon_threadsafe``).
+- pymavlink lives in the driver's own threads; the loop only calls its non-blocking sends
+  and awaits its command futures.
+- The loop does everything else, so a status reply proves the loop itself is alive.
+
+Control tick: fixed rate (``control.rate_hz``) on monotonic deadlines (``loop.call_at``; a
+missed deadline is counted as an overrun and skipped, never accumulated as drift). At each
+deadline the tick waits up to ``control.frame_grace_s`` for a mocap frame newer than the last
+one it used and runs the moment that frame is ingested, so a setpoint is computed from data
+that is fresh by construction (frame → setpoint latency is processing time, not up to one
+tick); with no fresh frame it runs at the end of the grace period on the latest data, so the
+setpoint stream never stalls.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import signal
+import time
+from collections import deque
+
+import msgspec
+import numpy as np
+
+from asfm.drivers.zenoh_io import BatchHandoff, make_config, open_session
+from asfm.schemas import (
+    ControlReply,
+    ControlRequest,
+    DaemonStatus,
+    Forces,
+    Keys,
+    MocapFrame,
+    Prediction,
+    SchemaError,
+    Setpoint,
+    Telemetry,
+    Transition,
+    decode,
+    encode,
+)
+
+from .config import DaemonConfig
+from .controller import ControllerState, step
+from .model.guards import geofence_clamp, nearest_person, separation_floor
+from .notify import Notifier
+from .supervisor import Facts, Supervisor
+from .tracker import Tracker
+
+log = logging.getLogger("asfm.daemon")
+
+
+def _t3(a) -> tuple[float, float, float]:
+    return (float(a[0]), float(a[1]), float(a[2]))
+
+
+class Daemon:
+    """One drone's control daemon. ``await Daemon(cfg).run()`` until stopped."""
+
+    def __init__(self, cfg: DaemonConfig, *, predictor=None, vehicle=None, zenoh_config=None) -> None:
+        self.cfg = cfg
+        self.keys = Keys(cfg.site, cfg.drone)
+        if predictor is None:
+            from .model.predictor import load_predictor
+
+            predictor = load_predictor(cfg.predictor.path or None)
+        self.predictor = predictor
+        if vehicle is None:
+            from asfm.drivers.mavlink.vehicle import Vehicle
+
+            m = cfg.mavlink
+            vehicle = Vehicle(m.url, heartbeat_timeout_s=m.heartbeat_timeout_s,
+                              command_timeout_s=m.command_timeout_s, command_retries=m.command_retries)
+        self.vehicle = vehicle
+        self._zenoh_config = zenoh_config
+        self.tracker = Tracker(
+            human_name=cfg.bodies.human, drone_name=cfg.bodies.drone,
+            history_dt_s=predictor.dt_s, history_len=max(predictor.n_history, 2),
+            velocity_tau_s=cfg.tracker.velocity_tau_s, max_speed_mps=cfg.tracker.max_speed_mps,
+        )
+        self.started_s = time.monotonic()
+        self.supervisor = Supervisor(cfg.supervisor, now_s=self.started_s, on_transition=self._on_transition)
+        self.notifier = Notifier()
+        self.counters: dict[str, int] = {
+            "ticks": 0, "overruns": 0, "setpoints": 0, "telemetry": 0, "bad_queries": 0,
+            "vision_sent": 0, "send_errors": 0,
+        }
+        self._ctrl: ControllerState | None = None
+        self._period_s = 1.0 / cfg.control.rate_hz
+        self._next_deadline = 0.0
+        self._armed = False
+        self._fallback: asyncio.TimerHandle | None = None
+        self._last_tick_seq = -1
+        self._tick_times: deque[float] = deque(maxlen=64)
+        self._sent_times: deque[float] = deque(maxlen=256)
+        self._last_vision_s = -math.inf
+        self._stream_in_takeoff = False
+        self._streaming_since: float | None = None
+        self._tasks: set[asyncio.Task] = set()
+        self._guided_task: asyncio.Task | None = None
+        self._stop = asyncio.Event()
+        self._seq = 0
+        self._last_setpoint: Setpoint | None = None
+
+    # ================================================================ lifecycle
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, self._stop.set)
+            except (NotImplementedError, RuntimeError):
+                pass
+        z = self.cfg.zenoh
+        conf = self._zenoh_config or make_config(
+            "listen", endpoint=z.endpoint or None, config_file=z.config_file or None
+        )
+        session = await asyncio.to_thread(open_session, conf, what="daemon")
+        try:
+            self._session = session
+            self._pub_tel = session.declare_publisher(self.keys.telemetry)
+            self._pub_veh = session.declare_publisher(self.keys.vehicle)
+            self._pub_evt = session.declare_publisher(self.keys.events)
+            handoff = BatchHandoff(loop, self._on_frames)
+            self._sub = session.declare_subscriber(
+                self.keys.mocap, lambda s: handoff.push((time.monotonic(), s.payload.to_bytes()))
+            )
+            self._q_status = session.declare_queryable(
+                self.keys.status, lambda q: loop.call_soon_threadsafe(self._answer_status, q)
+            )
+            self._q_control = session.declare_queryable(
+                self.keys.control, lambda q: loop.call_soon_threadsafe(self._answer_control, q)
+            )
+            self.vehicle.on_event(self._on_vehicle_event)
+            await self.vehicle.start()
+            self.vehicle.set_gcs_healthy(True)
+            self._spawn(self._vehicle_state_loop())
+            self._next_deadline = loop.time() + self._period_s
+            loop.call_at(self._next_deadline, self._arm)
+            log.info("asfm daemon up: site=%s drone=%s mocap=%s", self.cfg.site, self.cfg.drone,
+                     self.keys.mocap)
+            self.notifier.ready(f"{self.supervisor.state}: {self.supervisor.reason}")
+            await self._stop.wait()
+        finally:
+            self.notifier.stopping()
+            self._stopped = True
+            for t in list(self._tasks):
+                t.cancel()
+            try:
+                self.vehicle.set_gcs_healthy(False)
+                await self.vehicle.close()
+            except Exception:  # shutting down: report, never mask the original error
+                log.exception("closing the vehicle link failed")
+            await asyncio.to_thread(session.close)
+            self.notifier.close()
+        return 0
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def _spawn(self, coro) -> asyncio.Task:
+        t = asyncio.ensure_future(coro)
+        self._tasks.add(t)
+        t.add_done_callback(self._task_done)
+        return t
+
+    def _task_done(self, t: asyncio.Task) -> None:
+        self._tasks.discard(t)
+        if not t.cancelled() and t.exception() is not None:
+            log.error("background task failed: %r", t.exception())
+
+    # ================================================================ inputs
+    def _on_frames(self, items: list[tuple[float, bytes]]) -> None:
+        for recv_s, data in items:
+            try:
+                frame = decode(MocapFrame, data)
+            except SchemaError as exc:
+                n = self.tracker.counters.decode_errors = self.tracker.counters.decode_errors + 1
+                if n <= 5 or n % 1000 == 0:  # every bad frame is counted; the log is rate-limited
+                    log.warning("dropped mocap frame (%d so far): %s", n, exc)
+                continue
+            if self.tracker.ingest(frame, recv_s):
+                self._forward_vision(frame, recv_s)
+        if self._armed and self.tracker.last_seq != self._last_tick_seq:
+            self._fire()
+
+    def _forward_vision(self, frame: MocapFrame, now_s: float) -> None:
+        rate = self.cfg.mavlink.vision_rate_hz
+        if rate <= 0 or now_s - self._last_vision_s < 1.0 / rate:
+            return
+        drone = self.tracker.drone
+        if drone is None or drone.stamp_s != frame.stamp_s:
+            return
+        self._last_vision_s = now_s
+        try:
+            self.vehicle.send_vision_pose(drone.pos, self.tracker.drone_orientation, frame.stamp_s)
+            self.counters["vision_sent"] += 1
+        except Exception as exc:
+            self.counters["send_errors"] += 1
+            log.debug("vision pose not sent: %s", exc)
+
+    def _on_vehicle_event(self, ev) -> None:
+        now = time.monotonic()
+        kind = getattr(ev, "kind", str(ev))
+        if kind == "link_lost":
+            log.warning("vehicle link lost")
+            self.supervisor.link_lost(now)
+        elif kind == "mode_changed" and getattr(ev, "pilot_takeover", False):
+            log.warning("vehicle left guided mode: %s", getattr(ev, "mode", "?"))
+            self.supervisor.pilot_takeover(getattr(ev, "mode", "?"), now)
+        elif kind == "statustext":
+            log.info("vehicle: %s", getattr(ev, "text", ""))
+        elif kind in ("connected", "link_restored"):
+            log.info("vehicle %s", kind.replace("_", " "))
+
+    # ================================================================ ticks
+    def _arm(self) -> None:
+        if getattr(self, "_stopped", False):
+            return
+        self._armed = True
+        # Wait for a frame newer than the deadline (it fires the tick the moment it is ingested);
+        # the fallback runs the tick on the latest data if none comes within the grace period.
+        self._last_tick_seq = self.tracker.last_seq
+        self._fallback = self._loop.call_later(self.cfg.control.frame_grace_s, self._fire)
+
+    def _fire(self) -> None:
+        if not self._armed:
+            return
+        self._armed = False
+        if self._fallback is not None:
+            self._fallback.cancel()
+            self._fallback = None
+        try:
+            self._tick()
+        except Exception:  # a tick must never take the daemon down
+            self.counters["tick_errors"] = self.counters.get("tick_errors", 0) + 1
+            log.exception("control tick failed")
+        # Next deadline: fixed grid, skipping (and counting) any that already passed.
+        now = self._loop.time()
+        self._next_deadline += self._period_s
+        if now > self._next_deadline:
+            missed = int((now - self._next_deadline) / self._period_s) + 1
+            self.counters["overruns"] += missed
+            self._next_deadline += missed * self._period_s
+        self._loop.call_at(self._next_deadline, self._arm)
+
+    def _facts(self, now: float, vs=None) -> Facts:
+        vs = vs or self.vehicle.state()
+        drone_z = self.tracker.drone.pos[2] if self.tracker.drone is not None else None
+        in_air = vs.landed_state in ("in_air", "takeoff", "landing") or (
+            vs.landed_state == "unknown" and vs.armed and drone_z is not None and drone_z > 0.3
+        )
+        return Facts(
+            now_s=now,
+            human_age_s=self.tracker.age_s(self.cfg.bodies.human, now),
+            drone_age_s=self.tracker.age_s(self.cfg.bodies.drone, now),
+            vehicle_connected=vs.connected, guided=vs.guided, armed=vs.armed, in_air=in_air,
+            battery_pct=vs.battery_pct, fence_outside=self._fence_outside(),
+        )
+
+    def _fence_outside(self) -> bool:
+        d = self.tracker.drone
+        if d is None:
+            return False
+        g = self.cfg.model.guards
+        return bool(np.any(d.pos < np.asarray(g.fence_min)) or np.any(d.pos > np.asarray(g.fence_max)))
+
+    def _tick(self) -> None:
+        now = time.monotonic()
+        self.counters["ticks"] += 1
+        self._tick_times.append(now)
+        self.notifier.watchdog(now)
+        vs = self.vehicle.state()
+        facts = self._facts(now, vs)
+        sup = self.supervisor
+        state = sup.update(facts)
+        scene = self.tracker.scene(now)
+        out = None
+        setpoint = None
+        guards: list[str] = []
+        stream = sup.streaming and facts.vehicle_connected and (state != "TAKEOFF" or self._stream_in_takeoff)
+        if stream:
+            if self._streaming_since is None:
+                self._streaming_since = now
+            if state == "FOLLOW" and scene is not None:
+                if self._ctrl is None:
+                    self._ctrl = ControllerState.initial(scene, self.cfg.model)
+                out, self._ctrl = step(scene, self._ctrl, self.cfg.model, self.predictor)
+                v = out.velocity
+                if out.floor_active:
+                    guards.append("separation_floor")
+                if out.fence_clamped:
+                    guards.append("geofence")
+                setpoint = Setpoint(velocity=_t3(v), yaw_rad=float(out.yaw))
+            else:
+                self._ctrl = None
+                v = np.zeros(3)
+                if scene is not None:
+                    v, guards = self._hold_guards(scene, v)
+                setpoint = Setpoint(velocity=_t3(v), yaw_rate_radps=0.0)
+            try:
+                self.vehicle.send_velocity(setpoint.velocity, yaw_rad=setpoint.yaw_rad,
+                                           yaw_rate_radps=setpoint.yaw_rate_radps)
+                self.counters["setpoints"] += 1
+                self._sent_times.append(now)
+            except Exception as exc:
+                self.counters["send_errors"] += 1
+                log.debug("setpoint not sent: %s", exc)
+                setpoint = None
+            self._maybe_enter_guided(state, vs, now)
+        else:
+            self._streaming_since = None
+            self._ctrl = None
+        sent_s = time.monotonic()
+        self._last_setpoint = setpoint
+        if self.cfg.control.telemetry:
+            self._publish_telemetry(now, sent_s, scene, out, setpoint, guards)
+
+    def _hold_guards(self, scene, v):
+        """HOLD still keeps the floor from people and the fence: zero velocity through the guards."""
+        m = self.cfg.model
+        people = np.concatenate([scene.human_pos[None], scene.people_pos], axis=0)
+        mask = np.ones(len(people), dtype=bool)
+        dist, away = nearest_person(scene.drone_pos, people, mask, m.person_height_m)
+        v, floor_on = separation_floor(v, dist, away, m.guards)
+        v, clamped, outside = geofence_clamp(scene.drone_pos, v, m.guards)
+        guards = (["separation_floor"] if floor_on else []) + (["geofence"] if clamped or outside else [])
+        return v, guards
+
+    def _maybe_enter_guided(self, state: str, vs, now: float) -> None:
+        """Re-enter OFFBOARD/GUIDED when following or holding in the air without it (after an
+        operator follow/resume), once setpoints have streamed long enough for PX4's rule."""
+        if state not in ("FOLLOW", "HOLD") or vs.guided:
+            return
+        if self._guided_task is not None and not self._guided_task.done():
+            return
+        if self._streaming_since is None or now - self._streaming_since < 1.2:
+            return
+        self._guided_task = self._spawn(self._enter_guided())
+
+    async def _enter_guided(self) -> None:
+        try:
+            await self.vehicle.start_guided()
+        except Exception as exc:
+            log.warning("could not enter guided/offboard: %s", exc)
+            await asyncio.sleep(1.0)
+
+    def _rate(self, times: deque[float], now: float) -> float:
+        n = sum(1 for t in times if now - t <= 1.0)
+        return float(n)
+
+    def _publish_telemetry(self, now, sent_s, scene, out, setpoint, guards) -> None:
+        tr = self.tracker
+        forces = pred = None
+        comp = comp_pred = None
+        d_comp = None
+        if out is not None:
+            forces = Forces(
+                goal=_t3(out.f_goal), goal_pred=_t3(out.f_goal_pred), people=_t3(out.f_people),
+                obstacles=_t3(out.f_obstacles), height=_t3(out.f_height), total=_t3(out.f_total),
+                filtered=_t3(out.f_filtered),
+            )
+            pred = Prediction(
+                seq=self._seq, stamp_s=now, dt_s=float(self.predictor.dt_s),
+                points=[(float(p[0]), float(p[1])) for p in out.prediction],
+                model=str(getattr(self.predictor, "name", type(self.predictor).__name__)),
+            )
+            comp, comp_pred = _t3(out.companion), _t3(out.companion_pred)
+            d_comp = float(np.linalg.norm(out.companion - scene.drone_pos))
+        d_human = nearest = None
+        if scene is not None:
+            d_human = float(np.linalg.norm(scene.human_pos[:2] - scene.drone_pos[:2]))
+            if out is not None:
+                nearest = float(out.nearest_person_m)
+            else:
+                people = np.concatenate([scene.human_pos[None], scene.people_pos], axis=0)
+                nearest = float(nearest_person(scene.drone_pos, people, np.ones(len(people), bool),
+                                               self.cfg.model.person_height_m)[0])
+        latency = age = None
+        if tr.last_frame_stamp_s is not None:
+            age = (now - tr.last_frame_recv_s) * 1000.0
+            if setpoint is not None:
+                latency = (sent_s - tr.last_frame_stamp_s) * 1000.0
+        counters = {**self.counters, **tr.counters.as_dict()}
+        tel = Telemetry(
+            seq=self._seq, stamp_s=now, state=self.supervisor.state, reason=self.supervisor.reason,
+            frame_seq=tr.last_seq, forces=forces, prediction=pred,
+            setpoint_raw=_t3(out.raw_velocity) if out is not None else None, setpoint=setpoint,
+            drone_position=_t3(scene.drone_pos) if scene is not None else None,
+            drone_velocity=_t3(scene.drone_vel) if scene is not None else None,
+            human_position=_t3(scene.human_pos) if scene is not None else None,
+            companion_point=comp, companion_point_pred=comp_pred,
+            distance_human_m=d_human, distance_companion_m=d_comp, nearest_person_m=nearest,
+            tick_rate_hz=self._rate(self._tick_times, now),
+            setpoint_rate_hz=self._rate(self._sent_times, now),
+            latency_ms=latency, mocap_age_ms=age, guards=guards, counters=counters,
+        )
+        self._seq += 1
+        self._pub_tel.put(encode(tel))
+        self.counters["telemetry"] += 1
+
+    # ================================================================ supervisor actions
+    def _on_transition(self, t: Transition) -> None:
+        log.info("state %s → %s: %s", t.from_state, t.to_state, t.reason)
+        self.notifier.status(f"{t.to_state}: {t.reason}")
+        pub = getattr(self, "_pub_evt", None)
+        if pub is not None:
+            pub.put(encode(t))
+        if t.to_state == "TAKEOFF":
+            self._stream_in_takeoff = False
+            self._spawn(self._takeoff_sequence())
+        elif t.to_state == "LANDING":
+            self._spawn(self._land_sequence())
+
+    async def _takeoff_sequence(self) -> None:
+        v, h = self.vehicle, self.cfg.control.takeoff_height_m
+        sup = self.supervisor
+        try:
+            autopilot = v.state().autopilot
+            if autopilot == "ardupilot":
+                await v.start_guided()  # ArduCopter takes off from GUIDED
+                await v.arm()
+                await v.takeoff(h)
+                await self._wait_height(h)
+                self._stream_in_takeoff = True
+            else:
+                await v.arm()
+                await v.takeoff(h)
+                await self._wait_height(h)
+                # PX4 enters OFFBOARD only once setpoints already stream (> 2 Hz for > 1 s).
+                self._stream_in_takeoff = True
+                await asyncio.sleep(1.2)
+                await v.start_guided()
+            sup.takeoff_done(time.monotonic())
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            log.error("take-off failed: %s", exc)
+            sup.takeoff_failed(str(exc), time.monotonic(), self._facts(time.monotonic()).in_air)
+
+    async def _wait_height(self, h: float) -> None:
+        deadline = time.monotonic() + self.cfg.control.takeoff_timeout_s
+        while time.monotonic() < deadline:
+            d = self.tracker.drone
+            if d is not None and d.pos[2] >= 0.9 * h:
+                return
+            await asyncio.sleep(0.05)
+        raise TimeoutError(f"did not reach {0.9 * h:.2f} m within {self.cfg.control.takeoff_timeout_s:g} s")
+
+    async def _land_sequence(self) -> None:
+        sup = self.supervisor
+        deadline = time.monotonic() + self.cfg.control.land_timeout_s
+        sent = False
+        while sup.state == "LANDING" and time.monotonic() < deadline:
+            if not sent:
+                try:
+                    await self.vehicle.land()
+                    sent = True
+                except asyncio.CancelledError:
+                    raise
+                except Exception as exc:
+                    log.warning("land command failed (retrying): %s", exc)
+                    await asyncio.sleep(0.5)
+                    continue
+            vs = self.vehicle.state()
+            if vs.landed_state == "on_ground" or (sent and not vs.armed):
+                sup.landed(time.monotonic())
+                return
+            await asyncio.sleep(0.1)
+        if sup.state == "LANDING":
+            log.error("landing not confirmed within %g s", self.cfg.control.land_timeout_s)
+
+    async def _vehicle_state_loop(self) -> None:
+        while True:
+            await asyncio.sleep(0.1)
+            vs = self.vehicle.state()
+            self._pub_veh.put(encode(msgspec.structs.replace(vs, stamp_s=time.monotonic())))
+
+    # ================================================================ queries
+    def _status(self) -> DaemonStatus:
+        now = time.monotonic()
+        return DaemonStatus(
+            seq=self._seq, stamp_s=now, site=self.cfg.site, drone=self.cfg.drone,
+            state=self.supervisor.state, reason=self.supervisor.reason,
+            state_since_s=now - self.supervisor.since_s, uptime_s=now - self.started_s,
+            vehicle_connected=self.vehicle.state().connected,
+            human_seen=self.tracker.age_s(self.cfg.bodies.human, now) < self.cfg.supervisor.human_timeout_s,
+            drone_seen=self.tracker.age_s(self.cfg.bodies.drone, now) < self.cfg.supervisor.drone_timeout_s,
+            counters={**self.counters, **self.tracker.counters.as_dict()},
+        )
+
+    def _answer_status(self, query) -> None:
+        try:
+            query.reply(self.keys.status, encode(self._status()))
+        except Exception as exc:
+            log.warning("status reply failed: %s", exc)
+
+    def _answer_control(self, query) -> None:
+        now = time.monotonic()
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            req = decode(ControlRequest, payload)
+        except SchemaError as exc:
+            self.counters["bad_queries"] += 1
+            reply = ControlReply(stamp_s=now, ok=False, state=self.supervisor.state, message=str(exc))
+        else:
+            ok, msg = self.supervisor.request(req.command, self._facts(now))
+            log.info("operator %s %s: %s", req.operator or "?", req.command, msg)
+            reply = ControlReply(stamp_s=now, seq=req.seq, ok=ok, state=self.supervisor.state, message=msg)
+        try:
+            query.reply(self.keys.control, encode(reply))
+        except Exception as exc:
+            log.warning("control reply failed: %s", exc)

@@ -1,0 +1,106 @@
+"""Zenoh sessions and the hand-off of Zenoh callbacks into an asyncio loop.
+
+The embedded default is peer mode on loopback with multicast scouting off, no router:
+the daemon (or the demo's daemon) *listens* on a fixed loopback endpoint and every other
+``asfm`` command on the machine *connects* to it, so they find each other with no options.
+``ASFM_ZENOH_ENDPOINT`` or ``--zenoh-endpoint`` moves the endpoint; ``--zenoh-config FILE``
+replaces the embedded default with a full Zenoh JSON5 config (router, TLS, access control).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7450"
+
+
+class ZenohConfigError(ValueError):
+    """A Zenoh config that cannot be built or a session that cannot be opened."""
+
+
+def default_endpoint() -> str:
+    return os.environ.get("ASFM_ZENOH_ENDPOINT", DEFAULT_ENDPOINT)
+
+
+def make_config(
+    role: str = "connect",
+    *,
+    endpoint: str | None = None,
+    config_file: str | Path | None = None,
+    connect_timeout_ms: int = 2000,
+) -> zenoh.Config:
+    """Build a Zenoh config.
+
+    role "listen": peer listening on ``endpoint`` (the daemon). role "connect": peer that
+    listens nowhere and connects to ``endpoint``, failing fast after ``connect_timeout_ms``
+    (tools, the simulated world). A ``config_file`` is used as it is, whatever the role.
+    """
+    if config_file is not None:
+        try:
+            return zenoh.Config.from_file(str(config_file))
+        except Exception as exc:  # zenoh raises its own ZError with the parser message
+            raise ZenohConfigError(f"zenoh config {config_file}: {exc}") from None
+    ep = endpoint or default_endpoint()
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if role == "listen":
+        conf.insert_json5("listen/endpoints", f'["{ep}"]')
+    elif role == "connect":
+        conf.insert_json5("listen/endpoints", "[]")
+        conf.insert_json5("connect/endpoints", f'["{ep}"]')
+        conf.insert_json5("connect/timeout_ms", str(int(connect_timeout_ms)))
+        conf.insert_json5("connect/exit_on_failure", "true")
+    else:
+        raise ZenohConfigError(f"zenoh role must be 'listen' or 'connect', not {role!r}")
+    return conf
+
+
+def open_session(conf: zenoh.Config, *, what: str = "") -> zenoh.Session:
+    """zenoh.open with a clear error (e.g. nothing listening at the endpoint)."""
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:
+        hint = f" ({what})" if what else ""
+        raise ZenohConfigError(f"cannot open zenoh session{hint}: {exc}") from None
+
+
+class BatchHandoff:
+    """Collect items on Zenoh's threads; wake the asyncio loop once per batch.
+
+    The Zenoh callback only appends under a lock; the first item of a batch schedules
+    ``drain`` on the loop with ``call_soon_threadsafe``. Measured on this machine (NOTES.md)
+    this keeps p99 latency low and keeps up under floods, where one wake-up per message drops.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, drain: Callable[[list[Any]], None]) -> None:
+        self._loop = loop
+        self._drain = drain
+        self._lock = threading.Lock()
+        self._items: list[Any] = []
+        self._scheduled = False
+
+    def push(self, item: Any) -> None:
+        with self._lock:
+            self._items.append(item)
+            if self._scheduled:
+                return
+            self._scheduled = True
+        try:
+            self._loop.call_soon_threadsafe(self._run)
+        except RuntimeError:  # loop closed during shutdown
+            pass
+
+    def _run(self) -> None:
+        with self._lock:
+            items, self._items = self._items, []
+            self._scheduled = False
+        if items:
+            self._drain(items)

@@ -1,0 +1,132 @@
+"""Artificial-potential-field (APF) baseline [Zhu et al. 2016, as compared in the thesis].
+
+A kinematic potential field: the field is the velocity the drone asks for (m/s),
+
+    v_att(g)  = −ξ (r − g),  saturated to |v_att| ≤ ξ · s_sat          (ξ [1/s], s_sat [m])
+    v_rep,j   = η (1/ρ_j − 1/ρ₀) (1/ρ_j²) n̂_j   for ρ_j < ρ₀, else 0   (η [m³/s], ρ₀ [m])
+    v         = (1 − w) v_att(g_now) + w v_att(g_pred) + Σ_j v_rep,j
+
+with the same goal as the ASFM (the companion point now, g_now, and at the prediction horizon,
+g_pred, weighted by w = ``pred_weight``), the same sensing (ρ_j is the body distance to each
+person — vertical segments — and the surface distance to each obstacle, n̂_j pointing away from
+it) and the same command shaping as the daemon (low-pass, speed, acceleration and jerk limits,
+``asfm.daemon.model.shaping``). The daemon's separation floor and geofence clamp are safety
+layers of the daemon, not part of the method: they are off by default (``guards=False``) so the
+evaluation measures what the method itself does; ``guards=True`` adds them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from asfm.daemon.controller import ControllerState, Scene, StepOutput, _with_human
+from asfm.daemon.model import forces as fm
+from asfm.daemon.model.companion import companion_point, update_heading
+from asfm.daemon.model.guards import geofence_clamp, nearest_person, separation_floor
+from asfm.daemon.model.params import ControllerParams
+from asfm.daemon.model.shaping import ShapingState, limit_velocity, lowpass
+
+
+@dataclass(frozen=True)
+class ApfParams:
+    """APF gains (module docstring): xi [1/s], saturation_m [m], eta [m³/s], rho0_m [m];
+    rho_min_m [m] floors ρ so the field stays finite on contact; pred_weight w ∈ [0, 1]."""
+
+    xi: float = 1.5
+    saturation_m: float = 2.0
+    eta: float = 0.3
+    rho0_m: float = 1.5
+    rho_min_m: float = 0.05
+    pred_weight: float = 0.4
+    guards: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("xi", "saturation_m", "eta", "rho0_m", "rho_min_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ApfParams.{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.pred_weight <= 1.0:
+            raise ValueError(f"ApfParams.pred_weight must be in [0, 1], got {self.pred_weight}")
+
+
+def attraction(pos: np.ndarray, goal: np.ndarray, xi: float, saturation_m: float) -> np.ndarray:
+    """v_att = −ξ (r − g), with |v_att| ≤ ξ·s_sat (direction kept). (..., 3) → (..., 3) m/s."""
+    e, dist = fm.unit(goal - pos)
+    return xi * np.minimum(dist, saturation_m)[..., None] * e
+
+
+def repulsion(rho: np.ndarray, n_hat: np.ndarray, mask: np.ndarray | None, eta: float, rho0: float,
+              rho_min: float) -> np.ndarray:
+    """Σ_j η (1/ρ_j − 1/ρ₀)(1/ρ_j²) n̂_j over ρ_j < ρ₀ (ρ floored at ``rho_min``).
+    rho (..., J), n_hat (..., J, 3), mask (..., J) → (..., 3)."""
+    r = np.maximum(rho, rho_min)
+    mag = np.where(rho < rho0, eta * (1.0 / r - 1.0 / rho0) / (r * r), 0.0)
+    if mask is not None:
+        mag = np.where(mask, mag, 0.0)
+    return np.sum(mag[..., None] * n_hat, axis=-2)
+
+
+def step(
+    scene: Scene,
+    state: ControllerState,
+    params: ControllerParams,
+    apf: ApfParams,
+    predictor,
+) -> tuple[StepOutput, ControllerState]:
+    """One APF tick, the same contract as :func:`asfm.daemon.controller.step` (pure, batched)."""
+    dt = params.dt_s
+    cp = params.companion
+    heading = update_heading(scene.human_vel[..., :2], state.heading, cp.heading_deadband_mps)
+    g_now = companion_point(scene.human_pos[..., :2], heading, cp)
+    steps = max(params.prediction_steps, 1)
+    pred = predictor.predict(scene.human_history, steps)
+    k = int(np.clip(round(params.prediction_horizon_s / predictor.dt_s), 1, steps)) - 1
+    prev_pt = pred[..., k - 1, :] if k > 0 else scene.human_history[..., -1, :]
+    heading_pred = update_heading((pred[..., k, :] - prev_pt) / predictor.dt_s, heading, cp.heading_deadband_mps)
+    g_pred = companion_point(pred[..., k, :], heading_pred, cp)
+
+    r = scene.drone_pos
+    a_now = attraction(r, g_now, apf.xi, apf.saturation_m)
+    a_pred = attraction(r, g_pred, apf.xi, apf.saturation_m)
+    people, people_mask = _with_human(scene)
+    off = fm.segment_offset(r[..., None, :], 0.0, people, params.person_height_m)[..., 0, :, :]
+    n_p, rho_p = fm.unit(off)
+    v_people = repulsion(rho_p, n_p, people_mask, apf.eta, apf.rho0_m, apf.rho_min_m)
+    v_obst = np.zeros_like(r)
+    for geom, mask, fn in ((scene.cylinders, scene.cylinders_mask, fm.cylinder_offset),
+                           (scene.boxes, scene.boxes_mask, fm.box_offset)):
+        if geom.shape[-2] == 0:
+            continue
+        rho_o, n_o = fn(r[..., None, :], geom)
+        v_obst = v_obst + repulsion(rho_o[..., 0, :], n_o[..., 0, :, :], mask, apf.eta, apf.rho0_m, apf.rho_min_m)
+    total = (1.0 - apf.pred_weight) * a_now + apf.pred_weight * a_pred + v_people + v_obst
+
+    sp = params.shaping
+    f_lp = lowpass(state.shaping.force_lp, total, dt, sp.force_tau_s)
+    raw = fm.clip_speed(f_lp, sp.max_speed_h_mps, sp.max_speed_v_mps)
+    v_shaped, a_shaped = limit_velocity(state.shaping, raw, dt, sp)
+    dist, away = nearest_person(r, people, people_mask, params.person_height_m)
+    v_cmd = v_shaped
+    no = np.zeros(dist.shape, dtype=bool)
+    floor_on, fenced, outside = no, no, no
+    if apf.guards:
+        v_cmd, floor_on = separation_floor(v_cmd, dist, away, params.guards)
+        v_cmd, fenced, outside = geofence_clamp(r, v_cmd, params.guards)
+    else:
+        lo = np.asarray(params.guards.fence_min)
+        hi = np.asarray(params.guards.fence_max)
+        outside = np.any((r < lo) | (r > hi), axis=-1)
+    overridden = floor_on | fenced
+    new_vel = np.where(overridden[..., None], fm.clip_speed(v_cmd, sp.max_speed_h_mps, sp.max_speed_v_mps),
+                       v_shaped)
+    new_acc = np.where(overridden[..., None], 0.0, a_shaped)
+    to_human = scene.human_pos[..., :2] - r[..., :2]
+    out = StepOutput(
+        velocity=v_cmd, yaw=np.arctan2(to_human[..., 1], to_human[..., 0]), raw_velocity=raw,
+        f_goal=a_now, f_goal_pred=a_pred, f_people=v_people, f_obstacles=v_obst,
+        f_height=np.zeros_like(r), f_total=total, f_filtered=f_lp,
+        prediction=pred, companion=g_now, companion_pred=g_pred, nearest_person_m=dist,
+        floor_active=floor_on, fence_clamped=fenced, fence_outside=outside,
+    )
+    return out, ControllerState(ShapingState(force_lp=f_lp, vel=new_vel, acc=new_acc), heading)

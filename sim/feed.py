@@ -1,0 +1,116 @@
+"""The simulated mocap feed: one experiment of the batched world, published as
+:class:`MocapFrame` over Zenoh, with the simulated MAVLink vehicle as the drone.
+
+The world (crowd, accompanied human, obstacles) steps at the feed rate; the drone's true
+pose comes from :class:`SimVehicle`, which the daemon flies over real MAVLink. Published
+positions get Gaussian noise (``noise_m`` per axis), the way a mocap system's would.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+
+import numpy as np
+
+from asfm.schemas import Body, Box, Cylinder, Keys, MocapFrame, encode
+
+from .scenario import Scenario
+from .world import World
+
+log = logging.getLogger("asfm.sim.feed")
+
+
+def obstacle_bodies(scenario: Scenario) -> list[Body]:
+    """Obstacles as mocap bodies with their shapes (positions at their footprint centre)."""
+    out = []
+    for i, c in enumerate(scenario.cylinders):
+        out.append(Body(name=f"obstacle{i}", kind="obstacle", position=(c.x, c.y, 0.0),
+                        shape=Cylinder(radius_m=c.radius, height_m=c.height)))
+    for i, b in enumerate(scenario.boxes):
+        cx, cy = (b.min[0] + b.max[0]) / 2, (b.min[1] + b.max[1]) / 2
+        size = (b.max[0] - b.min[0], b.max[1] - b.min[1], b.max[2])
+        out.append(Body(name=f"box{i}", kind="obstacle", position=(cx, cy, 0.0), shape=Box(size_m=size)))
+    return out
+
+
+def _yaw_quat(yaw: float) -> tuple[float, float, float, float]:
+    return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+
+
+class MocapFeed:
+    """Steps the world and publishes frames at ``rate_hz`` until stopped (own thread)."""
+
+    def __init__(self, scenario: Scenario, session, keys: Keys, vehicle, *, rate_hz: float = 120.0,
+                 noise_m: float = 0.002, seed: int | None = None, human_name: str = "human",
+                 drone_name: str = "drone1") -> None:
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        self.scenario = scenario
+        self.world = World(scenario, experiments=1, drone="external", dt_s=1.0 / rate_hz)
+        self.vehicle = vehicle
+        self.rate_hz = rate_hz
+        self.noise_m = noise_m
+        self.rng = np.random.default_rng(scenario.seed if seed is None else seed)
+        self.keys = keys
+        self.human_name, self.drone_name = human_name, drone_name
+        self._pub = session.declare_publisher(keys.mocap)
+        self._obstacles = obstacle_bodies(scenario)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.seq = 0
+        self.overruns = 0
+
+    def frame(self, stamp_s: float) -> MocapFrame:
+        w = self.world
+        n = self.noise_m
+        truth = self.vehicle.true_state()
+        hp = w.human_pos[0] + self.rng.normal(0.0, n, 3)
+        hv = w.human_vel[0]
+        bodies = [Body(name=self.human_name, kind="human", position=(float(hp[0]), float(hp[1]), 1.7),
+                       orientation=_yaw_quat(math.atan2(hv[1], hv[0])))]
+        ped = w.ped_pos[0][w.ped_mask[0]]
+        ped = ped + self.rng.normal(0.0, n, ped.shape)
+        bodies += [Body(name=f"ped{i}", kind="pedestrian", position=(float(p[0]), float(p[1]), 1.7))
+                   for i, p in enumerate(ped)]
+        dp = np.asarray(truth.position) + self.rng.normal(0.0, n, 3)
+        bodies.append(Body(name=self.drone_name, kind="drone", position=(float(dp[0]), float(dp[1]),
+                                                                         float(dp[2])),
+                           orientation=tuple(truth.orientation)))
+        bodies += self._obstacles
+        return MocapFrame(seq=self.seq, stamp_s=stamp_s, source="sim", bodies=bodies)
+
+    def tick(self, dt: float) -> None:
+        truth = self.vehicle.true_state()
+        self.world.step(dt, drone_pos=np.asarray(truth.position, dtype=float)[None],
+                        drone_vel=np.asarray(truth.velocity, dtype=float)[None])
+        self.seq += 1
+        self._pub.put(encode(self.frame(time.monotonic())))
+
+    def run(self, duration_s: float | None = None) -> None:
+        period = 1.0 / self.rate_hz
+        t0 = time.monotonic()
+        nxt = t0
+        while not self._stop.is_set():
+            if duration_s is not None and time.monotonic() - t0 >= duration_s:
+                break
+            self.tick(period)
+            nxt += period
+            delay = nxt - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            elif delay < -period:  # fell behind: skip, never burst to catch up
+                self.overruns += 1
+                nxt = time.monotonic()
+
+    def start(self) -> MocapFeed:
+        self._thread = threading.Thread(target=self.run, name="mocap-feed", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)

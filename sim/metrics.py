@@ -1,0 +1,167 @@
+"""The companion performance metric and the per-experiment safety figures.
+
+This is a *reconstruction*, documented as such, of the robot-companion performance measure of
+Ferrer, Garrell & Sanfeliu (2013) and Garrell et al. (2017) as the thesis uses it, with the
+drone's footprint in place of the robot's. Horizontal discs (floor plane):
+
+- R: the drone's footprint, radius ``drone_radius_m`` (0.25 m) around the drone;
+- C: personal spaces, radius ``personal_radius_m`` (0.6 m) around every person, the
+  accompanied human included;
+- B: the companion zone: points between ``companion_inner_m`` (0.6 m) and ``companion_outer_m``
+  (2.0 m) from the human and within ± ``companion_half_angle_rad`` (60°) of the companion
+  bearing θ_h + φ_c (the human's heading plus the companion angle); B is empty unless the drone's
+  height is within [``band_min_m``, ``band_max_m``] = [1.0, 2.5] m;
+- A: the social zone: points within ``social_radius_m`` (3.0 m) of the human.
+
+    ρ(t) = ( |R ∩ (B \\ C)| + ½ · |R ∩ (A \\ (B ∪ C))| ) / |R|  ∈ [0, 1]
+
+Areas are estimated on a fixed, deterministic set of ``samples`` points filling R with equal
+area each (a Vogel / sunflower spiral), so ρ is the mean of the per-point scores. An
+experiment's performance is the mean of ρ over the steps after ``settle_s`` (5 s).
+
+Only the ``near_people`` people nearest to the drone are tested against C: a person farther
+than personal_radius + drone_radius (0.85 m) from the drone cannot cover a point of R, and more
+than 8 people cannot stand within 0.85 m of one point.
+
+Per experiment also: ``min_separation_m`` the smallest body distance from the drone (a point)
+to any person (a vertical segment of ``person_height_m``) — the distance the daemon's separation
+floor acts on; ``personal_space_time_s`` the time the drone's centre spends inside a personal
+space (horizontal distance < personal_radius_m to any person, the human included);
+``floor_breaches`` the number of times the body distance falls below ``separation_floor_m``
+(each episode counted once); ``geofence_exits`` the number of times the drone leaves the
+geofence box (episodes).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from asfm.daemon.model.guards import nearest_person
+
+_GOLDEN = math.pi * (3.0 - math.sqrt(5.0))
+
+
+@dataclass(frozen=True)
+class MetricParams:
+    """Radii [m], angles [rad] and times [s] of the metric (module docstring)."""
+
+    drone_radius_m: float = 0.25
+    personal_radius_m: float = 0.6
+    companion_inner_m: float = 0.6
+    companion_outer_m: float = 2.0
+    companion_half_angle_rad: float = math.pi / 3
+    band_min_m: float = 1.0
+    band_max_m: float = 2.5
+    social_radius_m: float = 3.0
+    settle_s: float = 5.0
+    samples: int = 64
+    near_people: int = 8
+    person_height_m: float = 1.8
+    separation_floor_m: float = 0.5
+
+
+def footprint_samples(n: int, radius: float) -> np.ndarray:
+    """(n, 2) offsets filling a disc of ``radius`` with equal area per point (Vogel spiral)."""
+    i = np.arange(n, dtype=float)
+    r = radius * np.sqrt((i + 0.5) / n)
+    th = i * _GOLDEN
+    return np.stack([r * np.cos(th), r * np.sin(th)], axis=-1)
+
+
+def companion_score(
+    drone_pos: np.ndarray,
+    human_pos: np.ndarray,
+    heading: np.ndarray,
+    people_pos: np.ndarray,
+    people_mask: np.ndarray,
+    companion_angle_rad: float,
+    params: MetricParams = MetricParams(),
+    samples: np.ndarray | None = None,
+) -> np.ndarray:
+    """ρ(t) for every experiment. drone_pos, human_pos (..., 3); heading (...) [rad];
+    people_pos (..., P, 3) the *other* people with people_mask (..., P). → (...) in [0, 1]."""
+    pts = footprint_samples(params.samples, params.drone_radius_m) if samples is None else samples
+    q = drone_pos[..., None, :2] + pts  # (..., M, 2)
+    rel = q - human_pos[..., None, :2]
+    d_h = np.hypot(rel[..., 0], rel[..., 1])
+    bearing = np.arctan2(rel[..., 1], rel[..., 0]) - (heading[..., None] + companion_angle_rad)
+    bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
+    z = drone_pos[..., 2]
+    band = (z >= params.band_min_m) & (z <= params.band_max_m)
+    in_b = ((d_h >= params.companion_inner_m) & (d_h <= params.companion_outer_m)
+            & (np.abs(bearing) <= params.companion_half_angle_rad) & band[..., None])
+    in_a = d_h <= params.social_radius_m
+    in_c = d_h < params.personal_radius_m
+    P = people_pos.shape[-2]
+    if P:
+        dxy = people_pos[..., :2] - drone_pos[..., None, :2]
+        d2 = np.where(people_mask, dxy[..., 0] ** 2 + dxy[..., 1] ** 2, np.inf)
+        k = min(params.near_people, P)
+        if k < P:
+            j = np.argpartition(d2, k - 1, axis=-1)[..., :k]
+            near = np.take_along_axis(people_pos[..., :2], j[..., None], axis=-2)
+            near_ok = np.isfinite(np.take_along_axis(d2, j, axis=-1))
+        else:
+            near, near_ok = people_pos[..., :2], people_mask
+        dp = q[..., :, None, :] - near[..., None, :, :]  # (..., M, k, 2)
+        inside = (dp[..., 0] ** 2 + dp[..., 1] ** 2 < params.personal_radius_m ** 2) & near_ok[..., None, :]
+        in_c = in_c | inside.any(axis=-1)
+    score = (in_b & ~in_c).astype(float) + 0.5 * (in_a & ~in_b & ~in_c)
+    return score.mean(axis=-1)
+
+
+class MetricAccumulator:
+    """Running per-experiment figures over a run; :meth:`update` after every world step."""
+
+    def __init__(self, experiments: int, fence: tuple, companion_angle_rad: float,
+                 params: MetricParams = MetricParams()) -> None:
+        self.p = params
+        self.angle = companion_angle_rad
+        self.lo = np.asarray(fence[0], dtype=float)
+        self.hi = np.asarray(fence[1], dtype=float)
+        self.samples = footprint_samples(params.samples, params.drone_radius_m)
+        E = experiments
+        self.rho_sum = np.zeros(E)
+        self.rho_n = 0
+        self.min_sep = np.full(E, np.inf)
+        self.ps_time = np.zeros(E)
+        self.breaches = np.zeros(E, dtype=np.int64)
+        self.exits = np.zeros(E, dtype=np.int64)
+        self._in_breach = np.zeros(E, dtype=bool)
+        self._outside = np.zeros(E, dtype=bool)
+
+    def update(self, t: float, dt: float, drone_pos: np.ndarray, human_pos: np.ndarray, heading: np.ndarray,
+               people_pos: np.ndarray, people_mask: np.ndarray) -> None:
+        p = self.p
+        if t >= p.settle_s - 1e-9:
+            self.rho_sum += companion_score(drone_pos, human_pos, heading, people_pos, people_mask,
+                                            self.angle, p, self.samples)
+            self.rho_n += 1
+        everyone = np.concatenate([human_pos[:, None, :], people_pos], axis=1)
+        mask = np.concatenate([np.ones((human_pos.shape[0], 1), dtype=bool), people_mask], axis=1)
+        dist, _ = nearest_person(drone_pos, everyone, mask, p.person_height_m)
+        self.min_sep = np.minimum(self.min_sep, dist)
+        dxy = everyone[..., :2] - drone_pos[:, None, :2]
+        d2 = np.where(mask, dxy[..., 0] ** 2 + dxy[..., 1] ** 2, np.inf)
+        self.ps_time += dt * (d2.min(axis=-1) < p.personal_radius_m ** 2)
+        breach = dist < p.separation_floor_m
+        self.breaches += breach & ~self._in_breach
+        self._in_breach = breach
+        outside = np.any((drone_pos < self.lo) | (drone_pos > self.hi), axis=-1)
+        self.exits += outside & ~self._outside
+        self._outside = outside
+
+    def results(self) -> dict[str, np.ndarray]:
+        """performance (mean ρ after settling; NaN if the run was shorter), min_separation_m,
+        personal_space_time_s, floor_breaches, geofence_exits — each (E,)."""
+        perf = self.rho_sum / self.rho_n if self.rho_n else np.full_like(self.rho_sum, np.nan)
+        return {
+            "performance": perf,
+            "min_separation_m": self.min_sep.copy(),
+            "personal_space_time_s": self.ps_time.copy(),
+            "floor_breaches": self.breaches.copy(),
+            "geofence_exits": self.exits.copy(),
+        }

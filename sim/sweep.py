@@ -1,0 +1,329 @@
+"""The evaluation sweep (the thesis's Fig 6.4): performance against pedestrian density for
+ASFM with prediction (``asfm_pred``), ASFM without it (``asfm``) and the APF baseline (``apf``).
+
+Experiments are split evenly over densities; every method runs the *same* seeds at a density
+(paired comparison). Work is cut into fixed batches of one (method, density) and up to
+``batch_size`` seeds — fixed by the experiment count alone, never by the worker count — and
+each experiment depends only on its seed, so results are identical for any number of workers
+(local processes or a dask.distributed cluster).
+
+Seeds: experiment i of density index d has seed ``seed · 10⁹ + d · 10⁶ + i``; the tuning
+procedure (:func:`tune`) uses seeds from ``TUNING_SEED_BASE`` on, which the sweep never uses.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from asfm.daemon.model.params import ControllerParams, HeightParams
+
+from .apf import ApfParams
+from .metrics import MetricAccumulator, MetricParams
+from .scenario import Scenario, load_scenario
+from .world import METHODS, World, default_predictor
+
+DEFAULT_DENSITIES = (0.0, 0.07, 0.14, 0.21, 0.28, 0.35)
+TUNING_SEED_BASE = 7_000_000_000
+RESULT_FIELDS = ("method", "pedestrians", "density", "seed", "performance", "min_separation_m",
+                 "personal_space_time_s", "floor_breaches", "geofence_exits")
+
+# Chosen by `tune` (bench/RESULTS.md, "## Sweep"): same procedure and budget for both methods.
+TUNED_ASFM = dict(alpha=0.4, beta=0.6, gamma=1.0, delta=1.0, k_h=2.0, c_h=1.0)
+TUNED_APF = dict(xi=1.5, eta=0.3, rho0_m=1.5)
+
+
+def asfm_params(alpha: float, beta: float, gamma: float, delta: float, k_h: float, c_h: float,
+                base: ControllerParams | None = None) -> ControllerParams:
+    """Controller parameters with the ASFM weights and height gains replaced."""
+    base = base or ControllerParams()
+    return dataclasses.replace(base, alpha=alpha, beta=beta, gamma=gamma, delta=delta,
+                               height=HeightParams(k_h=k_h, c_h=c_h))
+
+
+@dataclass(frozen=True)
+class BatchSpec:
+    """One unit of work: a method at one density over a list of seeds."""
+
+    method: str
+    density: float
+    seeds: tuple[int, ...]
+    scenario: Scenario
+    duration_s: float = 60.0
+    dt_s: float = 0.05
+    controller: ControllerParams = field(default_factory=ControllerParams)
+    apf: ApfParams = field(default_factory=ApfParams)
+    metric: MetricParams = field(default_factory=MetricParams)
+
+
+_PREDICTOR = None
+
+
+def _predictor():
+    global _PREDICTOR
+    if _PREDICTOR is None:
+        _PREDICTOR = default_predictor()
+    return _PREDICTOR
+
+
+def run_batch(spec: BatchSpec, predictor=None) -> list[dict]:
+    """Fly one batch and return one result row (dict of RESULT_FIELDS) per experiment."""
+    scn = spec.scenario.with_density(spec.density)
+    world = World(scn, experiments=len(spec.seeds), seeds=spec.seeds, dt_s=spec.dt_s, method=spec.method,
+                  controller_params=spec.controller, apf_params=spec.apf,
+                  predictor=predictor if predictor is not None else _predictor())
+    acc = MetricAccumulator(world.E, scn.fence, world.params.companion.angle_rad, spec.metric)
+    for _ in range(int(round(spec.duration_s / spec.dt_s))):
+        world.step()
+        acc.update(world.t, spec.dt_s, world.drone_pos, world.human_pos, world.human_heading,
+                   world.ped_pos, world.ped_mask)
+    res = acc.results()
+    return [
+        {"method": spec.method, "pedestrians": scn.pedestrians, "density": spec.density, "seed": int(s),
+         "performance": float(res["performance"][i]), "min_separation_m": float(res["min_separation_m"][i]),
+         "personal_space_time_s": float(res["personal_space_time_s"][i]),
+         "floor_breaches": int(res["floor_breaches"][i]), "geofence_exits": int(res["geofence_exits"][i])}
+        for i, s in enumerate(spec.seeds)
+    ]
+
+
+def plan(experiments: int, *, seed: int = 0, densities: Sequence[float] = DEFAULT_DENSITIES,
+         methods: Sequence[str] = METHODS, scenario: Scenario | str = "sweep", duration_s: float | None = None,
+         dt_s: float = 0.05, batch_size: int = 128, controller: ControllerParams | None = None,
+         apf: ApfParams | None = None) -> list[BatchSpec]:
+    """The batches of a sweep of about ``experiments`` experiments: ⌈experiments / (methods ·
+    densities)⌉ seeds per density, shared by every method."""
+    if experiments < 1:
+        raise ValueError("experiments must be >= 1")
+    if batch_size < 1:
+        raise ValueError("batch_size must be >= 1")
+    for m in methods:
+        if m not in METHODS:
+            raise ValueError(f"unknown method {m!r}: expected one of {', '.join(METHODS)}")
+    scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    dur = scn.duration_s if duration_s is None else duration_s
+    per = math.ceil(experiments / (len(methods) * len(densities)))
+    ctrl = controller or asfm_params(**TUNED_ASFM)
+    apf = apf or ApfParams(**TUNED_APF)
+    specs = []
+    for d_i, dens in enumerate(densities):
+        seeds = [seed * 1_000_000_000 + d_i * 1_000_000 + i for i in range(per)]
+        for m in methods:
+            for b in range(0, per, batch_size):
+                specs.append(BatchSpec(m, float(dens), tuple(seeds[b:b + batch_size]), scn, dur, dt_s,
+                                       ctrl, apf))
+    return specs
+
+
+class _Progress:
+    def __init__(self, total: int, stream=sys.stderr, enabled: bool = True) -> None:
+        self.total, self.done, self.t0 = total, 0, time.monotonic()
+        self.stream, self.enabled = stream, enabled
+
+    def update(self, n: int) -> None:
+        self.done += n
+        if not self.enabled:
+            return
+        frac = self.done / max(self.total, 1)
+        el = time.monotonic() - self.t0
+        eta = el / frac - el if frac > 0 else 0.0
+        bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
+        self.stream.write(f"\r[{bar}] {self.done}/{self.total} experiments  {el:6.1f} s  eta {eta:6.1f} s")
+        if self.done >= self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def _init_worker() -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def execute(specs: list[BatchSpec], *, workers: int = 1, dask_address: str | None = None,
+            progress: bool = True) -> list[dict]:
+    """Run every batch (in this process, a process pool, or on a dask cluster) and return the
+    rows sorted by (method, density, seed) — the same rows whatever the execution."""
+    total = sum(len(s.seeds) for s in specs)
+    bar = _Progress(total, enabled=progress)
+    rows: list[dict] = []
+    if dask_address:
+        try:
+            from distributed import Client, as_completed
+        except ImportError as exc:
+            raise RuntimeError("--dask needs the optional extra: pip install 'asfm[dask]'") from exc
+        with Client(dask_address) as client:
+            futures = client.map(run_batch, specs, pure=False)
+            for fut in as_completed(futures):
+                part = fut.result()
+                rows.extend(part)
+                bar.update(len(part))
+    elif workers <= 1:
+        for s in specs:
+            part = run_batch(s)
+            rows.extend(part)
+            bar.update(len(part))
+    else:
+        import multiprocessing as mp
+
+        # Longest batches first keeps both cores busy to the end.
+        order = sorted(specs, key=lambda s: -(s.scenario.with_density(s.density).pedestrians + 10) * len(s.seeds))
+        with mp.get_context("fork").Pool(workers, initializer=_init_worker) as pool:
+            for part in pool.imap_unordered(run_batch, order, chunksize=1):
+                rows.extend(part)
+                bar.update(len(part))
+    m_order = {m: i for i, m in enumerate(METHODS)}
+    rows.sort(key=lambda r: (m_order[r["method"]], r["density"], r["seed"]))
+    return rows
+
+
+def summarize(rows: Iterable[dict]) -> list[dict]:
+    """Per (method, density): n, mean performance with its 95 % interval (normal approximation,
+    mean ± 1.96 s/√n), and the means of the safety figures."""
+    groups: dict[tuple[str, float], list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["method"], r["density"]), []).append(r)
+    m_order = {m: i for i, m in enumerate(METHODS)}
+    out = []
+    for (m, d), rs in sorted(groups.items(), key=lambda kv: (m_order[kv[0][0]], kv[0][1])):
+        perf = np.array([r["performance"] for r in rs], dtype=float)
+        n = perf.size
+        mean = float(perf.mean())
+        half = float(1.96 * perf.std(ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
+        out.append({
+            "method": m, "density": d, "pedestrians": rs[0]["pedestrians"], "n": n,
+            "performance_mean": mean, "ci95_low": mean - half, "ci95_high": mean + half,
+            "min_separation_m_mean": float(np.mean([r["min_separation_m"] for r in rs])),
+            "min_separation_m_min": float(np.min([r["min_separation_m"] for r in rs])),
+            "personal_space_time_s_mean": float(np.mean([r["personal_space_time_s"] for r in rs])),
+            "floor_breaches_total": int(sum(r["floor_breaches"] for r in rs)),
+            "geofence_exits_total": int(sum(r["geofence_exits"] for r in rs)),
+        })
+    return out
+
+
+def _write_csv(path: Path, rows: list[dict], fields: Sequence[str]) -> None:
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(fields))
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items() if k in fields})
+
+
+def plot(summary: list[dict], path: Path, title: str = "") -> None:
+    """Fig 6.4 style: mean performance against density, one line per method with its 95 % band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = {"asfm_pred": "ASFM + prediction", "asfm": "ASFM (no prediction)", "apf": "APF"}
+    colors = {"asfm_pred": "tab:blue", "asfm": "tab:green", "apf": "tab:red"}
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    for m in METHODS:
+        s = [r for r in summary if r["method"] == m]
+        if not s:
+            continue
+        x = [r["density"] for r in s]
+        ax.plot(x, [r["performance_mean"] for r in s], marker="o", color=colors[m], label=labels[m])
+        ax.fill_between(x, [r["ci95_low"] for r in s], [r["ci95_high"] for r in s], color=colors[m], alpha=0.2)
+    ax.set_xlabel("pedestrian density [pedestrians/m²]")
+    ax.set_ylabel("companion performance ρ (mean, 95 % interval)")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def format_summary(summary: list[dict]) -> str:
+    head = f"{'method':<10} {'density':>7} {'peds':>4} {'n':>5} {'perf':>6} {'95% interval':>15} " \
+           f"{'minsep':>6} {'PS s':>5} {'breach':>6} {'exits':>5}"
+    lines = [head, "-" * len(head)]
+    for r in summary:
+        lines.append(
+            f"{r['method']:<10} {r['density']:>7.2f} {r['pedestrians']:>4d} {r['n']:>5d} "
+            f"{r['performance_mean']:>6.3f} [{r['ci95_low']:.3f}, {r['ci95_high']:.3f}] "
+            f"{r['min_separation_m_min']:>6.2f} {r['personal_space_time_s_mean']:>5.2f} "
+            f"{r['floor_breaches_total']:>6d} {r['geofence_exits_total']:>5d}"
+        )
+    return "\n".join(lines)
+
+
+def run_sweep(out_dir: str | Path, experiments: int, *, workers: int = 1, dask_address: str | None = None,
+              seed: int = 0, progress: bool = True, **plan_kw) -> list[dict]:
+    """Plan, execute and write ``results.csv``, ``summary.csv``, ``performance_vs_density.png``
+    into ``out_dir`` (created). Returns the summary rows."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    specs = plan(experiments, seed=seed, **plan_kw)
+    rows = execute(specs, workers=workers, dask_address=dask_address, progress=progress)
+    _write_csv(out / "results.csv", rows, RESULT_FIELDS)
+    summary = summarize(rows)
+    _write_csv(out / "summary.csv", summary, list(summary[0].keys()))
+    scn = specs[0].scenario
+    plot(summary, out / "performance_vs_density.png",
+         f"{len(rows)} experiments, {specs[0].duration_s:g} s each, scenario '{scn.name}' "
+         f"({scn.area_m2:g} m²)")
+    return summary
+
+
+# -- tuning ----------------------------------------------------------------------------------
+
+
+def _log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
+    return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
+
+
+ASFM_SPACE: dict[str, tuple[float, float]] = {
+    "alpha": (0.1, 1.0), "beta": (0.3, 1.5), "gamma": (0.3, 3.0), "delta": (0.3, 3.0),
+    "k_h": (0.5, 4.0), "c_h": (0.5, 3.0),
+}
+APF_SPACE: dict[str, tuple[float, float]] = {"xi": (0.5, 4.0), "eta": (0.05, 2.0), "rho0_m": (0.6, 3.0)}
+
+
+def tune(method: str, *, candidates: int = 16, experiments: int = 24, duration_s: float = 30.0,
+         densities: Sequence[float] = (0.07, 0.21, 0.35), seed: int = 0, workers: int = 1,
+         scenario: Scenario | str = "sweep",
+         log: Callable[[str], None] = print) -> tuple[dict[str, float], list[tuple[float, dict]]]:
+    """Random search, the same for both methods: the default point plus ``candidates − 1``
+    log-uniform draws in the method's box (ASFM_SPACE / APF_SPACE), each scored by the mean
+    performance over ``experiments`` tuning-seed experiments of ``duration_s`` split over
+    ``densities``; an experiment with a separation-floor breach or a geofence exit scores 0
+    (a companion that hits people is no companion). Returns (best point, all (score, point))."""
+    if method not in ("asfm_pred", "apf"):
+        raise ValueError("tune: method must be 'asfm_pred' or 'apf'")
+    space = ASFM_SPACE if method == "asfm_pred" else APF_SPACE
+    default = dict(TUNED_ASFM) if method == "asfm_pred" else dict(TUNED_APF)
+    default = {k: default[k] for k in space}
+    rng = np.random.default_rng(seed + (1 if method == "apf" else 0))
+    points = [default] + [{k: _log_uniform(rng, *space[k]) for k in space} for _ in range(candidates - 1)]
+    scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    per = max(1, experiments // len(densities))
+    scored = []
+    for i, pt in enumerate(points):
+        specs = []
+        for d_i, dens in enumerate(densities):
+            seeds = tuple(TUNING_SEED_BASE + seed * 1_000_000 + d_i * 1000 + j for j in range(per))
+            if method == "asfm_pred":
+                specs.append(BatchSpec(method, float(dens), seeds, scn, duration_s, controller=asfm_params(**pt)))
+            else:
+                specs.append(BatchSpec(method, float(dens), seeds, scn, duration_s,
+                                       controller=asfm_params(**TUNED_ASFM), apf=ApfParams(**pt)))
+        rows = execute(specs, workers=workers, progress=False)
+        score = float(np.mean([0.0 if (r["floor_breaches"] or r["geofence_exits"]) else r["performance"]
+                               for r in rows]))
+        scored.append((score, pt))
+        log(f"{method} candidate {i:2d} score {score:.4f} " + " ".join(f"{k}={v:.3g}" for k, v in pt.items()))
+    best = max(scored, key=lambda sp: sp[0])[1]
+    return best, scored

@@ -1,0 +1,438 @@
+"""The simulated social world: E experiments stepped together in one set of arrays.
+
+Each experiment holds the accompanied human (walking its route), N pedestrians (walking to
+random destinations, a new one on arrival), static obstacles and one drone. People react to
+each other, to the obstacles and to the drone (:mod:`asfm.sim.crowd`, the daemon's force laws).
+
+The drone is either
+
+- ``drone="internal"``: flown by the daemon's controller step (:func:`asfm.daemon.controller.step`,
+  batched over E; or the APF baseline of :mod:`asfm.sim.apf` with ``method="apf"``), through an
+  ideal first-order vehicle  v ← v + (1 − e^(−dt/τ)) (v_cmd − v),  r ← r + v·dt  (τ =
+  ``vehicle_tau_s``, floor at z = 0); or
+- ``drone="external"``: the caller (a simulated MAVLink vehicle) passes the drone's true position
+  and velocity to every :meth:`World.step`.
+
+Array layout (ENU m, m/s; people stand on the floor, their arrays have z = 0):
+
+====================  ===========  ==================================================
+``human_pos/vel``     (E, 3)       the accompanied human (crowd agent 0)
+``ped_pos/vel``       (E, N, 3)    pedestrians, ``ped_mask`` (E, N)
+``cylinders``         (E, C, 4)    [x, y, radius, height], ``cylinders_mask`` (E, C)
+``boxes``             (E, K, 6)    [min xyz, max xyz], ``boxes_mask`` (E, K)
+``drone_pos/vel``     (E, 3)
+``human_heading``     (E,)         rad, from the human's velocity (held below the deadband)
+====================  ===========  ==================================================
+
+:meth:`World.scene` returns the controller's :class:`~asfm.daemon.controller.Scene`, with the
+human's floor track resampled at the predictor's ``dt_s`` from a ring buffer of past steps
+(pre-filled with the human's initial constant-velocity walk, so a forecast is sane at t = 0).
+
+Deterministic: experiment e is drawn from ``numpy.random.default_rng(seeds[e])`` alone, so an
+experiment gives the same result in any batch (the paired comparison of the sweep).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from asfm.daemon import controller as ctl
+from asfm.daemon.model.companion import companion_point, update_heading
+from asfm.daemon.model.params import ControllerParams
+
+from .crowd import Crowd, CrowdParams
+from .scenario import Scenario, load_scenario
+
+METHODS = ("asfm_pred", "asfm", "apf")
+
+
+# -- predictors ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ConstantVelocityPredictor:
+    """Stand-in path predictor: the last velocity (central difference of the last three
+    samples) held. history (..., H, 2) at ``dt_s`` → (..., steps, 2)."""
+
+    dt_s: float = 0.4
+    n_history: int = 8
+
+    def predict(self, history: np.ndarray, steps: int = 10) -> np.ndarray:
+        h = np.asarray(history, dtype=float)
+        v = (h[..., -1, :] - h[..., -3, :]) / (2.0 * self.dt_s) if h.shape[-2] >= 3 else \
+            (h[..., -1, :] - h[..., -2, :]) / self.dt_s
+        k = np.arange(1, steps + 1, dtype=float)[:, None] * self.dt_s
+        return h[..., -1:, :] + v[..., None, :] * k
+
+
+@dataclass(frozen=True)
+class HoldPredictor:
+    """A forecast that stands still at the last sample. Used where the prediction is unused
+    (ASFM without prediction, α = 0), so those runs do not pay for a forecast."""
+
+    dt_s: float = 0.4
+    n_history: int = 2
+
+    def predict(self, history: np.ndarray, steps: int = 10) -> np.ndarray:
+        h = np.asarray(history, dtype=float)
+        return np.repeat(h[..., -1:, :], steps, axis=-2)
+
+
+def default_predictor():
+    """The daemon's shipped predictor (``asfm.daemon.model.predictor.load_predictor()``), or the
+    constant-velocity stand-in where that module is not available."""
+    try:
+        from asfm.daemon.model.predictor import load_predictor
+    except ImportError:
+        return ConstantVelocityPredictor()
+    return load_predictor()
+
+
+# -- method parameters ------------------------------------------------------------------------
+
+
+def method_params(method: str, params: ControllerParams) -> ControllerParams:
+    """Controller parameters of a sweep method. ``asfm_pred``: as given. ``asfm`` (no
+    prediction): α = 0 and β ← α + β, so the total goal attraction is unchanged and all of it
+    pulls towards the current companion point. ``apf``: as given (only the shaping limits,
+    companion geometry and prediction settings are used)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}: expected one of {', '.join(METHODS)}")
+    if method == "asfm":
+        return dataclasses.replace(params, alpha=0.0, beta=params.alpha + params.beta)
+    return params
+
+
+# -- drawing one experiment -------------------------------------------------------------------
+
+
+def _blocked(xy: np.ndarray, scenario: Scenario, clearance: float, person_height: float) -> np.ndarray:
+    """True where a floor point is within ``clearance`` of an obstacle footprint."""
+    out = np.zeros(xy.shape[:-1], dtype=bool)
+    for c in scenario.cylinders:
+        out |= np.hypot(xy[..., 0] - c.x, xy[..., 1] - c.y) < c.radius + clearance
+    for b in scenario.boxes:
+        if b.min[2] >= person_height:  # overhead: people walk under it
+            continue
+        out |= ((xy[..., 0] > b.min[0] - clearance) & (xy[..., 0] < b.max[0] + clearance)
+                & (xy[..., 1] > b.min[1] - clearance) & (xy[..., 1] < b.max[1] + clearance))
+    return out
+
+
+def _free_points(rng: np.random.Generator, shape: tuple[int, ...], scenario: Scenario, margin: float,
+                 clearance: float, person_height: float) -> np.ndarray:
+    """Uniform floor points in the area shrunk by ``margin``, off the obstacles (rejection)."""
+    (x0, x1), (y0, y1) = scenario.x_bounds, scenario.y_bounds
+    lo = np.array([x0 + margin, y0 + margin])
+    hi = np.array([x1 - margin, y1 - margin])
+    if np.any(hi <= lo):
+        lo, hi = np.array([x0, y0]), np.array([x1, y1])
+    pts = rng.uniform(lo, hi, size=shape + (2,))
+    for _ in range(200):
+        bad = _blocked(pts, scenario, clearance, person_height)
+        if not bad.any():
+            break
+        pts[bad] = rng.uniform(lo, hi, size=(int(bad.sum()), 2))
+    return pts
+
+
+def _draw_experiment(scenario: Scenario, seed: int, n_dest: int, person_height: float,
+                     companion_xy: tuple[float, float]) -> dict[str, np.ndarray]:
+    """Everything random about one experiment, from its own generator (batch-independent)."""
+    rng = np.random.default_rng(seed)
+    N = scenario.pedestrians
+    if scenario.random_waypoints > 0:
+        # Keep the route 1.5 m inside the area so the companion point stays inside the fence.
+        route = _free_points(rng, (scenario.random_waypoints,), scenario, 1.5, 1.0, person_height)
+    else:
+        route = np.array(scenario.waypoints, dtype=float)
+    start = route[0]
+    nxt = route[1] if len(route) > 1 else route[0]
+    heading = math.atan2(nxt[1] - start[1], nxt[0] - start[0]) if len(route) > 1 else 0.0
+    d_c, phi = companion_xy
+    drone_xy = start + d_c * np.array([math.cos(heading + phi), math.sin(heading + phi)])
+    # Pedestrians: off obstacles, apart from each other, clear of the human and the drone.
+    ped = np.zeros((N, 2))
+    keep_out = [start, drone_xy]
+    if scenario.drone_start is not None:
+        keep_out.append(np.array(scenario.drone_start[:2]))
+    keep_out = np.array(keep_out)
+    for i in range(N):
+        for _ in range(100):
+            cand = _free_points(rng, (16,), scenario, 0.2, 0.4, person_height)
+            ok = np.all(np.hypot(*(cand[:, None, :] - keep_out[None]).transpose(2, 0, 1)) > 1.5, axis=1)
+            if i:
+                ok &= np.all(np.hypot(*(cand[:, None, :] - ped[None, :i]).transpose(2, 0, 1)) > 0.6, axis=1)
+            if ok.any():
+                ped[i] = cand[np.argmax(ok)]
+                break
+        else:  # crowded beyond reason: accept overlap rather than loop forever
+            ped[i] = cand[0]
+    dest = _free_points(rng, (N, n_dest), scenario, 0.3, 0.5, person_height)
+    speed = np.clip(rng.normal(scenario.pedestrian_speed_mps, scenario.pedestrian_speed_sd_mps, N),
+                    0.3, 1.8)
+    return {"route": route, "heading": np.float64(heading), "drone_xy": drone_xy, "ped": ped,
+            "dest": dest, "speed": speed}
+
+
+# -- the world ----------------------------------------------------------------------------------
+
+
+class World:
+    """E experiments of one scenario (module docstring for the layout and the two drone modes).
+
+    Parameters: ``scenario`` a :class:`Scenario` or the name/path of one; ``experiments`` E;
+    ``seeds`` one per experiment (default ``scenario.seed + arange(E)``); ``dt_s`` the step [s]
+    (the controller runs at it in internal mode); ``method`` ``asfm_pred`` | ``asfm`` | ``apf``;
+    ``controller_params`` (default :class:`ControllerParams`; its ``dt_s`` and geofence are set
+    from this world); ``apf_params`` (:class:`asfm.sim.apf.ApfParams`); ``predictor`` (default
+    :func:`default_predictor`); ``crowd_params``; ``vehicle_tau_s`` the internal vehicle's
+    velocity time constant [s]; ``destinations`` pre-drawn destinations per pedestrian (cycled).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario | str,
+        experiments: int = 1,
+        drone: str = "internal",
+        *,
+        seeds: Sequence[int] | None = None,
+        dt_s: float = 0.05,
+        method: str = "asfm_pred",
+        controller_params: ControllerParams | None = None,
+        apf_params=None,
+        predictor=None,
+        crowd_params: CrowdParams | None = None,
+        vehicle_tau_s: float = 0.1,
+        destinations: int = 32,
+        arrive_radius_m: float = 0.5,
+    ) -> None:
+        if not isinstance(scenario, Scenario):
+            scenario = load_scenario(scenario)
+        if drone not in ("internal", "external"):
+            raise ValueError(f"drone must be 'internal' or 'external', got {drone!r}")
+        if experiments < 1:
+            raise ValueError(f"experiments must be >= 1, got {experiments}")
+        if not dt_s > 0:
+            raise ValueError(f"dt_s must be > 0, got {dt_s}")
+        self.scenario = scenario
+        self.E = E = int(experiments)
+        self.drone_mode = drone
+        self.dt_s = float(dt_s)
+        self.seeds = np.asarray(
+            list(seeds) if seeds is not None else scenario.seed + np.arange(E), dtype=np.int64
+        )
+        if self.seeds.shape != (E,):
+            raise ValueError(f"need one seed per experiment ({E}), got {self.seeds.shape[0]}")
+        self.crowd_params = crowd_params or CrowdParams()
+        self.arrive_radius_m = arrive_radius_m
+        self.vehicle_tau_s = vehicle_tau_s
+        self.method = method
+        base = controller_params or ControllerParams()
+        lo, hi = scenario.fence
+        base = dataclasses.replace(
+            base, dt_s=self.dt_s, guards=dataclasses.replace(base.guards, fence_min=lo, fence_max=hi)
+        )
+        self.params = method_params(method, base)
+        self.predictor = predictor if predictor is not None else default_predictor()
+        # The controller only needs a forecast when it is weighted (α > 0) or for the APF's goal.
+        self._ctrl_predictor = self.predictor
+        if method == "asfm" or (method == "asfm_pred" and self.params.alpha == 0.0):
+            self._ctrl_predictor = HoldPredictor(dt_s=self.predictor.dt_s)
+        self._apf_params = apf_params
+        if method == "apf" and apf_params is None:
+            from .apf import ApfParams
+
+            self._apf_params = ApfParams()
+
+        cp = self.params.companion
+        h = self.crowd_params.person_height_m
+        draws = [_draw_experiment(scenario, int(s), destinations, h, (cp.distance_m, cp.angle_rad))
+                 for s in self.seeds]
+        N = scenario.pedestrians
+        self.N = N
+        self.route = np.stack([d["route"] for d in draws])  # (E, W, 2)
+        self.route_idx = np.full(E, 1 if self.route.shape[1] > 1 else 0, dtype=np.intp)
+        self.dest = np.stack([d["dest"] for d in draws]).reshape(E, N, destinations, 2)
+        self.dest_idx = np.zeros((E, N), dtype=np.intp)
+
+        A = N + 1
+        pos = np.zeros((E, A, 3))
+        pos[:, 0, :2] = self.route[:, 0]
+        pos[:, 1:, :2] = np.stack([d["ped"] for d in draws]).reshape(E, N, 2)
+        goal = np.zeros((E, A, 3))
+        goal[:, 0, :2] = self.route[np.arange(E), self.route_idx]
+        goal[:, 1:, :2] = self.dest[:, :, 0]
+        v0 = np.empty((E, A))
+        v0[:, 0] = scenario.human_speed_mps
+        v0[:, 1:] = np.stack([d["speed"] for d in draws]).reshape(E, N)
+        to_goal = goal - pos
+        dist = np.linalg.norm(to_goal, axis=-1)
+        vel = to_goal / np.where(dist > 1e-9, dist, 1.0)[..., None] * np.where(dist > 1e-9, v0, 0.0)[..., None]
+        self.crowd = Crowd(pos, vel, goal, v0, np.ones((E, A), dtype=bool), self.crowd_params)
+        self.leg_deadline_s = 2.0 * dist / np.maximum(v0, 0.1) + 5.0
+
+        self.cylinders = np.broadcast_to(scenario.cylinder_array(), (E, len(scenario.cylinders), 4)).copy()
+        self.cylinders_mask = np.ones(self.cylinders.shape[:2], dtype=bool)
+        self.boxes = np.broadcast_to(scenario.box_array(), (E, len(scenario.boxes), 6)).copy()
+        self.boxes_mask = np.ones(self.boxes.shape[:2], dtype=bool)
+
+        self.human_heading = np.array([d["heading"] for d in draws], dtype=float)
+        if scenario.drone_start is not None:
+            self.drone_pos = np.tile(np.asarray(scenario.drone_start, dtype=float), (E, 1))
+        else:
+            self.drone_pos = np.zeros((E, 3))
+            self.drone_pos[:, :2] = np.stack([d["drone_xy"] for d in draws])
+            self.drone_pos[:, 2] = cp.height_m
+        self.drone_vel = np.zeros((E, 3))
+        self.t = 0.0
+        self.steps = 0
+
+        # Ring buffer of the human's floor track, one sample per step, pre-filled backwards.
+        p = self.predictor
+        span = (max(int(p.n_history), 2) - 1) * float(p.dt_s)
+        R = int(math.ceil(span / self.dt_s)) + 3
+        back = -np.arange(R - 1, -1, -1, dtype=float) * self.dt_s
+        self._ring_t = back.copy()
+        self._ring_xy = self.crowd.pos[:, None, 0, :2] + self.crowd.vel[:, None, 0, :2] * back[None, :, None]
+        self._ring_head = 0  # index of the oldest sample
+
+        self.last_output = None
+        self.ctrl_state = None
+        if drone == "internal":
+            self.ctrl_state = ctl.ControllerState.initial(self.scene(), self.params)
+
+    # -- views --------------------------------------------------------------------------------
+    @property
+    def human_pos(self) -> np.ndarray:
+        return self.crowd.pos[:, 0]
+
+    @property
+    def human_vel(self) -> np.ndarray:
+        return self.crowd.vel[:, 0]
+
+    @property
+    def ped_pos(self) -> np.ndarray:
+        return self.crowd.pos[:, 1:]
+
+    @property
+    def ped_vel(self) -> np.ndarray:
+        return self.crowd.vel[:, 1:]
+
+    @property
+    def ped_mask(self) -> np.ndarray:
+        return self.crowd.mask[:, 1:]
+
+    def human_history(self) -> np.ndarray:
+        """(E, H, 2) the human's floor positions at t − (H−1−k)·dt_p, k = 0..H−1 (oldest first),
+        linearly interpolated between steps; H = predictor.n_history, dt_p = predictor.dt_s."""
+        p = self.predictor
+        H = max(int(p.n_history), 2)
+        order = (self._ring_head + np.arange(self._ring_t.size)) % self._ring_t.size
+        times = self._ring_t[order]
+        xy = self._ring_xy[:, order]
+        tq = self.t - (H - 1 - np.arange(H, dtype=float)) * float(p.dt_s)
+        j = np.clip(np.searchsorted(times, tq, side="right") - 1, 0, times.size - 2)
+        w = np.clip((tq - times[j]) / (times[j + 1] - times[j]), 0.0, 1.0)
+        return xy[:, j] * (1.0 - w)[None, :, None] + xy[:, j + 1] * w[None, :, None]
+
+    def scene(self) -> ctl.Scene:
+        """The controller's view of every experiment now (batched over E)."""
+        return ctl.Scene(
+            drone_pos=self.drone_pos, drone_vel=self.drone_vel,
+            human_pos=self.human_pos, human_vel=self.human_vel,
+            human_history=self.human_history(),
+            people_pos=self.ped_pos, people_mask=self.ped_mask,
+            cylinders=self.cylinders, cylinders_mask=self.cylinders_mask,
+            boxes=self.boxes, boxes_mask=self.boxes_mask,
+        )
+
+    # -- stepping -----------------------------------------------------------------------------
+    def _control(self) -> ctl.StepOutput:
+        scene = self.scene()
+        if self.method == "apf":
+            from . import apf
+
+            out, self.ctrl_state = apf.step(scene, self.ctrl_state, self.params, self._apf_params,
+                                            self._ctrl_predictor)
+        else:
+            out, self.ctrl_state = ctl.step(scene, self.ctrl_state, self.params, self._ctrl_predictor)
+        return out
+
+    def step(self, dt: float | None = None, drone_pos: np.ndarray | None = None,
+             drone_vel: np.ndarray | None = None):
+        """Advance every experiment by ``dt`` s (default ``dt_s``; not below it, the history ring
+        is sized for it). Internal drone: runs the controller step first and returns its
+        :class:`~asfm.daemon.controller.StepOutput`. External drone: ``drone_pos`` (E, 3) or (3,)
+        is required (``drone_vel`` defaults to zero) and the return value is None."""
+        dt = self.dt_s if dt is None else float(dt)
+        if not dt >= self.dt_s * (1 - 1e-9):
+            raise ValueError(f"dt must be >= the world's dt_s ({self.dt_s} s), got {dt}")
+        out = None
+        if self.drone_mode == "external":
+            if drone_pos is None:
+                raise ValueError("drone='external': step() needs drone_pos (the vehicle's true position)")
+            self.drone_pos = np.broadcast_to(np.asarray(drone_pos, dtype=float), (self.E, 3)).copy()
+            self.drone_vel = (np.zeros((self.E, 3)) if drone_vel is None
+                              else np.broadcast_to(np.asarray(drone_vel, dtype=float), (self.E, 3)).copy())
+        else:
+            if drone_pos is not None or drone_vel is not None:
+                raise ValueError("drone='internal': the world flies the drone; do not pass drone_pos/vel")
+            if abs(dt - self.params.dt_s) > 1e-12:
+                raise ValueError(f"drone='internal' steps at the controller's dt ({self.params.dt_s} s)")
+            out = self._control()
+            self.last_output = out
+
+        self.crowd.step(
+            dt, drone_pos=self.drone_pos, cylinders=self.cylinders, cylinders_mask=self.cylinders_mask,
+            boxes=self.boxes, boxes_mask=self.boxes_mask,
+        )
+        self.t += dt
+        self.steps += 1
+        self._update_goals()
+
+        if out is not None:
+            a = 1.0 - math.exp(-dt / self.vehicle_tau_s) if self.vehicle_tau_s > 0 else 1.0
+            self.drone_vel = self.drone_vel + a * (out.velocity - self.drone_vel)
+            self.drone_pos = self.drone_pos + self.drone_vel * dt
+            below = self.drone_pos[:, 2] < 0.0
+            self.drone_pos[:, 2] = np.maximum(self.drone_pos[:, 2], 0.0)
+            self.drone_vel[:, 2] = np.where(below, np.maximum(self.drone_vel[:, 2], 0.0), self.drone_vel[:, 2])
+
+        self.human_heading = update_heading(self.human_vel[:, :2], self.human_heading,
+                                            self.params.companion.heading_deadband_mps)
+        self._ring_t[self._ring_head] = self.t
+        self._ring_xy[:, self._ring_head] = self.human_pos[:, :2]
+        self._ring_head = (self._ring_head + 1) % self._ring_t.size
+        return out
+
+    def _update_goals(self) -> None:
+        c, E, t = self.crowd, self.E, self.t
+        r = self.arrive_radius_m
+        dist = np.linalg.norm(c.goal[..., :2] - c.pos[..., :2], axis=-1)  # (E, A)
+        due = (dist < r) | (t > self.leg_deadline_s)
+        # The human: next waypoint (cycled if the route loops, else stays at the last one).
+        W = self.route.shape[1]
+        hd = due[:, 0]
+        if hd.any():
+            nxt = (self.route_idx + 1) % W if self.scenario.loop else np.minimum(self.route_idx + 1, W - 1)
+            self.route_idx = np.where(hd, nxt, self.route_idx)
+            c.goal[:, 0, :2] = self.route[np.arange(E), self.route_idx]
+        if self.N:
+            pd = due[:, 1:]
+            if pd.any():
+                L = self.dest.shape[2]
+                self.dest_idx = np.where(pd, (self.dest_idx + 1) % L, self.dest_idx)
+                c.goal[:, 1:, :2] = np.take_along_axis(self.dest, self.dest_idx[..., None, None], axis=2)[:, :, 0]
+        if due.any():
+            nd = np.linalg.norm(c.goal[..., :2] - c.pos[..., :2], axis=-1)
+            self.leg_deadline_s = np.where(due, t + 2.0 * nd / np.maximum(c.v0, 0.1) + 5.0, self.leg_deadline_s)
+
+    def companion_point(self) -> np.ndarray:
+        """(E, 3) where the drone should be now (from the true human state)."""
+        return companion_point(self.human_pos[:, :2], self.human_heading, self.params.companion)

@@ -1,0 +1,126 @@
+"""Supervisor transitions, each trigger driven by crafted facts."""
+
+import math
+
+import pytest
+
+from asfm.daemon.config import SupervisorSection
+from asfm.daemon.supervisor import Facts, Supervisor
+
+CFG = SupervisorSection(human_timeout_s=0.5, human_land_timeout_s=5.0, drone_timeout_s=0.3,
+                        drone_land_timeout_s=2.0, battery_land_pct=20.0)
+
+
+def ok(now=0.0, **kw) -> Facts:
+    base = dict(now_s=now, human_age_s=0.01, drone_age_s=0.01, vehicle_connected=True, guided=True,
+                armed=True, in_air=True, battery_pct=90.0)
+    base.update(kw)
+    return Facts(**base)
+
+
+def following() -> Supervisor:
+    s = Supervisor(CFG)
+    assert s.request("takeoff", ok(in_air=False, armed=False))[0]
+    assert s.state == "TAKEOFF"
+    s.takeoff_done(1.0)
+    assert s.state == "FOLLOW"
+    return s
+
+
+def test_takeoff_refused_without_tracking_or_vehicle():
+    s = Supervisor(CFG)
+    refused = s.request("takeoff", ok(in_air=False, human_age_s=math.inf))
+    assert refused == (False, "human and drone must both be tracked")
+    assert s.request("takeoff", ok(in_air=False, vehicle_connected=False))[0] is False
+    assert s.state == "IDLE"
+
+
+def test_human_lost_holds_then_lands_and_recovers_in_between():
+    s = following()
+    s.update(ok(2.0, human_age_s=0.6))
+    assert (s.state, s.reason) == ("HOLD", "human not seen for 0.5 s")
+    s.update(ok(2.1, human_age_s=0.01))
+    assert s.state == "FOLLOW" and s.reason == "tracking restored"
+    s.update(ok(3.0, human_age_s=5.0))
+    assert s.state == "LANDING"
+    s.landed(4.0)
+    assert s.state == "LANDED"
+
+
+def test_drone_pose_stale_holds_then_lands():
+    s = following()
+    s.update(ok(2.0, drone_age_s=0.35))
+    assert s.state == "HOLD" and "drone pose stale" in s.reason
+    s.update(ok(3.0, drone_age_s=2.5))
+    assert s.state == "LANDING" and "2 s" in s.reason
+
+
+def test_outside_geofence_holds_and_returns_to_follow_inside():
+    s = following()
+    s.update(ok(2.0, fence_outside=True))
+    assert s.state == "HOLD" and "geofence" in s.reason
+    s.update(ok(2.5))
+    assert s.state == "FOLLOW"
+
+
+def test_link_lost_is_failsafe_until_operator_resume():
+    s = following()
+    s.update(ok(2.0, vehicle_connected=False))
+    assert s.state == "FAILSAFE" and not s.streaming
+    s.update(ok(3.0))  # link back: still FAILSAFE, nobody asked
+    assert s.state == "FAILSAFE"
+    s2 = following()
+    s2.link_lost(2.0)
+    assert s2.state == "FAILSAFE"
+    accepted, _ = s2.request("resume", ok(4.0))
+    assert accepted and s2.state == "HOLD"
+    s2.update(ok(4.1))
+    assert s2.state == "FOLLOW"
+
+
+def test_low_battery_lands():
+    s = following()
+    s.update(ok(2.0, battery_pct=15.0))
+    assert s.state == "LANDING" and "battery low (15% < 20%)" == s.reason
+
+
+def test_pilot_takeover_stops_commanding_until_asked():
+    s = following()
+    s.pilot_takeover("POSCTL", 2.0)
+    assert s.state == "IDLE" and not s.streaming and "POSCTL" in s.reason
+    s.update(ok(2.5, guided=False))
+    assert s.state == "IDLE"
+    assert s.request("follow", ok(3.0, guided=False))[0]
+    assert s.state == "HOLD"
+    s.update(ok(3.1, guided=False))  # not guided yet: keep holding while the runtime re-enters
+    assert s.state == "HOLD"
+    s.update(ok(3.5, guided=True))
+    assert s.state == "FOLLOW"
+
+
+def test_operator_hold_is_sticky_and_land_works_from_hold():
+    s = following()
+    assert s.request("hold", ok(2.0))[0]
+    s.update(ok(2.1))
+    assert s.state == "HOLD"
+    assert s.request("land", ok(2.2))[0]
+    assert s.state == "LANDING"
+
+
+def test_every_transition_recorded_with_reason():
+    seen = []
+    s = Supervisor(CFG, on_transition=seen.append)
+    s.request("takeoff", ok(in_air=False))
+    s.takeoff_done(1.0)
+    s.update(ok(2.0, human_age_s=1.0))
+    assert [(t.from_state, t.to_state) for t in seen] == [("IDLE", "TAKEOFF"), ("TAKEOFF", "FOLLOW"),
+                                                            ("FOLLOW", "HOLD")]
+    assert all(t.reason for t in seen)
+    assert [t.seq for t in seen] == [0, 1, 2]
+
+
+@pytest.mark.parametrize("cmd", ["dance", ""])
+def test_unknown_command_refused(cmd):
+    s = Supervisor(CFG)
+    accepted, msg = s.request(cmd, ok())
+    assert not accepted and "unknown command" in msg

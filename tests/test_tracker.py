@@ -1,0 +1,74 @@
+"""Tracker: drops bad frames without crashing, robust velocity, resampled human history."""
+
+import math
+
+import numpy as np
+
+from asfm.daemon.tracker import Tracker
+from asfm.schemas import Body, Cylinder, MocapFrame
+
+
+def frame(seq, t, human=(0.0, 0.0, 1.7), drone=(1.0, 1.0, 1.8), extra=()):
+    bodies = [Body(name="human", kind="human", position=human),
+              Body(name="drone1", kind="drone", position=drone), *extra]
+    return MocapFrame(seq=seq, stamp_s=t, bodies=bodies)
+
+
+def test_old_repeated_and_nonfinite_frames_are_dropped_and_counted():
+    tr = Tracker()
+    assert tr.ingest(frame(5, 1.0), 1.0)
+    assert not tr.ingest(frame(5, 1.01), 1.01)  # repeated
+    assert not tr.ingest(frame(3, 1.02), 1.02)  # older
+    assert not tr.ingest(frame(6, 1.03, human=(math.nan, 0.0, 1.7)), 1.03)
+    assert not tr.ingest(frame(7, 1.04, drone=(0.0, math.inf, 1.0)), 1.04)
+    c = tr.counters
+    assert (c.frames, c.accepted, c.dropped_old, c.dropped_nonfinite) == (5, 1, 2, 2)
+    np.testing.assert_allclose(tr.human.pos, [0.0, 0.0, 1.7])  # the bad values never got in
+
+
+def test_velocity_estimate_is_robust_to_noise_and_glitches():
+    rng = np.random.default_rng(1)
+    tr = Tracker(velocity_tau_s=0.08)
+    rate = 120.0
+    for i in range(360):
+        t = i / rate
+        p = np.array([1.2 * t, 0.3 * t, 1.7]) + rng.normal(0, 0.003, 3)
+        if i == 200:
+            p = p + np.array([5.0, 0.0, 0.0])  # a marker swap for one frame
+        tr.ingest(frame(i, t, human=tuple(p)), t)
+    v = tr.human.vel
+    assert abs(v[0] - 1.2) < 0.15 and abs(v[1] - 0.3) < 0.15
+    assert tr.counters.glitches == 1
+
+
+def test_human_history_resampled_at_predictor_step():
+    tr = Tracker(history_dt_s=0.4, history_len=6)
+    for i in range(0, 400):
+        t = i / 100.0
+        tr.ingest(frame(i, t, human=(2.0 * t, -1.0, 1.7)), t)
+    h = tr.human_history()
+    assert h.shape == (6, 2)
+    t_end = 3.99
+    expected_x = 2.0 * (t_end - 0.4 * np.arange(5, -1, -1))
+    np.testing.assert_allclose(h[:, 0], expected_x, atol=0.03)
+    np.testing.assert_allclose(h[:, 1], -1.0)
+
+
+def test_young_track_history_is_a_standing_start():
+    tr = Tracker(history_dt_s=0.4, history_len=6)
+    tr.ingest(frame(0, 0.0, human=(3.0, 4.0, 1.7)), 0.0)
+    np.testing.assert_allclose(tr.human_history(), np.tile([3.0, 4.0], (6, 1)))
+
+
+def test_scene_holds_people_and_obstacles_and_ages():
+    tr = Tracker()
+    extra = [Body(name="ped0", kind="pedestrian", position=(3.0, 0.0, 1.7)),
+             Body(name="post", kind="obstacle", position=(5.0, 5.0, 0.0), shape=Cylinder(radius_m=0.4)),
+             Body(name="ghost", kind="pedestrian", position=(9.0, 9.0, 1.7), valid=False)]
+    tr.ingest(frame(1, 10.0, extra=extra), 10.0)
+    sc = tr.scene(10.1)
+    assert sc.people_pos.shape == (1, 3) and sc.cylinders.tolist() == [[5.0, 5.0, 0.4, 3.0]]
+    assert tr.counters.invalid_bodies == 1
+    assert math.isclose(tr.age_s("human", 10.25), 0.25)
+    assert tr.age_s("nobody", 10.0) == math.inf
+    assert tr.scene(12.0).people_pos.shape == (0, 3)  # unseen for > 1 s: forgotten
