@@ -17,6 +17,7 @@ GROUPS = [
     "sim_cmd",  # asfm sim world|vehicle (the simulated world on its own)
     "ctl_cmd",  # asfm ctl status|takeoff|follow|hold|land|resume
     "watch_cmd",  # asfm watch (live telemetry)
+    "sweep",  # asfm sweep (10,000-experiment evaluation, tuning)
 ]
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 import signal
 import time
 from collections import deque
@@ -74,8 +73,10 @@ class Daemon:
             from asfm.drivers.mavlink.vehicle import Vehicle
 
             m = cfg.mavlink
+            # stream_rate_hz: ArduPilot sends LOCAL_POSITION_NED & co. only when asked.
             vehicle = Vehicle(m.url, heartbeat_timeout_s=m.heartbeat_timeout_s,
-                              command_timeout_s=m.command_timeout_s, command_retries=m.command_retries)
+                              command_timeout_s=m.command_timeout_s, command_retries=m.command_retries,
+                              vision_rate_hz=m.vision_rate_hz or None, stream_rate_hz=20.0)
         self.vehicle = vehicle
         self._zenoh_config = zenoh_config
         self.tracker = Tracker(
@@ -98,7 +99,6 @@ class Daemon:
         self._last_tick_seq = -1
         self._tick_times: deque[float] = deque(maxlen=64)
         self._sent_times: deque[float] = deque(maxlen=256)
-        self._last_vision_s = -math.inf
         self._stream_in_takeoff = False
         self._streaming_since: float | None = None
         self._tasks: set[asyncio.Task] = set()
@@ -190,16 +190,15 @@ class Daemon:
             self._fire()
 
     def _forward_vision(self, frame: MocapFrame, now_s: float) -> None:
-        rate = self.cfg.mavlink.vision_rate_hz
-        if rate <= 0 or now_s - self._last_vision_s < 1.0 / rate:
+        """The drone's mocap pose to the autopilot's estimator (the driver limits the rate)."""
+        if self.cfg.mavlink.vision_rate_hz <= 0:
             return
         drone = self.tracker.drone
         if drone is None or drone.stamp_s != frame.stamp_s:
             return
-        self._last_vision_s = now_s
         try:
-            self.vehicle.send_vision_pose(drone.pos, self.tracker.drone_orientation, frame.stamp_s)
-            self.counters["vision_sent"] += 1
+            if self.vehicle.send_vision_pose(drone.pos, self.tracker.drone_orientation, frame.stamp_s):
+                self.counters["vision_sent"] += 1
         except Exception as exc:
             self.counters["send_errors"] += 1
             log.debug("vision pose not sent: %s", exc)
@@ -303,20 +302,23 @@ class Daemon:
                 if scene is not None:
                     v, guards = self._hold_guards(scene, v)
                 setpoint = Setpoint(velocity=_t3(v), yaw_rate_radps=0.0)
+            sent_s = None
             try:
-                self.vehicle.send_velocity(setpoint.velocity, yaw_rad=setpoint.yaw_rad,
-                                           yaw_rate_radps=setpoint.yaw_rate_radps)
+                sent_s = self.vehicle.send_velocity(setpoint.velocity, yaw_rad=setpoint.yaw_rad,
+                                                    yaw_rate_radps=setpoint.yaw_rate_radps)
+            except Exception as exc:
+                log.debug("setpoint not sent: %s", exc)
+            if sent_s is None:  # the driver counts why (not connected, write error)
+                self.counters["send_errors"] += 1
+                setpoint = None
+            else:
                 self.counters["setpoints"] += 1
                 self._sent_times.append(now)
-            except Exception as exc:
-                self.counters["send_errors"] += 1
-                log.debug("setpoint not sent: %s", exc)
-                setpoint = None
             self._maybe_enter_guided(state, vs, now)
         else:
+            sent_s = None
             self._streaming_since = None
             self._ctrl = None
-        sent_s = time.monotonic()
         self._last_setpoint = setpoint
         if self.cfg.control.telemetry:
             self._publish_telemetry(now, sent_s, scene, out, setpoint, guards)
@@ -384,7 +386,7 @@ class Daemon:
         latency = age = None
         if tr.last_frame_stamp_s is not None:
             age = (now - tr.last_frame_recv_s) * 1000.0
-            if setpoint is not None:
+            if sent_s is not None:  # frame's source stamp → datagram handed to the OS (same host clock)
                 latency = (sent_s - tr.last_frame_stamp_s) * 1000.0
         counters = {**self.counters, **tr.counters.as_dict()}
         tel = Telemetry(

@@ -16,11 +16,13 @@ Every person (the accompanied human and the pedestrians alike) is a vertical seg
 The force laws are the daemon's (``asfm.daemon.model.forces``); this module only gathers the
 bodies. Integration is :func:`~asfm.daemon.model.forces.integrate` (semi-implicit Euler).
 
-Neighbour cutoff (no O(N²) force evaluation): f_ij = A·exp((d − r)/B) falls below
-``10·exp((0.16 − 2.0)/0.34) ≈ 0.045 m/s²`` at r = 2 m for the Zanlungo set, under 1 % of a
-walker's goal force, so each agent interacts only with its ``max_neighbours`` nearest others
-within ``cutoff_m + skin_m``. The list (a Verlet list) is rebuilt every
-``rebuild_interval_s``; the skin covers the relative motion in between. The search is a dense
+Cutoffs (no O(N²) force evaluation): a force A·exp((d − r)/B) (anisotropy weight ≤ 1) is
+dropped where it is below ``negligible_mps2`` (0.05 m/s², under 1 % of a walker's goal force
+k·v0 ≈ 6 m/s²), i.e. beyond r_c = d + B·ln(A / 0.05): 1.96 m for the Zanlungo person–person
+set, 2.56 m for the drone–person set, 1.41 m for the walkers' obstacles. Each agent keeps a
+neighbour list (a Verlet list) of its ``max_neighbours`` nearest others within r_c +
+``skin_m``, rebuilt every ``rebuild_interval_s``; the skin covers 2.5 m/s of relative motion
+in between. Every step, only listed pairs closer than r_c are evaluated, in one flat batch. The search is a dense
 distance matrix for small crowds (cheap: 3 flops per pair, no transcendental) and a
 ``scipy.spatial.cKDTree`` per experiment above ``kdtree_above`` agents; both give the same
 canonical list (ascending agent index), so the choice never changes a result.
@@ -28,6 +30,7 @@ canonical list (ascending agent index), so the choice never changes a result.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,11 +61,32 @@ class CrowdParams:
     max_speed_mps: float = 2.0
     r_slow_m: float = 0.5
     still_speed_mps: float = 0.05
-    cutoff_m: float = 2.0
-    skin_m: float = 0.6
-    rebuild_interval_s: float = 0.2
+    negligible_mps2: float = 0.05
+    skin_m: float = 1.0
+    rebuild_interval_s: float = 0.4
     max_neighbours: int = 12
     kdtree_above: int = 200
+
+    @staticmethod
+    def _cutoff(A: float, B: float, d: float, f_min: float) -> float:
+        # A·exp((d − r)/B) = f_min  ⇔  r = d + B·ln(A / f_min); the anisotropy weight is ≤ 1.
+        return d + B * math.log(max(A / f_min, 1.0))
+
+    @property
+    def person_cutoff_m(self) -> float:
+        """Body distance beyond which a person–person force is below ``negligible_mps2``."""
+        p = self.person
+        return self._cutoff(p.A, p.B, p.d, self.negligible_mps2)
+
+    @property
+    def drone_cutoff_m(self) -> float:
+        p = self.drone
+        return self._cutoff(p.A, p.B, p.d, self.negligible_mps2)
+
+    @property
+    def obstacle_cutoff_m(self) -> float:
+        p = self.obstacle
+        return self._cutoff(p.A, p.B, p.d, self.negligible_mps2)
 
 
 def _canonical(idx: np.ndarray, valid: np.ndarray, n_agents: int) -> tuple[np.ndarray, np.ndarray]:
@@ -81,8 +105,8 @@ def neighbours_dense(
     K = max(0, min(k, A - 1))
     if K == 0:
         return np.zeros((E, A, 0), dtype=np.intp), np.zeros((E, A, 0), dtype=bool)
-    d = pos_xy[:, :, None, :] - pos_xy[:, None, :, :]
-    d2 = d[..., 0] ** 2 + d[..., 1] ** 2
+    x, y = pos_xy[..., 0], pos_xy[..., 1]
+    d2 = (x[:, :, None] - x[:, None, :]) ** 2 + (y[:, :, None] - y[:, None, :]) ** 2
     ok = mask[:, :, None] & mask[:, None, :] & ~np.eye(A, dtype=bool)
     d2 = np.where(ok, d2, np.inf)
     idx = np.argpartition(d2, K - 1, axis=-1)[..., :K] if K < A else np.argsort(d2, axis=-1)[..., :K]
@@ -126,10 +150,20 @@ def neighbours_kdtree(
 def find_neighbours(
     pos_xy: np.ndarray, mask: np.ndarray, params: CrowdParams
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Neighbour list within ``cutoff_m + skin_m`` (dense or KD-tree by crowd size)."""
-    radius = params.cutoff_m + params.skin_m
+    """Neighbour list within ``person_cutoff_m + skin_m`` (dense or KD-tree by crowd size)."""
+    radius = params.person_cutoff_m + params.skin_m
     fn = neighbours_kdtree if mask.shape[1] > params.kdtree_above else neighbours_dense
     return fn(pos_xy, mask, radius, params.max_neighbours)
+
+
+def _scatter_add(acc: np.ndarray, flat: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """acc (E, A, 3) + Σ of the rows of f (M, 3) into agents ``flat`` (M,) (= e·A + a), each agent's
+    terms added in the order they appear (deterministic, independent of the batch)."""
+    E, A, _ = acc.shape
+    out = acc.copy()
+    for c in range(2):  # people move in the plane; z stays 0
+        out[..., c] += np.bincount(flat, weights=f[:, c], minlength=E * A).reshape(E, A)
+    return out
 
 
 def crowd_accel(
@@ -154,28 +188,76 @@ def crowd_accel(
     pos, vel, goal (E, A, 3); v0 (E, A) desired speeds [m/s]; mask (E, A); nb_idx, nb_valid
     (E, A, K) from :func:`find_neighbours`; drone_pos (E, 3) with drone_mask (E,); obstacles in
     the controller's Scene layout (E, C, 4) / (E, K, 6) with masks. → (E, A, 3) m/s².
+
+    Only pairs closer (horizontally, which bounds the body distance from below) than the
+    cutoff of their force law are evaluated, gathered into one flat batch: the cost is the
+    number of interacting pairs, not E·A·K.
     """
-    E = pos.shape[0]
+    E, A = mask.shape
     h = params.person_height_m
     acc = fm.goal_force(pos, vel, goal, params.person.k, v0[..., None], params.r_slow_m)
-    if nb_idx.shape[-1] > 0:
-        nb_pos = pos[np.arange(E)[:, None, None], nb_idx]  # (E, A, K, 3)
-        pair = fm.interaction_forces(
-            pos[..., None, :], vel[..., None, :], nb_pos, params.person,
-            agent_height=h, other_height=h, mask=nb_valid, still_speed=params.still_speed_mps,
-        )  # (E, A, 1, K, 3)
-        acc = acc + pair.sum(axis=-2)[..., 0, :]
+    P = pos.reshape(E * A, 3)
+    V = vel.reshape(E * A, 3)
+    X, Y = P[:, 0], P[:, 1]
+    K = nb_idx.shape[-1]
+    if K > 0:
+        nb_flat = (nb_idx + (np.arange(E) * A)[:, None, None]).reshape(E * A, K)
+        dx = np.take(X, nb_flat) - X[:, None]
+        dy = np.take(Y, nb_flat) - Y[:, None]
+        near = nb_valid.reshape(E * A, K) & (dx * dx + dy * dy < params.person_cutoff_m ** 2)
+        near &= mask.reshape(E * A, 1)
+        nz = np.flatnonzero(near)
+        if nz.size:
+            agent = nz // K
+            other = np.take(nb_flat, nz)
+            f = fm.interaction_forces(
+                np.take(P, agent, axis=0)[:, None, :], np.take(V, agent, axis=0)[:, None, :],
+                np.take(P, other, axis=0)[:, None, :], params.person,
+                agent_height=h, other_height=h, still_speed=params.still_speed_mps,
+            )[:, 0, 0, :]
+            acc = _scatter_add(acc, agent, f)
     if drone_pos is not None:
-        dmask = np.ones((E, 1), dtype=bool) if drone_mask is None else drone_mask[:, None]
-        fd = fm.interaction_forces(
-            pos, vel, drone_pos[:, None, :], params.drone,
-            agent_height=h, other_height=0.0, mask=dmask, still_speed=params.still_speed_mps,
-        )  # (E, A, 1, 3)
-        acc = acc + fd[..., 0, :]
-    acc = acc + fm.obstacle_forces(
-        pos, params.obstacle, cylinders=cylinders, cylinders_mask=cylinders_mask,
-        boxes=boxes, boxes_mask=boxes_mask, horizontal_only=True,
-    )
+        dxy = pos[..., :2] - drone_pos[:, None, :2]
+        near = (dxy[..., 0] ** 2 + dxy[..., 1] ** 2 < params.drone_cutoff_m ** 2) & mask
+        if drone_mask is not None:
+            near &= drone_mask[:, None]
+        nz = np.flatnonzero(near)
+        if nz.size:
+            f = fm.interaction_forces(
+                np.take(P, nz, axis=0)[:, None, :], np.take(V, nz, axis=0)[:, None, :],
+                np.take(drone_pos, nz // A, axis=0)[:, None, :], params.drone,
+                agent_height=h, other_height=0.0, still_speed=params.still_speed_mps,
+            )[:, 0, 0, :]
+            acc = _scatter_add(acc, nz, f)
+    near = np.zeros((E, A), dtype=bool)
+    rc = params.obstacle_cutoff_m
+    if cylinders is not None and cylinders.shape[-2]:
+        dx = pos[:, :, None, 0] - cylinders[:, None, :, 0]
+        dy = pos[:, :, None, 1] - cylinders[:, None, :, 1]
+        hit = dx * dx + dy * dy < (cylinders[:, None, :, 2] + rc) ** 2
+        if cylinders_mask is not None:
+            hit &= cylinders_mask[:, None, :]
+        near |= hit.any(axis=-1)
+    if boxes is not None and boxes.shape[-2]:
+        lo, hi = boxes[:, None, :, :2], boxes[:, None, :, 3:5]
+        p2 = pos[:, :, None, :2]
+        hit = np.all((p2 > lo - rc) & (p2 < hi + rc), axis=-1)
+        if boxes_mask is not None:
+            hit &= boxes_mask[:, None, :]
+        near |= hit.any(axis=-1)
+    near &= mask
+    nz = np.flatnonzero(near)
+    if nz.size:
+        e_i = nz // A
+        f = fm.obstacle_forces(
+            np.take(P, nz, axis=0)[:, None, :], params.obstacle,
+            cylinders=None if cylinders is None else cylinders[e_i],
+            cylinders_mask=None if cylinders_mask is None else cylinders_mask[e_i],
+            boxes=None if boxes is None else boxes[e_i],
+            boxes_mask=None if boxes_mask is None else boxes_mask[e_i],
+            horizontal_only=True,
+        )[:, 0, :]
+        acc = _scatter_add(acc, nz, f)
     acc[..., 2] = 0.0
     return np.where(mask[..., None], acc, 0.0)
 

@@ -28,7 +28,8 @@ to any person (a vertical segment of ``person_height_m``) — the distance the d
 floor acts on; ``personal_space_time_s`` the time the drone's centre spends inside a personal
 space (horizontal distance < personal_radius_m to any person, the human included);
 ``floor_breaches`` the number of times the body distance falls below ``separation_floor_m``
-(each episode counted once); ``geofence_exits`` the number of times the drone leaves the
+(an episode ends when it is back above the floor + ``breach_hysteresis_m``, 0.1 m, so jitter at
+the floor counts once); ``geofence_exits`` the number of times the drone leaves the
 geofence box (episodes).
 """
 
@@ -61,6 +62,7 @@ class MetricParams:
     near_people: int = 8
     person_height_m: float = 1.8
     separation_floor_m: float = 0.5
+    breach_hysteresis_m: float = 0.1
 
 
 def footprint_samples(n: int, radius: float) -> np.ndarray:
@@ -147,9 +149,11 @@ class MetricAccumulator:
         dxy = everyone[..., :2] - drone_pos[:, None, :2]
         d2 = np.where(mask, dxy[..., 0] ** 2 + dxy[..., 1] ** 2, np.inf)
         self.ps_time += dt * (d2.min(axis=-1) < p.personal_radius_m ** 2)
-        breach = dist < p.separation_floor_m
-        self.breaches += breach & ~self._in_breach
-        self._in_breach = breach
+        # An episode starts below the floor and ends only above floor + hysteresis, so a drone
+        # hovering at the floor is one breach, not one per tick of jitter.
+        start = (dist < p.separation_floor_m) & ~self._in_breach
+        self.breaches += start
+        self._in_breach = (self._in_breach | start) & (dist < p.separation_floor_m + p.breach_hysteresis_m)
         outside = np.any((drone_pos < self.lo) | (drone_pos > self.hi), axis=-1)
         self.exits += outside & ~self._outside
         self._outside = outside

@@ -286,21 +286,24 @@ def _log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
 
 
 ASFM_SPACE: dict[str, tuple[float, float]] = {
-    "alpha": (0.1, 1.0), "beta": (0.3, 1.5), "gamma": (0.3, 3.0), "delta": (0.3, 3.0),
+    "alpha": (0.1, 1.0), "beta": (0.3, 1.5), "gamma": (0.3, 6.0), "delta": (0.3, 6.0),
     "k_h": (0.5, 4.0), "c_h": (0.5, 3.0),
 }
 APF_SPACE: dict[str, tuple[float, float]] = {"xi": (0.5, 4.0), "eta": (0.05, 2.0), "rho0_m": (0.6, 3.0)}
 
 
-def tune(method: str, *, candidates: int = 16, experiments: int = 24, duration_s: float = 30.0,
+BREACH_PENALTY = 0.05
+
+
+def tune(method: str, *, candidates: int = 24, experiments: int = 48, duration_s: float = 30.0,
          densities: Sequence[float] = (0.07, 0.21, 0.35), seed: int = 0, workers: int = 1,
          scenario: Scenario | str = "sweep",
          log: Callable[[str], None] = print) -> tuple[dict[str, float], list[tuple[float, dict]]]:
     """Random search, the same for both methods: the default point plus ``candidates − 1``
     log-uniform draws in the method's box (ASFM_SPACE / APF_SPACE), each scored by the mean
     performance over ``experiments`` tuning-seed experiments of ``duration_s`` split over
-    ``densities``; an experiment with a separation-floor breach or a geofence exit scores 0
-    (a companion that hits people is no companion). Returns (best point, all (score, point))."""
+    ``densities``, minus ``BREACH_PENALTY`` per separation-floor breach and per geofence exit
+    (averaged per experiment). Returns (best point, all (score, point))."""
     if method not in ("asfm_pred", "apf"):
         raise ValueError("tune: method must be 'asfm_pred' or 'apf'")
     space = ASFM_SPACE if method == "asfm_pred" else APF_SPACE
@@ -321,7 +324,7 @@ def tune(method: str, *, candidates: int = 16, experiments: int = 24, duration_s
                 specs.append(BatchSpec(method, float(dens), seeds, scn, duration_s,
                                        controller=asfm_params(**TUNED_ASFM), apf=ApfParams(**pt)))
         rows = execute(specs, workers=workers, progress=False)
-        score = float(np.mean([0.0 if (r["floor_breaches"] or r["geofence_exits"]) else r["performance"]
+        score = float(np.mean([r["performance"] - BREACH_PENALTY * (r["floor_breaches"] + r["geofence_exits"])
                                for r in rows]))
         scored.append((score, pt))
         log(f"{method} candidate {i:2d} score {score:.4f} " + " ".join(f"{k}={v:.3g}" for k, v in pt.items()))

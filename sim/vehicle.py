@@ -201,7 +201,8 @@ class SimVehicle:
         self._mode = "AUTO.LOITER" if autopilot == "px4" else "STABILIZE"
         self._hold_p = self._p.copy()
         self._hold_yaw = self._yaw
-        self._takeoff_z: float | None = None
+        self._takeoff_z: float | None = None  # climbing to this height (ENU z) while set
+        self._takeoff_target_z = 0.0
         self._landed_state = LANDED_ON_GROUND
         self._own_estimate = bool(own_position_estimate)
         self._last_vision_s: float | None = None
@@ -221,6 +222,7 @@ class SimVehicle:
             "guided_timeouts": 0,
         }
         self._last_gcs_heartbeat_s: float | None = None
+        self._ack_target = (0, 0)
         self._guided_timed_out = False
         self._statustexts: list[str] = []
 
@@ -365,7 +367,9 @@ class SimVehicle:
             self._send(self._conn.mav.statustext_encode(severity, text.encode()[:50]))
 
     def _ack(self, command: int, result: int) -> None:
-        self._send(self._conn.mav.command_ack_encode(command, result))
+        # Addressed to the sender, as both autopilots do (MAVLink 2 extension fields).
+        ts, tc = self._ack_target
+        self._send(self._conn.mav.command_ack_encode(command, result, 0, 0, ts, tc))
 
     def _time_boot_ms(self, now: float) -> int:
         return int((now - self._t0) * 1000) & 0xFFFFFFFF
@@ -388,6 +392,7 @@ class SimVehicle:
 
     def _handle(self, msg: Any, now: float) -> None:
         t = msg.get_type()
+        self._ack_target = (msg.get_srcSystem(), msg.get_srcComponent())
         if t == "HEARTBEAT":
             if msg.type == MAV_TYPE_GCS:
                 self.counters["gcs_heartbeats"] += 1
@@ -612,11 +617,12 @@ class SimVehicle:
         if self._takeoff_z is not None:
             dz = self._takeoff_z - self._p[2]
             if abs(dz) < 0.05:
+                self._takeoff_target_z = self._takeoff_z
                 self._takeoff_z = None
                 self._landed_state = LANDED_IN_AIR
-                self._hold_p = np.array([self._p[0], self._p[1], self._p[2] + dz])
                 if self.autopilot == "px4":
-                    self._set_mode(d.hold_mode, now)
+                    self._set_mode(d.hold_mode, now)  # PX4 loiters after AUTO.TAKEOFF
+                self._hold_p = np.array([self._p[0], self._p[1], self._takeoff_target_z])
                 return hold_v, hold_yaw_rate
             vz = float(np.clip(3.0 * dz, -self.takeoff_speed_mps, self.takeoff_speed_mps))
             return np.array([hold_v[0], hold_v[1], vz]), hold_yaw_rate
@@ -781,4 +787,34 @@ class SimVehicle:
         self._send_home()
 
 
-__all__ = ["SimVehicle", "SimTrueState", "SimSetpoint"]
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run a simulated vehicle as its own process: ``python -m asfm.sim.vehicle --autopilot px4``."""
+    import argparse
+    import signal
+
+    ap = argparse.ArgumentParser(prog="python -m asfm.sim.vehicle", description=__doc__.split("\n")[0])
+    ap.add_argument("--url", default="udpout:127.0.0.1:14540", help="pymavlink connection string")
+    ap.add_argument("--autopilot", choices=sorted(dl.DIALECTS), default="px4")
+    ap.add_argument("--home", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("E", "N", "U"))
+    ap.add_argument(
+        "--own-position-estimate", action="store_true", help="arm without vision poses (as with GPS)"
+    )
+    args = ap.parse_args(argv)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with SimVehicle(
+        args.url,
+        autopilot=args.autopilot,
+        home_enu=args.home,
+        own_position_estimate=args.own_position_estimate,
+    ):
+        stop.wait()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+__all__ = ["SimVehicle", "SimTrueState", "SimSetpoint", "main"]

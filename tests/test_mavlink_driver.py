@@ -17,7 +17,9 @@ from collections.abc import AsyncIterator, Callable
 
 import pytest
 
+from asfm.drivers.mavlink.dialect import ARDUCOPTER, PX4
 from asfm.drivers.mavlink.vehicle import (
+    STREAMED_MESSAGES,
     TYPE_MASK_VELOCITY,
     TYPE_MASK_VELOCITY_YAW,
     TYPE_MASK_VELOCITY_YAW_RATE,
@@ -141,8 +143,10 @@ async def take_off(sim: SimVehicle, v: Vehicle, height_m: float) -> None:
         await v.start_guided()
     await v.arm()
     await v.takeoff(height_m)
-    await wait_until(lambda: abs(sim.true_state().position[2] - height_m) < 0.1, "reaching take-off height")
-    await wait_until(lambda: v.state().landed_state == "in_air", "landed_state in_air")
+    await wait_until(lambda: v.state().landed_state == "in_air", "landed_state in_air (take-off complete)")
+    # Settled at the height asked for, above the take-off point (PX4 got it as AMSL).
+    assert sim.true_state().position[2] == pytest.approx(height_m, abs=0.1)
+    assert v.state().position[2] == pytest.approx(height_m, abs=0.1)
 
 
 # ----------------------------------------------------------------------------- connection
@@ -151,10 +155,14 @@ async def take_off(sim: SimVehicle, v: Vehicle, height_m: float) -> None:
 @pytest.mark.parametrize("autopilot", AUTOPILOTS)
 def test_connects_detects_autopilot_and_reports_enu_state(autopilot):
     async def body():
-        async with pair(autopilot, {"home_enu": (1.0, 2.0, 0.0), "home_yaw_rad": 0.5}) as (sim, v):
+        sim_kw = {"home_enu": (1.0, 2.0, 0.0), "home_yaw_rad": 0.5}
+        async with pair(autopilot, sim_kw, {"stream_rate_hz": 20.0}) as (sim, v):
+            # stream_rate_hz: SET_MESSAGE_INTERVAL for each message state() uses, on connection.
+            n_streams = len(STREAMED_MESSAGES)
+            await wait_until(lambda: v.counters["acks_accepted"] >= n_streams, "stream requests acked")
             await wait_until(lambda: v.state().position is not None, "LOCAL_POSITION_NED")
             st = v.state()
-            assert st.connected and st.autopilot == autopilot
+            assert st.connected and st.autopilot == autopilot and st.heartbeat_age_s is not None
             assert st.mode == sim.mode and not st.armed and not st.guided
             assert st.position == pytest.approx((1.0, 2.0, 0.0), abs=1e-5)
             await wait_until(lambda: v.state().attitude_rpy is not None, "ATTITUDE")
@@ -163,6 +171,8 @@ def test_connects_detects_autopilot_and_reports_enu_state(autopilot):
             sim.set_battery_pct(42.0)
             await wait_until(lambda: v.state().battery_pct == 42.0, "the battery level")
             assert v.state().battery_v is not None and v.state().battery_v > 0
+            outcome = await v.request_streams(20.0)
+            assert set(outcome.values()) == {"accepted"} and "LOCAL_POSITION_NED" in outcome
 
     run(body())
 
@@ -216,7 +226,7 @@ def test_arm_refused_without_position_then_accepted_with_vision_pose(autopilot, 
 
 def test_vision_pose_is_rate_limited():
     async def body():
-        async with pair("px4", drv_kw={"vision_rate_hz": 30.0}) as (_sim, v):
+        async with pair("px4", drv_kw={"vision_rate_hz": 1.0}) as (_sim, v):
             sent = [
                 v.send_vision_pose((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), time.monotonic()) for _ in range(5)
             ]
@@ -445,3 +455,32 @@ def test_gcs_heartbeat_stops_while_unhealthy():
             await wait_until(lambda: sim.counters["gcs_heartbeats"] > n + 1, "GCS heartbeats again")
 
     run(body())
+
+
+# ----------------------------------------------------------------------------- dialects (no I/O)
+
+
+@pytest.mark.parametrize("d", [PX4, ARDUCOPTER], ids=["px4", "ardupilot"])
+def test_every_mode_name_round_trips_through_custom_mode(d):
+    values = [d.custom_mode(name) for name in d.modes]
+    assert len(set(values)) == len(values)
+    for name in d.modes:
+        assert d.mode_name(d.custom_mode(name)) == name
+    with pytest.raises(ValueError, match="unknown"):
+        d.custom_mode("NO_SUCH_MODE")
+
+
+def test_px4_mode_encoding_and_set_mode_params():
+    assert PX4.custom_mode("OFFBOARD") == 6 << 16
+    assert PX4.custom_mode("AUTO.LOITER") == 4 << 16 | 3 << 24
+    assert PX4.set_mode_params("OFFBOARD") == (1.0, 6.0, 0.0)
+    assert PX4.set_mode_params("AUTO.LAND") == (1.0, 4.0, 6.0)
+    assert PX4.mode_name(4 << 16 | 77 << 24) == "AUTO.SUB77"  # unknown sub-mode still named
+    assert ARDUCOPTER.set_mode_params("GUIDED") == (1.0, 4.0, 0.0)
+    assert ARDUCOPTER.mode_name(99) == "MODE_99"
+
+
+def test_takeoff_altitude_is_amsl_for_px4_and_relative_for_ardupilot():
+    assert PX4.takeoff_param7(2.0, 100.0) == 102.0
+    assert math.isnan(PX4.takeoff_param7(2.0, None))
+    assert ARDUCOPTER.takeoff_param7(2.0, 100.0) == 2.0

@@ -6,10 +6,11 @@ import math
 
 import numpy as np
 import pytest
-from asfm.drivers.mavlink import frames
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+
+from asfm.drivers.mavlink import frames
 
 finite = st.floats(min_value=-1e3, max_value=1e3, allow_nan=False, allow_infinity=False)
 angle = st.floats(min_value=-3 * math.pi, max_value=3 * math.pi, allow_nan=False)
@@ -135,8 +136,21 @@ def test_wxyz_reorder():
     assert frames.quat_xyzw_to_wxyz([1.0, 2.0, 3.0, 4.0]).tolist() == [4.0, 1.0, 2.0, 3.0]
 
 
-def test_quaternions_are_batched():
-    qs = frames.euler_to_quat(np.array([[0.0, 0.0, 0.1], [0.1, 0.2, 0.3]]))
-    out = frames.quat_enu_to_ned(qs)
-    assert out.shape == (2, 4)
-    np.testing.assert_allclose(out[1], frames.quat_enu_to_ned(qs[1]))
+@given(arrays(np.float64, (5, 3), elements=st.floats(-3.0, 3.0, allow_nan=False)))
+def test_batched_and_single_attitudes_agree(rpy):
+    # Single poses take a scalar fast path; batches the numpy one: both must give the same answers.
+    qs = frames.euler_to_quat(rpy)
+    assert qs.shape == (5, 4)
+    ned = frames.quat_enu_to_ned(qs)
+    eul = frames.quat_to_euler(qs)
+    for i in range(5):
+        np.testing.assert_allclose(qs[i], frames.euler_to_quat(rpy[i]), atol=1e-12)
+        np.testing.assert_allclose(ned[i], frames.quat_enu_to_ned(qs[i]), atol=1e-12)
+        np.testing.assert_allclose(eul[i], frames.quat_to_euler(qs[i]), atol=1e-9)
+
+
+def test_expanded_form_is_the_sandwich_product():
+    q = frames.euler_to_quat([0.3, -0.2, 1.1])
+    r = frames.quat_multiply(frames.quat_multiply(frames.Q_ENU_TO_NED, q), frames.Q_FLU_TO_FRD)
+    r = -r if r[3] < 0 else r
+    np.testing.assert_allclose(frames.quat_enu_to_ned(q), r, atol=1e-12)

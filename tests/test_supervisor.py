@@ -87,7 +87,7 @@ def test_low_battery_lands():
 def test_pilot_takeover_stops_commanding_until_asked():
     s = following()
     s.pilot_takeover("POSCTL", 2.0)
-    assert s.state == "IDLE" and not s.streaming and "POSCTL" in s.reason
+    assert s.state == "IDLE" and not s.streaming and "now POSCTL" in s.reason
     s.update(ok(2.5, guided=False))
     assert s.state == "IDLE"
     assert s.request("follow", ok(3.0, guided=False))[0]

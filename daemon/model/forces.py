@@ -25,14 +25,15 @@ _EPS = 1e-9
 
 def norm(v: np.ndarray) -> np.ndarray:
     """|v| over the last axis."""
-    return np.sqrt(np.sum(v * v, axis=-1))
+    # ndarray methods skip numpy's Python-level dispatch: this runs thousands of times a second.
+    return np.sqrt((v * v).sum(axis=-1))
 
 
 def unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(v/|v|, |v|); the zero vector maps to the zero vector."""
     n = norm(v)
-    safe = np.where(n > _EPS, n, 1.0)
-    return v / safe[..., None] * (n > _EPS)[..., None], n
+    big = n > _EPS
+    return v * (big / np.where(big, n, 1.0))[..., None], n
 
 
 def goal_force(

@@ -24,9 +24,9 @@ from numpy.typing import ArrayLike, NDArray
 
 _SQRT_HALF = math.sqrt(0.5)
 # World rotation ENU -> NED: π about the axis (1, 1, 0)/√2 (swaps x/y and flips z).
-_Q_WORLD = np.array([_SQRT_HALF, _SQRT_HALF, 0.0, 0.0])
+Q_ENU_TO_NED = np.array([_SQRT_HALF, _SQRT_HALF, 0.0, 0.0])
 # Body rotation FLU -> FRD: π about x (flips y and z).
-_Q_BODY = np.array([1.0, 0.0, 0.0, 0.0])
+Q_FLU_TO_FRD = np.array([1.0, 0.0, 0.0, 0.0])
 
 
 def _vec3(v: ArrayLike, what: str) -> NDArray[np.float64]:
@@ -43,16 +43,20 @@ def _quat(q: ArrayLike, what: str) -> NDArray[np.float64]:
     return a
 
 
+def _swap(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    if a.ndim == 1:  # one vector: indexing beats np.stack by ~10x, and this runs per setpoint
+        return np.array((a[1], a[0], -a[2]))
+    return np.stack([a[..., 1], a[..., 0], -a[..., 2]], axis=-1)
+
+
 def enu_to_ned(v: ArrayLike) -> NDArray[np.float64]:
     """Vector (position, velocity, acceleration) ENU -> NED: (e, n, u) -> (n, e, -u)."""
-    a = _vec3(v, "enu_to_ned")
-    return np.stack([a[..., 1], a[..., 0], -a[..., 2]], axis=-1)
+    return _swap(_vec3(v, "enu_to_ned"))
 
 
 def ned_to_enu(v: ArrayLike) -> NDArray[np.float64]:
     """Vector NED -> ENU: (n, e, d) -> (e, n, -d). The same permutation as ``enu_to_ned``."""
-    a = _vec3(v, "ned_to_enu")
-    return np.stack([a[..., 1], a[..., 0], -a[..., 2]], axis=-1)
+    return _swap(_vec3(v, "ned_to_enu"))
 
 
 def wrap_angle(angle: ArrayLike) -> NDArray[np.float64] | float:
@@ -99,6 +103,11 @@ def quat_multiply(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
 
 
 def _normalise(q: NDArray[np.float64], what: str) -> NDArray[np.float64]:
+    if q.ndim == 1:
+        n1 = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        if not (math.isfinite(n1) and n1 >= 1e-9):
+            raise ValueError(f"{what}: quaternion must be finite and non-zero, got {q.tolist()}")
+        return q / n1
     n = np.linalg.norm(q, axis=-1, keepdims=True)
     if not np.all(np.isfinite(q)) or np.any(n < 1e-9):
         raise ValueError(f"{what}: quaternion must be finite and non-zero, got {q.tolist()}")
@@ -106,9 +115,16 @@ def _normalise(q: NDArray[np.float64], what: str) -> NDArray[np.float64]:
 
 
 def quat_enu_to_ned(q_xyzw: ArrayLike) -> NDArray[np.float64]:
-    """Attitude ENU/FLU -> NED/FRD: q_ned = q_ENU→NED ⊗ q_enu ⊗ q_FLU→FRD (normalised, w ≥ 0)."""
+    """Attitude ENU/FLU -> NED/FRD: q_ned = q_ENU→NED ⊗ q_enu ⊗ q_FLU→FRD (normalised, w ≥ 0).
+
+    Expanded, with s = √½: (x, y, z, w) -> ±s·(x + y, x − y, w − z, w + z).
+    """
     q = _normalise(_quat(q_xyzw, "quat_enu_to_ned"), "quat_enu_to_ned")
-    r = quat_multiply(quat_multiply(_Q_WORLD, q), _Q_BODY)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    if q.ndim == 1:
+        r = np.array((x + y, x - y, w - z, w + z)) * _SQRT_HALF
+        return -r if r[3] < 0.0 else r
+    r = np.stack([x + y, x - y, w - z, w + z], axis=-1) * _SQRT_HALF
     # q and -q are the same rotation; a canonical sign keeps round trips comparable.
     return np.where(r[..., 3:4] < 0.0, -r, r)
 
@@ -128,6 +144,15 @@ def quat_to_euler(q_xyzw: ArrayLike) -> NDArray[np.float64]:
     """(x, y, z, w) -> (roll, pitch, yaw), intrinsic Z-Y-X (yaw, then pitch, then roll), radians."""
     q = _normalise(_quat(q_xyzw, "quat_to_euler"), "quat_to_euler")
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    if q.ndim == 1:
+        x, y, z, w = float(x), float(y), float(z), float(w)
+        return np.array(
+            (
+                math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y)),
+                math.asin(min(1.0, max(-1.0, 2.0 * (w * y - z * x)))),
+                math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)),
+            )
+        )
     roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
     yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
@@ -137,6 +162,17 @@ def quat_to_euler(q_xyzw: ArrayLike) -> NDArray[np.float64]:
 def euler_to_quat(rpy: ArrayLike) -> NDArray[np.float64]:
     """(roll, pitch, yaw), intrinsic Z-Y-X, radians -> (x, y, z, w)."""
     a = _vec3(rpy, "euler_to_quat")
+    if a.ndim == 1:
+        r, p, y = float(a[0]) / 2, float(a[1]) / 2, float(a[2]) / 2
+        cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+        return np.array(
+            (
+                sr * cp * cy - cr * sp * sy,
+                cr * sp * cy + sr * cp * sy,
+                cr * cp * sy - sr * sp * cy,
+                cr * cp * cy + sr * sp * sy,
+            )
+        )
     cr, sr = np.cos(a[..., 0] / 2), np.sin(a[..., 0] / 2)
     cp, sp = np.cos(a[..., 1] / 2), np.sin(a[..., 1] / 2)
     cy, sy = np.cos(a[..., 2] / 2), np.sin(a[..., 2] / 2)

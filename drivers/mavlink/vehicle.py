@@ -148,6 +148,7 @@ class Vehicle:
         vision_message: Literal["vision_position_estimate", "odometry"] = "vision_position_estimate",
         statustext_keep: int = 10,
         event_queue_size: int = 1024,
+        stream_rate_hz: float | None = None,
     ) -> None:
         if command_timeout_s <= 0:
             raise ValueError(f"command_timeout_s must be > 0, got {command_timeout_s}")
@@ -155,6 +156,10 @@ class Vehicle:
             raise ValueError(f"command_retries must be >= 0, got {command_retries}")
         if vision_rate_hz is not None and vision_rate_hz <= 0:
             raise ValueError(f"vision_rate_hz must be > 0 or None, got {vision_rate_hz}")
+        if stream_rate_hz is not None and not stream_rate_hz > 0:
+            raise ValueError(f"stream_rate_hz must be > 0 or None, got {stream_rate_hz}")
+        self.stream_rate_hz = stream_rate_hz
+        self._stream_task: asyncio.Task[dict[str, str]] | None = None
         if vision_message not in ("vision_position_estimate", "odometry"):
             raise ValueError(
                 f"vision_message must be 'vision_position_estimate' or 'odometry', got {vision_message!r}"
@@ -181,8 +186,8 @@ class Vehicle:
         self._acks: dict[int, asyncio.Queue[tuple[int, int]]] = {}
         self._callbacks: list[Callable[[VehicleEvent], Any]] = []
         self.events: asyncio.Queue[VehicleEvent] = asyncio.Queue(maxsize=event_queue_size)
-        # Snapshot written by the reader thread; plain attribute writes under the GIL, read
-        # together by state(). Python's GIL makes each single assignment atomic.
+        # Snapshot written only by the reader thread, read by state(): each field is one
+        # assignment of an immutable value, so a reader never sees a half-written one.
         self._dialect: Dialect | None = None
         self._mode = ""
         self._armed = False
@@ -240,9 +245,16 @@ class Vehicle:
                 f"no autopilot HEARTBEAT on {self.url} within {timeout_s:.1f} s "
                 "(wrong url/port, or the vehicle is not PX4/ArduPilot)"
             ) from None
+        if self._dialect is None:
+            raise ConnectionError(
+                f"vehicle on {self.url} reports autopilot id {self._link.autopilot_id}: "
+                "neither PX4 (12) nor ArduPilot (3)"
+            )
         return self.autopilot
 
     async def close(self) -> None:
+        if self._stream_task is not None and not self._stream_task.done():
+            self._stream_task.cancel()
         await asyncio.to_thread(self._link.close)
 
     async def __aenter__(self) -> Vehicle:
@@ -546,13 +558,20 @@ class Vehicle:
         await self.command_long(MAV_CMD_REQUEST_MESSAGE, (float(message_id),))
 
     async def request_streams(self, rate_hz: float = 10.0) -> dict[str, str]:
-        """SET_MESSAGE_INTERVAL for the messages ``state()`` uses; the outcome per message."""
+        """SET_MESSAGE_INTERVAL for the messages ``state()`` uses; the outcome per message.
+
+        ArduPilot streams LOCAL_POSITION_NED & co. only when asked (or per its SRx_ params).
+        One attempt each (no retries): an old firmware that never answers costs one timeout
+        per message, not four.
+        """
         if rate_hz <= 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         out: dict[str, str] = {}
         for msg_id, name in STREAMED_MESSAGES.items():
             try:
-                await self.command_long(MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 1e6 / rate_hz))
+                await self.command_long(
+                    MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 1e6 / rate_hz), retries=0
+                )
                 out[name] = "accepted"
             except CommandError as e:
                 out[name] = e.result
@@ -606,6 +625,8 @@ class Vehicle:
     def _dispatch(self, event: VehicleEvent) -> None:
         if event.kind == "connected" and self._connected_event is not None:
             self._connected_event.set()
+            if self.stream_rate_hz is not None and self._stream_task is None:
+                self._stream_task = asyncio.ensure_future(self.request_streams(self.stream_rate_hz))
         if self.events.full():
             with contextlib.suppress(asyncio.QueueEmpty):
                 self.events.get_nowait()
@@ -666,6 +687,9 @@ class Vehicle:
     def _on_command_ack(self, msg: Any) -> None:
         loop = self._loop
         if loop is None or loop.is_closed():
+            return
+        # MAVLink 2 acks name the GCS they answer (0 = anyone): ignore another GCS's.
+        if getattr(msg, "target_system", 0) not in (0, self._link.source_system):
             return
         with contextlib.suppress(RuntimeError):
             loop.call_soon_threadsafe(self._deliver_ack, msg.command, msg.result, getattr(msg, "progress", 0))

@@ -1,0 +1,170 @@
+"""Safety guards (daemon/model/guards.py): separation floor and geofence."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from asfm.daemon.model.guards import geofence_clamp, nearest_person, separation_floor
+from asfm.daemon.model.params import GuardParams
+
+H_P = 1.8
+G = GuardParams(
+    separation_floor_m=0.5, escape_speed_mps=0.8,
+    fence_min=(-5.0, -4.0, 0.3), fence_max=(5.0, 4.0, 4.0),
+    fence_margin_m=0.3, fence_brake_mps2=2.0, return_speed_mps=0.5,
+)
+
+
+def _guarded(drone, cmd, people, mask=None):
+    people = np.asarray(people, float)
+    mask = np.ones(people.shape[:-1], bool) if mask is None else np.asarray(mask)
+    dist, away = nearest_person(np.asarray(drone, float), people, mask, H_P)
+    v, active = separation_floor(np.asarray(cmd, float), dist, away, G)
+    return v, active, dist
+
+
+# --------------------------------------------------------------------------- nearest person
+
+
+def test_nearest_person_distance_and_direction():
+    drone = [0.0, 0.0, 1.0]
+    people = [[3.0, 4.0, 1.7], [0.6, -0.8, 1.6], [0.1, 0.1, 1.7]]
+    mask = [True, True, False]  # the closest one is padding
+    dist, away = nearest_person(np.array(drone), np.array(people), np.array(mask), H_P)
+    np.testing.assert_allclose(dist, 1.0)
+    np.testing.assert_allclose(away, [-0.6, 0.8, 0.0], atol=1e-12)
+
+
+def test_nearest_person_above_the_head():
+    dist, away = nearest_person(np.array([1.0, 0.0, H_P + 0.4]), np.zeros((1, 3)), np.ones(1, bool), H_P)
+    np.testing.assert_allclose(dist, math.hypot(1.0, 0.4))
+    np.testing.assert_allclose(away, np.array([1.0, 0.0, 0.4]) / math.hypot(1.0, 0.4))
+
+
+def test_nearest_person_none_present():
+    dist, away = nearest_person(np.zeros((2, 3)), np.zeros((2, 0, 3)), np.zeros((2, 0), bool), H_P)
+    assert np.all(np.isinf(dist))
+    dist, _ = nearest_person(np.zeros(3), np.ones((2, 3)), np.zeros(2, bool), H_P)
+    assert np.isinf(dist)
+
+
+# --------------------------------------------------------------------------- separation floor
+
+
+def test_floor_inside_commands_escape_straight_away():
+    # 0.3 m from the person's body, beside it: away is horizontal, at escape speed, whatever
+    # the shaped command wanted (here: straight into the person).
+    drone = [1.0 + 0.3 * 0.6, 2.0 + 0.3 * 0.8, 1.2]
+    v, active, dist = _guarded(drone, [-2.0, -2.0, 0.0], [[1.0, 2.0, 1.7]])
+    assert active
+    np.testing.assert_allclose(dist, 0.3)
+    np.testing.assert_allclose(v, [0.8 * 0.6, 0.8 * 0.8, 0.0], atol=1e-12)
+
+
+def test_floor_above_the_head_climbs():
+    v, active, _ = _guarded([0.0, 0.0, H_P + 0.2], [0.0, 0.0, -1.0], [[0.0, 0.0, 1.7]])
+    assert active
+    np.testing.assert_allclose(v, [0.0, 0.0, 0.8], atol=1e-12)
+
+
+def test_floor_drone_inside_the_body_climbs():
+    v, active, _ = _guarded([2.0, 2.0, 1.0], [1.0, 0.0, 0.0], [[2.0, 2.0, 1.7]])
+    assert active
+    np.testing.assert_allclose(v, [0.0, 0.0, 0.8], atol=1e-12)
+
+
+def test_floor_outside_leaves_the_command_alone():
+    cmd = [-1.3, 0.4, 0.2]
+    v, active, _ = _guarded([0.6, 0.0, 1.0], cmd, [[0.0, 0.0, 1.7], [-2.0, 0.0, 1.7]])
+    assert not active
+    np.testing.assert_array_equal(v, cmd)
+
+
+def test_floor_batched():
+    drones = np.array([[0.2, 0.0, 1.0], [2.0, 0.0, 1.0], [0.0, -0.45, 1.0]])
+    cmds = np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0], [0.0, 1.0, 0.0]])
+    people = np.zeros((3, 1, 3))
+    v, active, _ = _guarded(drones, cmds, people)
+    np.testing.assert_array_equal(active, [True, False, True])
+    np.testing.assert_allclose(v, [[0.8, 0, 0], [1.0, 1.0, 1.0], [0, -0.8, 0]], atol=1e-12)
+
+
+# --------------------------------------------------------------------------- geofence
+
+
+def test_geofence_far_from_walls_leaves_the_command_alone():
+    cmd = np.array([1.5, -1.0, 0.5])
+    v, clamped, outside = geofence_clamp(np.array([0.0, 0.0, 2.0]), cmd, G)
+    np.testing.assert_array_equal(v, cmd)
+    assert not clamped and not outside
+
+
+def test_geofence_removes_outward_motion_at_the_wall_keeps_the_rest():
+    pos = np.array([4.8, 0.0, 2.0])  # 0.2 m from the +x wall: inside the 0.3 m margin
+    v, clamped, outside = geofence_clamp(pos, np.array([1.0, 0.7, -0.3]), G)
+    np.testing.assert_allclose(v, [0.0, 0.7, -0.3])  # tangential motion kept
+    assert clamped and not outside
+    v, clamped, _ = geofence_clamp(pos, np.array([-1.0, 0.7, -0.3]), G)
+    np.testing.assert_allclose(v, [-1.0, 0.7, -0.3])  # moving back in is fine
+    assert not clamped
+
+
+def test_geofence_brakes_on_the_approach():
+    # 1.0 m from the -y wall: v_out ≤ √(2 · a_b · (s − m)) = √(2 · 2 · 0.7)
+    pos = np.array([0.0, -3.0, 2.0])
+    v, clamped, _ = geofence_clamp(pos, np.array([0.0, -3.0, 0.0]), G)
+    np.testing.assert_allclose(v, [0.0, -math.sqrt(2.8), 0.0])
+    assert clamped
+    v, clamped, _ = geofence_clamp(pos, np.array([0.0, -1.0, 0.0]), G)
+    np.testing.assert_allclose(v, [0.0, -1.0, 0.0])  # slow enough to stop before the margin
+    assert not clamped
+
+
+def test_geofence_floor_and_ceiling():
+    v, _, _ = geofence_clamp(np.array([0.0, 0.0, 0.5]), np.array([0.0, 0.0, -1.0]), G)
+    assert v[2] == 0.0  # 0.2 m above the fence floor: no lower
+    v, _, _ = geofence_clamp(np.array([0.0, 0.0, 3.9]), np.array([0.0, 0.0, 1.0]), G)
+    assert v[2] == 0.0
+
+
+def test_geofence_outside_returns_inward():
+    v, clamped, outside = geofence_clamp(np.array([5.5, 0.0, 2.0]), np.array([2.0, 0.3, 0.0]), G)
+    assert outside
+    np.testing.assert_allclose(v, [-0.5, 0.3, 0.0])
+    v, _, outside = geofence_clamp(np.array([-6.0, 4.5, 0.1]), np.zeros(3), G)
+    assert outside
+    np.testing.assert_allclose(v, [0.5, -0.5, 0.5])
+
+
+def test_geofence_batched_equals_single():
+    rng = np.random.default_rng(3)
+    pos = rng.uniform(-6, 6, (4, 5, 3))
+    cmd = rng.normal(0, 2, (4, 5, 3))
+    v, clamped, outside = geofence_clamp(pos, cmd, G)
+    for idx in np.ndindex(4, 5):
+        v1, c1, o1 = geofence_clamp(pos[idx], cmd[idx], G)
+        np.testing.assert_array_equal(v[idx], v1)
+        assert clamped[idx] == c1 and outside[idx] == o1
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    arrays(np.float64, (3,), elements=st.floats(0.0, 1.0)),
+    arrays(np.float64, (150, 3), elements=st.floats(-5.0, 5.0)),
+    st.floats(0.005, 0.05),
+)
+def test_a_drone_flying_the_clamped_command_never_leaves_the_fence(start_frac, cmds, dt):
+    # ideal vehicle: flies the command exactly. The braking curve stops it before the wall
+    # (overshoot of the margin ≤ 2 a_b dt² = 0.02 m < 0.3 m margin).
+    lo, hi = np.array(G.fence_min), np.array(G.fence_max)
+    pos = lo + G.fence_margin_m + start_frac * (hi - lo - 2 * G.fence_margin_m)
+    for c in cmds:
+        v, _, outside = geofence_clamp(pos, c, G)
+        assert not outside
+        pos = pos + v * dt
+        assert np.all(pos >= lo) and np.all(pos <= hi)

@@ -1,0 +1,104 @@
+"""The companion performance metric against analytic cases, and the per-experiment figures."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from asfm.sim.metrics import MetricAccumulator, MetricParams, companion_score, footprint_samples
+
+FINE = MetricParams(samples=4000)
+LEFT = math.pi / 2  # companion angle: the human's left
+
+
+def _rho(drone, people=(), heading=0.0, params=FINE):
+    ppl = np.array(people, dtype=float).reshape(-1, 3)
+    return float(companion_score(np.array(drone, dtype=float), np.zeros(3), np.array(heading), ppl,
+                                 np.ones(len(ppl), dtype=bool), LEFT, params))
+
+
+def _lens_fraction(R: float, r: float, d: float) -> float:
+    """Area of the intersection of circles of radii R and r at distance d, over π r²."""
+    a = r * r * math.acos((d * d + r * r - R * R) / (2 * d * r))
+    b = R * R * math.acos((d * d + R * R - r * r) / (2 * d * R))
+    c = 0.5 * math.sqrt((-d + r + R) * (d + r - R) * (d - r + R) * (d + r + R))
+    return (a + b - c) / (math.pi * r * r)
+
+
+def test_samples_fill_the_footprint_evenly():
+    pts = footprint_samples(2000, 0.25)
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    assert r.max() <= 0.25
+    assert abs(np.mean(r < 0.25 / math.sqrt(2)) - 0.5) < 0.01  # half the area inside r/√2
+
+
+def test_drone_centred_in_the_companion_zone_scores_one():
+    assert _rho([0.0, 1.3, 1.8]) == 1.0
+    # Heading north: the companion side is west.
+    assert _rho([-1.3, 0.0, 1.8], heading=math.pi / 2) == 1.0
+
+
+def test_drone_straddling_the_humans_personal_space_loses_the_covered_part():
+    expect = 1.0 - _lens_fraction(0.6, 0.25, 0.6)
+    assert _rho([0.0, 0.6, 1.8]) == pytest.approx(expect, abs=0.01)
+    assert 0.3 < expect < 0.7  # a real straddle, not a trivial case
+
+
+def test_drone_outside_the_social_zone_scores_zero():
+    assert _rho([4.0, 0.0, 1.8]) == 0.0
+    assert _rho([0.0, 3.3, 1.8]) == 0.0
+
+
+def test_out_of_the_height_band_the_companion_zone_counts_only_as_social_zone():
+    assert _rho([0.0, 1.3, 3.0]) == 0.5
+    assert _rho([0.0, 1.3, 0.5]) == 0.5
+
+
+def test_wrong_side_counts_as_social_zone_and_other_peoples_space_as_nothing():
+    assert _rho([0.0, -1.3, 1.8]) == 0.5  # the human's right
+    assert _rho([0.0, 1.3, 1.8], people=[[0.0, 1.3, 0.0]]) == 0.0  # inside a pedestrian's space
+    half = _rho([0.0, 1.3, 1.8], people=[[0.6, 1.3, 0.0]])
+    assert half == pytest.approx(1.0 - _lens_fraction(0.6, 0.25, 0.6), abs=0.01)
+
+
+def test_only_nearby_people_matter_and_far_crowds_do_not_change_the_score():
+    far = [[10.0 + i, 10.0, 0.0] for i in range(30)]
+    near = [[0.6, 1.3, 0.0]]
+    assert _rho([0.0, 1.3, 1.8], people=near + far) == _rho([0.0, 1.3, 1.8], people=near)
+
+
+def test_batched_scores_match_one_by_one():
+    rng = np.random.default_rng(0)
+    drones = np.concatenate([rng.uniform(-3, 3, (20, 2)), rng.uniform(0.5, 3, (20, 1))], axis=1)
+    people = np.zeros((20, 12, 3))
+    people[..., :2] = rng.uniform(-3, 3, (20, 12, 2))
+    mask = rng.random((20, 12)) > 0.3
+    heading = rng.uniform(-3, 3, 20)
+    batch = companion_score(drones, np.zeros((20, 3)), heading, people, mask, LEFT, MetricParams())
+    for i in range(20):
+        one = companion_score(drones[i], np.zeros(3), heading[i], people[i], mask[i], LEFT, MetricParams())
+        assert one == batch[i]
+
+
+def test_accumulator_counts_episodes_time_and_separation():
+    fence = ((-5.0, -5.0, 0.3), (5.0, 5.0, 4.0))
+    acc = MetricAccumulator(1, fence, LEFT, MetricParams(settle_s=0.0))
+    human = np.zeros((1, 3))
+    none = np.zeros((1, 0, 3))
+    none_mask = np.zeros((1, 0), dtype=bool)
+    track = [0.45, 0.48, 0.55, 0.65, 0.4, 1.3, 1.3, 1.3]  # distance east of the human, at 1.8 m
+    for i, x in enumerate(track):
+        acc.update(0.1 * (i + 1), 0.1, np.array([[x, 0.0, 1.8]]), human, np.array([math.pi / 2]), none,
+                   none_mask)
+    acc.update(1.0, 0.1, np.array([[6.0, 0.0, 1.8]]), human, np.array([math.pi / 2]), none, none_mask)
+    acc.update(1.1, 0.1, np.array([[6.2, 0.0, 1.8]]), human, np.array([math.pi / 2]), none, none_mask)
+    acc.update(1.2, 0.1, np.array([[4.0, 0.0, 1.8]]), human, np.array([math.pi / 2]), none, none_mask)
+    acc.update(1.3, 0.1, np.array([[6.0, 0.0, 1.8]]), human, np.array([math.pi / 2]), none, none_mask)
+    r = acc.results()
+    assert r["floor_breaches"][0] == 2  # 0.45→0.55 is one episode (hysteresis), 0.4 a second
+    assert r["geofence_exits"][0] == 2
+    assert r["min_separation_m"][0] == pytest.approx(0.4)
+    assert r["personal_space_time_s"][0] == pytest.approx(0.4)  # four samples closer than 0.6 m
+    assert 0.0 < r["performance"][0] < 1.0
