@@ -97,7 +97,7 @@ class Supervisor:
 
     def pilot_takeover(self, mode: str, now_s: float) -> None:
         if self.state in ("FOLLOW", "HOLD"):
-            self._go("IDLE", f"pilot took over (mode {mode})", now_s)
+            self._go("IDLE", f"vehicle left guided mode (now {mode}): pilot or autopilot failsafe", now_s)
 
     # ------------------------------------------------------------------ operator
     def request(self, command: str, f: Facts) -> tuple[bool, str]:

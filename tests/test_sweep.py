@@ -1,0 +1,80 @@
+"""A small sweep: reproducible across worker counts (and on a dask cluster), every output file."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from asfm.cli.main import main
+from asfm.sim.sweep import RESULT_FIELDS, plan, run_sweep
+
+SMALL = dict(densities=(0.0, 0.1), duration_s=6.0, batch_size=2)
+
+
+def _read(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def one_worker(tmp_path_factory):
+    out = tmp_path_factory.mktemp("w1")
+    run_sweep(out, 18, workers=1, progress=False, **SMALL)
+    return out
+
+
+def test_sweep_writes_every_output_file(one_worker):
+    rows = _read(one_worker / "results.csv")
+    assert len(rows) == 18 and list(rows[0].keys()) == list(RESULT_FIELDS)
+    assert {r["method"] for r in rows} == {"asfm_pred", "asfm", "apf"}
+    assert {r["density"] for r in rows} == {"0.0", "0.1"}
+    for r in rows:
+        assert 0.0 <= float(r["performance"]) <= 1.0
+    # Paired: every method flies the same seeds at a density.
+    seeds = {m: sorted(r["seed"] for r in rows if r["method"] == m) for m in ("asfm_pred", "asfm", "apf")}
+    assert seeds["asfm_pred"] == seeds["asfm"] == seeds["apf"]
+    summary = _read(one_worker / "summary.csv")
+    assert len(summary) == 6
+    for s in summary:
+        assert float(s["ci95_low"]) <= float(s["performance_mean"]) <= float(s["ci95_high"])
+    png = (one_worker / "performance_vs_density.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+def test_same_results_for_any_worker_count_and_batch_size(one_worker, tmp_path):
+    run_sweep(tmp_path / "w2", 18, workers=2, progress=False, **SMALL)
+    assert (tmp_path / "w2" / "results.csv").read_text() == (one_worker / "results.csv").read_text()
+    run_sweep(tmp_path / "b3", 18, workers=1, progress=False, **{**SMALL, "batch_size": 3})
+    assert (tmp_path / "b3" / "results.csv").read_text() == (one_worker / "results.csv").read_text()
+
+
+def test_dask_cluster_gives_the_same_results(one_worker, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster:
+        run_sweep(tmp_path, 18, dask_address=cluster.scheduler_address, progress=False, **SMALL)
+    assert (tmp_path / "results.csv").read_text() == (one_worker / "results.csv").read_text()
+
+
+def test_plan_splits_experiments_evenly_over_methods_and_densities():
+    specs = plan(10000, batch_size=128)
+    per_cell = {}
+    for s in specs:
+        per_cell[(s.method, s.density)] = per_cell.get((s.method, s.density), 0) + len(s.seeds)
+    assert len(per_cell) == 18 and set(per_cell.values()) == {556}
+    assert max(s.density for s in specs) >= 0.35 and min(s.density for s in specs) == 0.0
+
+
+def test_cli_sweep_prints_the_summary(tmp_path, capsys):
+    rc = main(["sweep", "--experiments", "6", "--out", str(tmp_path), "--duration", "2", "--densities",
+               "0,0.1", "--workers", "1", "--quiet"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "asfm_pred" in out and "apf" in out and (tmp_path / "summary.csv").exists()
+
+
+def test_cli_sweep_rejects_bad_input(tmp_path, capsys):
+    assert main(["sweep", "--experiments", "6", "--out", str(tmp_path), "--methods", "asfm,magic"]) == 2
+    assert "magic" in capsys.readouterr().err
+    assert main(["sweep", "--out", str(tmp_path), "--scenario", "nowhere"]) == 2
