@@ -18,7 +18,7 @@ import numpy as np
 
 from .model import forces as fm
 from .model.companion import companion_point, update_heading
-from .model.guards import geofence_clamp, nearest_person, separation_floor
+from .model.guards import geofence_clamp, nearest_of, separation_floor
 from .model.params import ControllerParams
 from .model.shaping import ShapingState, limit_velocity, lowpass
 
@@ -135,9 +135,10 @@ def step(
     f_goal = fm.goal_force(r, v_model, g_now, kk, v0, rs)
     f_goal_pred = fm.goal_force(r, v_model, g_pred, kk, v0, rs)
     people, people_mask = _with_human(scene)
+    geometry = fm.pair_geometry(r[..., None, :], 0.0, people, params.person_height_m, v_model[..., None, :])
     f_people = fm.person_force_sum(
         r, v_model, people, params.drone_person, person_height=params.person_height_m,
-        mask=people_mask, still_speed=params.still_speed_mps,
+        mask=people_mask, still_speed=params.still_speed_mps, geometry=geometry,
     )
     f_obst = fm.obstacle_forces(
         r[..., None, :], params.obstacle,
@@ -154,7 +155,7 @@ def step(
     v_shaped, a_shaped = limit_velocity(state.shaping, raw, dt, sp)
 
     # Guards: safety beats smoothness.
-    dist, away = nearest_person(r, people, people_mask, params.person_height_m)
+    dist, away = nearest_of(geometry[0][..., 0, :, :], geometry[1][..., 0, :], people_mask)
     v_cmd, floor_on = separation_floor(v_shaped, dist, away, params.guards)
     v_cmd, fenced, outside = geofence_clamp(r, v_cmd, params.guards)
     overridden = floor_on | fenced | outside

@@ -16,6 +16,8 @@ forces, parameters of Table 6.1); the thesis's future-work "penalizing force" on
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .params import ControllerParams, ObstacleParams, SocialParams
@@ -116,13 +118,35 @@ def interaction_forces(
     (padding, self-pairs). Returns the per-pair forces (..., A, P, 3); sum over axis -2 for the
     total on each agent.
     """
+    n_hat, dist = pair_geometry(agent_pos, agent_height, other_pos, other_height, agent_vel)
+    return interaction_from_geometry(n_hat, dist, agent_vel, params, mask=mask, still_speed=still_speed)
+
+
+def pair_geometry(
+    agent_pos: np.ndarray, agent_height: float, other_pos: np.ndarray, other_height: float,
+    agent_vel: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(n̂_j (..., A, P, 3), r_j (..., A, P)) between bodies (:func:`segment_offset`), with the
+    coincident-body fallback direction; computed once per tick and shared with the guards."""
     offset = segment_offset(agent_pos, agent_height, other_pos, other_height)
-    n_hat, dist = _direction_with_fallback(offset, agent_vel)
+    return _direction_with_fallback(offset, agent_vel)
+
+
+def interaction_from_geometry(
+    n_hat: np.ndarray,
+    dist: np.ndarray,
+    agent_vel: np.ndarray,
+    params: SocialParams,
+    *,
+    mask: np.ndarray | None = None,
+    still_speed: float = 0.05,
+) -> np.ndarray:
+    """:func:`interaction_forces` from precomputed :func:`pair_geometry` (same equation)."""
     w = anisotropy(n_hat, agent_vel, params.lam, still_speed)
     # exp of a large positive number cannot occur for r >= 0, but clip keeps bad inputs finite.
     mag = params.A * np.exp(np.minimum((params.d - dist) / params.B, 50.0)) * w
     if mask is not None:
-        if mask.ndim == other_pos.ndim - 1:  # (..., P): broadcast over agents
+        if mask.ndim == dist.ndim - 1:  # (..., P): broadcast over agents
             mask = mask[..., None, :]
         mag = np.where(mask, mag, 0.0)
     return mag[..., None] * n_hat
@@ -137,18 +161,14 @@ def person_force_sum(
     person_height: float,
     mask: np.ndarray | None = None,
     still_speed: float = 0.05,
+    geometry: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
-    """Σ_j f_j on a point agent (a drone): agent (..., 3), people (..., P, 3) → (..., 3)."""
-    f = interaction_forces(
-        agent_pos[..., None, :],
-        agent_vel[..., None, :],
-        people_pos,
-        params,
-        agent_height=0.0,
-        other_height=person_height,
-        mask=mask,
-        still_speed=still_speed,
-    )
+    """Σ_j f_j on a point agent (a drone): agent (..., 3), people (..., P, 3) → (..., 3).
+    ``geometry``: this pair's :func:`pair_geometry` if already computed."""
+    v = agent_vel[..., None, :]
+    if geometry is None:
+        geometry = pair_geometry(agent_pos[..., None, :], 0.0, people_pos, person_height, v)
+    f = interaction_from_geometry(*geometry, v, params, mask=mask, still_speed=still_speed)
     return f.sum(axis=(-3, -2))
 
 
@@ -161,18 +181,23 @@ def cylinder_offset(pos: np.ndarray, cylinders: np.ndarray) -> tuple[np.ndarray,
     """
     p = pos[..., :, None, :]
     c = cylinders[..., None, :, :]
-    rel = p[..., :2] - c[..., :2]
-    rho = norm(rel)
-    radial = np.where((rho > _EPS)[..., None], rel / np.where(rho > _EPS, rho, 1.0)[..., None], [1.0, 0.0])
+    rx, ry = p[..., 0] - c[..., 0], p[..., 1] - c[..., 1]
+    rho = np.sqrt(rx * rx + ry * ry)
+    ok = rho > _EPS
+    inv = 1.0 / np.where(ok, rho, 1.0)
+    # Radial unit vector; +x on the axis, where no direction is defined.
+    ux, uy = np.where(ok, rx * inv, 1.0), np.where(ok, ry * inv, 0.0)
     radius, height = c[..., 2], c[..., 3]
-    near_xy = c[..., :2] + radial * np.minimum(rho, radius)[..., None]
-    near_z = np.clip(p[..., 2], 0.0, height)
-    near = np.concatenate([near_xy, near_z[..., None]], axis=-1)
-    off = p - near
-    n_hat, dist = unit(off)
-    inside = (rho < radius) & (p[..., 2] >= 0.0) & (p[..., 2] <= height)
-    radial3 = np.concatenate([radial, np.zeros_like(radial[..., :1])], axis=-1)
-    n_hat = np.where((inside | (dist <= _EPS))[..., None], radial3, n_hat)
+    dh = np.maximum(rho - radius, 0.0)  # horizontal distance beyond the wall
+    z = p[..., 2]
+    dz = z - np.clip(z, 0.0, height)  # vertical distance beyond the top (or below the floor)
+    dist = np.sqrt(dh * dh + dz * dz)
+    inside = (rho < radius) & (dz == 0.0)
+    big = dist > _EPS
+    invd = np.where(big, 1.0 / np.where(big, dist, 1.0), 0.0)
+    n_hat = np.stack(
+        [np.where(big, ux * dh * invd, ux), np.where(big, uy * dh * invd, uy), dz * invd], axis=-1
+    )
     r_o = np.where(inside, rho - radius, dist)
     return r_o, n_hat
 
@@ -194,12 +219,14 @@ def box_offset(pos: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarr
     lo, hi = boxes[..., None, :, :3], boxes[..., None, :, 3:]
     off = p - np.clip(p, lo, hi)
     n_hat, dist = unit(off)
+    inside = np.all((p >= lo) & (p <= hi), axis=-1)
+    on_or_in = inside | (dist <= _EPS)
+    if not on_or_in.any():  # the usual case: skip the penetration geometry
+        return dist, n_hat
     depth = np.concatenate([p - lo, hi - p], axis=-1)  # (..., A, K, 6)
     depth[..., 2] = np.inf  # never push through the floor
     face = np.argmin(depth, axis=-1)
-    inside = np.all((p >= lo) & (p <= hi), axis=-1)
-    n_in = _BOX_NORMALS[face]
-    n_hat = np.where((inside | (dist <= _EPS))[..., None], n_in, n_hat)
+    n_hat = np.where(on_or_in[..., None], _BOX_NORMALS[face], n_hat)
     r_o = np.where(inside, -np.take_along_axis(depth, face[..., None], axis=-1)[..., 0], dist)
     return r_o, n_hat
 
@@ -267,11 +294,13 @@ def asfm_total(
 
 def clip_speed(vel: np.ndarray, max_h: float, max_v: float) -> np.ndarray:
     """Limit horizontal speed |v_xy| ≤ max_h and vertical |v_z| ≤ max_v (m/s), separately."""
-    vh = vel[..., :2]
-    sh = norm(vh)
-    scale = np.where(sh > max_h, max_h / np.where(sh > 0, sh, 1.0), 1.0)
-    out = np.empty_like(vel)
-    out[..., :2] = vh * scale[..., None]
+    vx, vy = vel[..., 0], vel[..., 1]
+    sh = np.sqrt(vx * vx + vy * vy)
+    if math.isinf(max_h):
+        out = np.array(vel, dtype=float)
+    else:
+        scale = max_h / np.maximum(sh, max_h) if max_h > 0 else np.zeros_like(sh)
+        out = vel * scale[..., None]
     out[..., 2] = np.clip(vel[..., 2], -max_v, max_v)
     return out
 

@@ -20,14 +20,19 @@ def nearest_person(
     → (...), (..., 3); distance is +inf where no person is present."""
     off = segment_offset(drone_pos[..., None, :], 0.0, people_pos, person_height)[..., 0, :, :]
     n_hat, dist = unit(off)
+    return nearest_of(n_hat, dist, mask)
+
+
+def nearest_of(n_hat: np.ndarray, dist: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`nearest_person` from precomputed body geometry n̂ (..., P, 3), r (..., P)."""
     dist = np.where(mask, dist, np.inf)
     if dist.shape[-1] == 0:
         return np.full(dist.shape[:-1], np.inf), np.zeros(dist.shape[:-1] + (3,))
     j = np.argmin(dist, axis=-1)
     d = np.take_along_axis(dist, j[..., None], axis=-1)[..., 0]
     n = np.take_along_axis(n_hat, j[..., None, None], axis=-2)[..., 0, :]
-    # Straight above or coincident: no horizontal direction; climbing away is the safe choice.
-    n = np.where((np.sum(n * n, axis=-1) > 0.5)[..., None], n, np.array([0.0, 0.0, 1.0]))
+    # Coincident: no direction away; climbing is the safe choice.
+    n = np.where((d > 1e-9)[..., None], n, np.array([0.0, 0.0, 1.0]))
     return d, n
 
 
