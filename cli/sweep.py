@@ -16,23 +16,41 @@ def register(sub) -> None:
     )
     p.add_argument("--experiments", type=int, default=10000, help="total experiments (default 10000)")
     p.add_argument("--out", required=True, help="output folder (created)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                   help="local worker processes (default: CPU count); results do not depend on it")
-    p.add_argument("--dask", metavar="ADDRESS", default=None,
-                   help="run the batches on a dask.distributed scheduler (needs the 'dask' extra)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="local worker processes (default: CPU count); results do not depend on it",
+    )
+    p.add_argument(
+        "--dask",
+        metavar="ADDRESS",
+        default=None,
+        help="run the batches on a dask.distributed scheduler (needs the 'dask' extra)",
+    )
     p.add_argument("--seed", type=int, default=0, help="sweep seed (default 0)")
-    p.add_argument("--duration", type=float, default=None, help="simulated seconds per experiment (default: "
-                   "the scenario's, 60 s)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="simulated seconds per experiment (default: the scenario's, 60 s)",
+    )
     p.add_argument("--dt", type=float, default=0.05, help="simulation step [s] (default 0.05)")
-    p.add_argument("--densities", default=None,
-                   help="comma-separated pedestrian densities [1/m²] (default 0,0.07,0.14,0.21,0.28,0.35)")
+    p.add_argument(
+        "--densities",
+        default=None,
+        help="comma-separated pedestrian densities [1/m²] (default 0,0.07,0.14,0.21,0.28,0.35)",
+    )
     p.add_argument("--methods", default=None, help="comma-separated subset of asfm_pred,asfm,apf")
     p.add_argument("--scenario", default="sweep", help="scenario name or TOML file (default: sweep)")
     p.add_argument("--batch-size", type=int, default=128, help="experiments per batch (default 128)")
-    p.add_argument("--tune", action="store_true",
-                   help="instead of sweeping, run the tuning procedure for ASFM and APF (tuning seeds) and "
-                   "write tuning.csv")
-    p.add_argument("--candidates", type=int, default=16, help="--tune: candidates per method (default 16)")
+    p.add_argument(
+        "--tune",
+        action="store_true",
+        help="instead of sweeping, run the tuning procedure for ASFM and APF (tuning seeds) and "
+        "write tuning.csv",
+    )
+    p.add_argument("--candidates", type=int, default=24, help="--tune: candidates per method (default 24)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
@@ -78,8 +96,15 @@ def _run(args) -> int:
     if args.tune:
         return _tune(args, sw, scenario)
     try:
-        summary = sw.run_sweep(args.out, args.experiments, workers=args.workers, dask_address=args.dask,
-                               seed=args.seed, progress=not args.quiet, **kw)
+        summary = sw.run_sweep(
+            args.out,
+            args.experiments,
+            workers=args.workers,
+            dask_address=args.dask,
+            seed=args.seed,
+            progress=not args.quiet,
+            **kw,
+        )
     except (ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from exc
     print(sw.format_summary(summary))
@@ -93,13 +118,20 @@ def _tune(args, sw, scenario) -> int:
     os.makedirs(args.out, exist_ok=True)
     rows = []
     for method in ("asfm_pred", "apf"):
-        best, scored = sw.tune(method, candidates=args.candidates, seed=args.seed, workers=args.workers,
-                               scenario=scenario)
+        best, scored = sw.tune(
+            method, candidates=args.candidates, seed=args.seed, workers=args.workers, scenario=scenario
+        )
         print(f"{method}: best " + " ".join(f"{k}={v:.4g}" for k, v in best.items()))
         for i, (score, pt) in enumerate(scored):
-            rows.append({"method": method, "candidate": i, "score": score,
-                         "params": " ".join(f"{k}={v:.6g}" for k, v in pt.items()),
-                         "chosen": pt is best})
+            rows.append(
+                {
+                    "method": method,
+                    "candidate": i,
+                    "score": score,
+                    "params": " ".join(f"{k}={v:.6g}" for k, v in pt.items()),
+                    "chosen": pt is best,
+                }
+            )
     path = os.path.join(args.out, "tuning.csv")
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))

@@ -121,9 +121,9 @@ def step(
 
     # Predicted companion point: the forecast human position at the horizon, heading from the
     # forecast's own displacement there (held heading if the forecast stands still).
-    steps = max(params.prediction_steps, 1)
+    k = max(int(round(params.prediction_horizon_s / predictor.dt_s)), 1) - 1  # horizon index
+    steps = max(params.prediction_steps, k + 1)  # forecast at least as far as the horizon
     pred = predictor.predict(scene.human_history, steps)
-    k = int(np.clip(round(params.prediction_horizon_s / predictor.dt_s), 1, steps)) - 1
     prev_pt = pred[..., k - 1, :] if k > 0 else scene.human_history[..., -1, :]
     pred_vel = (pred[..., k, :] - prev_pt) / predictor.dt_s
     heading_pred = update_heading(pred_vel, heading, cp.heading_deadband_mps)

@@ -22,7 +22,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-_CHUNK = re.compile(r"^[A-Za-z0-9_-]+$")
+_CHUNK = re.compile(r"^[A-Za-z0-9_-]+\Z")  # \Z: "$" would let a trailing newline through
 
 ROOT = "asfm"
 

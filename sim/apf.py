@@ -56,8 +56,9 @@ def attraction(pos: np.ndarray, goal: np.ndarray, xi: float, saturation_m: float
     return xi * np.minimum(dist, saturation_m)[..., None] * e
 
 
-def repulsion(rho: np.ndarray, n_hat: np.ndarray, mask: np.ndarray | None, eta: float, rho0: float,
-              rho_min: float) -> np.ndarray:
+def repulsion(
+    rho: np.ndarray, n_hat: np.ndarray, mask: np.ndarray | None, eta: float, rho0: float, rho_min: float
+) -> np.ndarray:
     """Σ_j η (1/ρ_j − 1/ρ₀)(1/ρ_j²) n̂_j over ρ_j < ρ₀ (ρ floored at ``rho_min``).
     rho (..., J), n_hat (..., J, 3), mask (..., J) → (..., 3)."""
     r = np.maximum(rho, rho_min)
@@ -83,7 +84,9 @@ def step(
     pred = predictor.predict(scene.human_history, steps)
     k = int(np.clip(round(params.prediction_horizon_s / predictor.dt_s), 1, steps)) - 1
     prev_pt = pred[..., k - 1, :] if k > 0 else scene.human_history[..., -1, :]
-    heading_pred = update_heading((pred[..., k, :] - prev_pt) / predictor.dt_s, heading, cp.heading_deadband_mps)
+    heading_pred = update_heading(
+        (pred[..., k, :] - prev_pt) / predictor.dt_s, heading, cp.heading_deadband_mps
+    )
     g_pred = companion_point(pred[..., k, :], heading_pred, cp)
 
     r = scene.drone_pos
@@ -94,12 +97,16 @@ def step(
     n_p, rho_p = fm.unit(off)
     v_people = repulsion(rho_p, n_p, people_mask, apf.eta, apf.rho0_m, apf.rho_min_m)
     v_obst = np.zeros_like(r)
-    for geom, mask, fn in ((scene.cylinders, scene.cylinders_mask, fm.cylinder_offset),
-                           (scene.boxes, scene.boxes_mask, fm.box_offset)):
+    for geom, mask, fn in (
+        (scene.cylinders, scene.cylinders_mask, fm.cylinder_offset),
+        (scene.boxes, scene.boxes_mask, fm.box_offset),
+    ):
         if geom.shape[-2] == 0:
             continue
         rho_o, n_o = fn(r[..., None, :], geom)
-        v_obst = v_obst + repulsion(rho_o[..., 0, :], n_o[..., 0, :, :], mask, apf.eta, apf.rho0_m, apf.rho_min_m)
+        v_obst = v_obst + repulsion(
+            rho_o[..., 0, :], n_o[..., 0, :, :], mask, apf.eta, apf.rho0_m, apf.rho_min_m
+        )
     total = (1.0 - apf.pred_weight) * a_now + apf.pred_weight * a_pred + v_people + v_obst
 
     sp = params.shaping
@@ -118,15 +125,28 @@ def step(
         hi = np.asarray(params.guards.fence_max)
         outside = np.any((r < lo) | (r > hi), axis=-1)
     overridden = floor_on | fenced
-    new_vel = np.where(overridden[..., None], fm.clip_speed(v_cmd, sp.max_speed_h_mps, sp.max_speed_v_mps),
-                       v_shaped)
+    new_vel = np.where(
+        overridden[..., None], fm.clip_speed(v_cmd, sp.max_speed_h_mps, sp.max_speed_v_mps), v_shaped
+    )
     new_acc = np.where(overridden[..., None], 0.0, a_shaped)
     to_human = scene.human_pos[..., :2] - r[..., :2]
     out = StepOutput(
-        velocity=v_cmd, yaw=np.arctan2(to_human[..., 1], to_human[..., 0]), raw_velocity=raw,
-        f_goal=a_now, f_goal_pred=a_pred, f_people=v_people, f_obstacles=v_obst,
-        f_height=np.zeros_like(r), f_total=total, f_filtered=f_lp,
-        prediction=pred, companion=g_now, companion_pred=g_pred, nearest_person_m=dist,
-        floor_active=floor_on, fence_clamped=fenced, fence_outside=outside,
+        velocity=v_cmd,
+        yaw=np.arctan2(to_human[..., 1], to_human[..., 0]),
+        raw_velocity=raw,
+        f_goal=a_now,
+        f_goal_pred=a_pred,
+        f_people=v_people,
+        f_obstacles=v_obst,
+        f_height=np.zeros_like(r),
+        f_total=total,
+        f_filtered=f_lp,
+        prediction=pred,
+        companion=g_now,
+        companion_pred=g_pred,
+        nearest_person_m=dist,
+        floor_active=floor_on,
+        fence_clamped=fenced,
+        fence_outside=outside,
     )
     return out, ControllerState(ShapingState(force_lp=f_lp, vel=new_vel, acc=new_acc), heading)

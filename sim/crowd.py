@@ -22,8 +22,8 @@ k·v0 ≈ 6 m/s²), i.e. beyond r_c = d + B·ln(A / 0.05): 1.96 m for the Zanlun
 set, 2.56 m for the drone–person set, 1.41 m for the walkers' obstacles. Each agent keeps a
 neighbour list (a Verlet list) of its ``max_neighbours`` nearest others within r_c +
 ``skin_m``, rebuilt every ``rebuild_interval_s``; the skin covers 2.5 m/s of relative motion
-in between. Every step, only listed pairs closer than r_c are evaluated, in one flat batch. The search is a dense
-distance matrix for small crowds (cheap: 3 flops per pair, no transcendental) and a
+in between. Every step, only listed pairs closer than r_c are evaluated, in one flat batch.
+The search is a dense distance matrix for small crowds (cheap: 3 flops per pair, no transcendental) and a
 ``scipy.spatial.cKDTree`` per experiment above ``kdtree_above`` agents; both give the same
 canonical list (ascending agent index), so the choice never changes a result.
 """
@@ -204,29 +204,37 @@ def crowd_accel(
         nb_flat = (nb_idx + (np.arange(E) * A)[:, None, None]).reshape(E * A, K)
         dx = np.take(X, nb_flat) - X[:, None]
         dy = np.take(Y, nb_flat) - Y[:, None]
-        near = nb_valid.reshape(E * A, K) & (dx * dx + dy * dy < params.person_cutoff_m ** 2)
+        near = nb_valid.reshape(E * A, K) & (dx * dx + dy * dy < params.person_cutoff_m**2)
         near &= mask.reshape(E * A, 1)
         nz = np.flatnonzero(near)
         if nz.size:
             agent = nz // K
             other = np.take(nb_flat, nz)
             f = fm.interaction_forces(
-                np.take(P, agent, axis=0)[:, None, :], np.take(V, agent, axis=0)[:, None, :],
-                np.take(P, other, axis=0)[:, None, :], params.person,
-                agent_height=h, other_height=h, still_speed=params.still_speed_mps,
+                np.take(P, agent, axis=0)[:, None, :],
+                np.take(V, agent, axis=0)[:, None, :],
+                np.take(P, other, axis=0)[:, None, :],
+                params.person,
+                agent_height=h,
+                other_height=h,
+                still_speed=params.still_speed_mps,
             )[:, 0, 0, :]
             acc = _scatter_add(acc, agent, f)
     if drone_pos is not None:
         dxy = pos[..., :2] - drone_pos[:, None, :2]
-        near = (dxy[..., 0] ** 2 + dxy[..., 1] ** 2 < params.drone_cutoff_m ** 2) & mask
+        near = (dxy[..., 0] ** 2 + dxy[..., 1] ** 2 < params.drone_cutoff_m**2) & mask
         if drone_mask is not None:
             near &= drone_mask[:, None]
         nz = np.flatnonzero(near)
         if nz.size:
             f = fm.interaction_forces(
-                np.take(P, nz, axis=0)[:, None, :], np.take(V, nz, axis=0)[:, None, :],
-                np.take(drone_pos, nz // A, axis=0)[:, None, :], params.drone,
-                agent_height=h, other_height=0.0, still_speed=params.still_speed_mps,
+                np.take(P, nz, axis=0)[:, None, :],
+                np.take(V, nz, axis=0)[:, None, :],
+                np.take(drone_pos, nz // A, axis=0)[:, None, :],
+                params.drone,
+                agent_height=h,
+                other_height=0.0,
+                still_speed=params.still_speed_mps,
             )[:, 0, 0, :]
             acc = _scatter_add(acc, nz, f)
     near = np.zeros((E, A), dtype=bool)
@@ -250,7 +258,8 @@ def crowd_accel(
     if nz.size:
         e_i = nz // A
         f = fm.obstacle_forces(
-            np.take(P, nz, axis=0)[:, None, :], params.obstacle,
+            np.take(P, nz, axis=0)[:, None, :],
+            params.obstacle,
             cylinders=None if cylinders is None else cylinders[e_i],
             cylinders_mask=None if cylinders_mask is None else cylinders_mask[e_i],
             boxes=None if boxes is None else boxes[e_i],
@@ -269,8 +278,15 @@ class Crowd:
     conventionally the accompanied human (the world's choice; the physics treats all alike).
     """
 
-    def __init__(self, pos: np.ndarray, vel: np.ndarray, goal: np.ndarray, v0: np.ndarray,
-                 mask: np.ndarray, params: CrowdParams | None = None) -> None:
+    def __init__(
+        self,
+        pos: np.ndarray,
+        vel: np.ndarray,
+        goal: np.ndarray,
+        v0: np.ndarray,
+        mask: np.ndarray,
+        params: CrowdParams | None = None,
+    ) -> None:
         self.params = params or CrowdParams()
         self.pos = np.array(pos, dtype=float)
         self.vel = np.array(vel, dtype=float)
@@ -278,8 +294,12 @@ class Crowd:
         self.v0 = np.array(v0, dtype=float)
         self.mask = np.array(mask, dtype=bool)
         E, A = self.mask.shape
-        for name, arr, shape in (("pos", self.pos, (E, A, 3)), ("vel", self.vel, (E, A, 3)),
-                                 ("goal", self.goal, (E, A, 3)), ("v0", self.v0, (E, A))):
+        for name, arr, shape in (
+            ("pos", self.pos, (E, A, 3)),
+            ("vel", self.vel, (E, A, 3)),
+            ("goal", self.goal, (E, A, 3)),
+            ("v0", self.v0, (E, A)),
+        ):
             if arr.shape != shape:
                 raise ValueError(f"Crowd {name} must have shape {shape}, got {arr.shape}")
         self._since_rebuild_s = np.inf
@@ -295,8 +315,9 @@ class Crowd:
             self.nb_idx, self.nb_valid = find_neighbours(self.pos[..., :2], self.mask, p)
             self._since_rebuild_s = 0.0
             self.rebuilds += 1
-        acc = crowd_accel(self.pos, self.vel, self.goal, self.v0, self.mask, self.nb_idx, self.nb_valid,
-                          p, **env)
+        acc = crowd_accel(
+            self.pos, self.vel, self.goal, self.v0, self.mask, self.nb_idx, self.nb_valid, p, **env
+        )
         pos, vel = fm.integrate(self.pos, self.vel, acc, dt, p.max_speed_mps, 0.0)
         self.pos = np.where(self.mask[..., None], pos, self.pos)
         self.vel = np.where(self.mask[..., None], vel, 0.0)

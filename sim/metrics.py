@@ -93,8 +93,12 @@ def companion_score(
     bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
     z = drone_pos[..., 2]
     band = (z >= params.band_min_m) & (z <= params.band_max_m)
-    in_b = ((d_h >= params.companion_inner_m) & (d_h <= params.companion_outer_m)
-            & (np.abs(bearing) <= params.companion_half_angle_rad) & band[..., None])
+    in_b = (
+        (d_h >= params.companion_inner_m)
+        & (d_h <= params.companion_outer_m)
+        & (np.abs(bearing) <= params.companion_half_angle_rad)
+        & band[..., None]
+    )
     in_a = d_h <= params.social_radius_m
     in_c = d_h < params.personal_radius_m
     P = people_pos.shape[-2]
@@ -109,7 +113,7 @@ def companion_score(
         else:
             near, near_ok = people_pos[..., :2], people_mask
         dp = q[..., :, None, :] - near[..., None, :, :]  # (..., M, k, 2)
-        inside = (dp[..., 0] ** 2 + dp[..., 1] ** 2 < params.personal_radius_m ** 2) & near_ok[..., None, :]
+        inside = (dp[..., 0] ** 2 + dp[..., 1] ** 2 < params.personal_radius_m**2) & near_ok[..., None, :]
         in_c = in_c | inside.any(axis=-1)
     score = (in_b & ~in_c).astype(float) + 0.5 * (in_a & ~in_b & ~in_c)
     return score.mean(axis=-1)
@@ -118,8 +122,13 @@ def companion_score(
 class MetricAccumulator:
     """Running per-experiment figures over a run; :meth:`update` after every world step."""
 
-    def __init__(self, experiments: int, fence: tuple, companion_angle_rad: float,
-                 params: MetricParams = MetricParams()) -> None:
+    def __init__(
+        self,
+        experiments: int,
+        fence: tuple,
+        companion_angle_rad: float,
+        params: MetricParams = MetricParams(),
+    ) -> None:
         self.p = params
         self.angle = companion_angle_rad
         self.lo = np.asarray(fence[0], dtype=float)
@@ -135,12 +144,21 @@ class MetricAccumulator:
         self._in_breach = np.zeros(E, dtype=bool)
         self._outside = np.zeros(E, dtype=bool)
 
-    def update(self, t: float, dt: float, drone_pos: np.ndarray, human_pos: np.ndarray, heading: np.ndarray,
-               people_pos: np.ndarray, people_mask: np.ndarray) -> None:
+    def update(
+        self,
+        t: float,
+        dt: float,
+        drone_pos: np.ndarray,
+        human_pos: np.ndarray,
+        heading: np.ndarray,
+        people_pos: np.ndarray,
+        people_mask: np.ndarray,
+    ) -> None:
         p = self.p
         if t >= p.settle_s - 1e-9:
-            self.rho_sum += companion_score(drone_pos, human_pos, heading, people_pos, people_mask,
-                                            self.angle, p, self.samples)
+            self.rho_sum += companion_score(
+                drone_pos, human_pos, heading, people_pos, people_mask, self.angle, p, self.samples
+            )
             self.rho_n += 1
         everyone = np.concatenate([human_pos[:, None, :], people_pos], axis=1)
         mask = np.concatenate([np.ones((human_pos.shape[0], 1), dtype=bool), people_mask], axis=1)
@@ -148,7 +166,7 @@ class MetricAccumulator:
         self.min_sep = np.minimum(self.min_sep, dist)
         dxy = everyone[..., :2] - drone_pos[:, None, :2]
         d2 = np.where(mask, dxy[..., 0] ** 2 + dxy[..., 1] ** 2, np.inf)
-        self.ps_time += dt * (d2.min(axis=-1) < p.personal_radius_m ** 2)
+        self.ps_time += dt * (d2.min(axis=-1) < p.personal_radius_m**2)
         # An episode starts below the floor and ends only above floor + hysteresis, so a drone
         # hovering at the floor is one breach, not one per tick of jitter.
         start = (dist < p.separation_floor_m) & ~self._in_breach

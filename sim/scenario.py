@@ -161,7 +161,9 @@ def _validate(s: Scenario) -> None:
     if s.random_waypoints < 0:
         raise ScenarioError("human.random_waypoints must be >= 0")
     if s.random_waypoints == 0 and not s.waypoints:
-        raise ScenarioError("human.waypoints is empty and human.random_waypoints is 0: the human has no route")
+        raise ScenarioError(
+            "human.waypoints is empty and human.random_waypoints is 0: the human has no route"
+        )
     for i, (x, y) in enumerate(s.waypoints):
         if not (s.x_bounds[0] <= x <= s.x_bounds[1] and s.y_bounds[0] <= y <= s.y_bounds[1]):
             raise ScenarioError(f"human.waypoints[{i}] = [{x}, {y}] lies outside the area")
@@ -321,7 +323,8 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
         res = _scenario_dir() / f"{path_or_name}.toml"
         if not res.is_file():
             raise ScenarioError(
-                f"unknown scenario {str(path_or_name)!r}: not a file and not one of {', '.join(shipped_scenarios())}"
+                f"unknown scenario {str(path_or_name)!r}: not a file and not one of "
+                f"{', '.join(shipped_scenarios())}"
             )
         text, source = res.read_text(encoding="utf-8"), f"asfm.sim/scenarios/{path_or_name}.toml"
     try:

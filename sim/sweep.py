@@ -34,20 +34,37 @@ from .world import METHODS, World, default_predictor
 
 DEFAULT_DENSITIES = (0.0, 0.07, 0.14, 0.21, 0.28, 0.35)
 TUNING_SEED_BASE = 7_000_000_000
-RESULT_FIELDS = ("method", "pedestrians", "density", "seed", "performance", "min_separation_m",
-                 "personal_space_time_s", "floor_breaches", "geofence_exits")
+RESULT_FIELDS = (
+    "method",
+    "pedestrians",
+    "density",
+    "seed",
+    "performance",
+    "min_separation_m",
+    "personal_space_time_s",
+    "floor_breaches",
+    "geofence_exits",
+)
 
 # Chosen by `tune` (bench/RESULTS.md, "## Sweep"): same procedure and budget for both methods.
 TUNED_ASFM = dict(alpha=0.4, beta=0.6, gamma=1.0, delta=1.0, k_h=2.0, c_h=1.0)
 TUNED_APF = dict(xi=1.5, eta=0.3, rho0_m=1.5)
 
 
-def asfm_params(alpha: float, beta: float, gamma: float, delta: float, k_h: float, c_h: float,
-                base: ControllerParams | None = None) -> ControllerParams:
+def asfm_params(
+    alpha: float,
+    beta: float,
+    gamma: float,
+    delta: float,
+    k_h: float,
+    c_h: float,
+    base: ControllerParams | None = None,
+) -> ControllerParams:
     """Controller parameters with the ASFM weights and height gains replaced."""
     base = base or ControllerParams()
-    return dataclasses.replace(base, alpha=alpha, beta=beta, gamma=gamma, delta=delta,
-                               height=HeightParams(k_h=k_h, c_h=c_h))
+    return dataclasses.replace(
+        base, alpha=alpha, beta=beta, gamma=gamma, delta=delta, height=HeightParams(k_h=k_h, c_h=c_h)
+    )
 
 
 @dataclass(frozen=True)
@@ -78,28 +95,58 @@ def _predictor():
 def run_batch(spec: BatchSpec, predictor=None) -> list[dict]:
     """Fly one batch and return one result row (dict of RESULT_FIELDS) per experiment."""
     scn = spec.scenario.with_density(spec.density)
-    world = World(scn, experiments=len(spec.seeds), seeds=spec.seeds, dt_s=spec.dt_s, method=spec.method,
-                  controller_params=spec.controller, apf_params=spec.apf,
-                  predictor=predictor if predictor is not None else _predictor())
+    world = World(
+        scn,
+        experiments=len(spec.seeds),
+        seeds=spec.seeds,
+        dt_s=spec.dt_s,
+        method=spec.method,
+        controller_params=spec.controller,
+        apf_params=spec.apf,
+        predictor=predictor if predictor is not None else _predictor(),
+    )
     acc = MetricAccumulator(world.E, scn.fence, world.params.companion.angle_rad, spec.metric)
     for _ in range(int(round(spec.duration_s / spec.dt_s))):
         world.step()
-        acc.update(world.t, spec.dt_s, world.drone_pos, world.human_pos, world.human_heading,
-                   world.ped_pos, world.ped_mask)
+        acc.update(
+            world.t,
+            spec.dt_s,
+            world.drone_pos,
+            world.human_pos,
+            world.human_heading,
+            world.ped_pos,
+            world.ped_mask,
+        )
     res = acc.results()
     return [
-        {"method": spec.method, "pedestrians": scn.pedestrians, "density": spec.density, "seed": int(s),
-         "performance": float(res["performance"][i]), "min_separation_m": float(res["min_separation_m"][i]),
-         "personal_space_time_s": float(res["personal_space_time_s"][i]),
-         "floor_breaches": int(res["floor_breaches"][i]), "geofence_exits": int(res["geofence_exits"][i])}
+        {
+            "method": spec.method,
+            "pedestrians": scn.pedestrians,
+            "density": spec.density,
+            "seed": int(s),
+            "performance": float(res["performance"][i]),
+            "min_separation_m": float(res["min_separation_m"][i]),
+            "personal_space_time_s": float(res["personal_space_time_s"][i]),
+            "floor_breaches": int(res["floor_breaches"][i]),
+            "geofence_exits": int(res["geofence_exits"][i]),
+        }
         for i, s in enumerate(spec.seeds)
     ]
 
 
-def plan(experiments: int, *, seed: int = 0, densities: Sequence[float] = DEFAULT_DENSITIES,
-         methods: Sequence[str] = METHODS, scenario: Scenario | str = "sweep", duration_s: float | None = None,
-         dt_s: float = 0.05, batch_size: int = 128, controller: ControllerParams | None = None,
-         apf: ApfParams | None = None) -> list[BatchSpec]:
+def plan(
+    experiments: int,
+    *,
+    seed: int = 0,
+    densities: Sequence[float] = DEFAULT_DENSITIES,
+    methods: Sequence[str] = METHODS,
+    scenario: Scenario | str = "sweep",
+    duration_s: float | None = None,
+    dt_s: float = 0.05,
+    batch_size: int = 128,
+    controller: ControllerParams | None = None,
+    apf: ApfParams | None = None,
+) -> list[BatchSpec]:
     """The batches of a sweep of about ``experiments`` experiments: ⌈experiments / (methods ·
     densities)⌉ seeds per density, shared by every method."""
     if experiments < 1:
@@ -119,8 +166,9 @@ def plan(experiments: int, *, seed: int = 0, densities: Sequence[float] = DEFAUL
         seeds = [seed * 1_000_000_000 + d_i * 1_000_000 + i for i in range(per)]
         for m in methods:
             for b in range(0, per, batch_size):
-                specs.append(BatchSpec(m, float(dens), tuple(seeds[b:b + batch_size]), scn, dur, dt_s,
-                                       ctrl, apf))
+                specs.append(
+                    BatchSpec(m, float(dens), tuple(seeds[b : b + batch_size]), scn, dur, dt_s, ctrl, apf)
+                )
     return specs
 
 
@@ -147,8 +195,9 @@ def _init_worker() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
-def execute(specs: list[BatchSpec], *, workers: int = 1, dask_address: str | None = None,
-            progress: bool = True) -> list[dict]:
+def execute(
+    specs: list[BatchSpec], *, workers: int = 1, dask_address: str | None = None, progress: bool = True
+) -> list[dict]:
     """Run every batch (in this process, a process pool, or on a dask cluster) and return the
     rows sorted by (method, density, seed) — the same rows whatever the execution."""
     total = sum(len(s.seeds) for s in specs)
@@ -174,7 +223,9 @@ def execute(specs: list[BatchSpec], *, workers: int = 1, dask_address: str | Non
         import multiprocessing as mp
 
         # Longest batches first keeps both cores busy to the end.
-        order = sorted(specs, key=lambda s: -(s.scenario.with_density(s.density).pedestrians + 10) * len(s.seeds))
+        order = sorted(
+            specs, key=lambda s: -(s.scenario.with_density(s.density).pedestrians + 10) * len(s.seeds)
+        )
         with mp.get_context("fork").Pool(workers, initializer=_init_worker) as pool:
             for part in pool.imap_unordered(run_batch, order, chunksize=1):
                 rows.extend(part)
@@ -197,15 +248,22 @@ def summarize(rows: Iterable[dict]) -> list[dict]:
         n = perf.size
         mean = float(perf.mean())
         half = float(1.96 * perf.std(ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
-        out.append({
-            "method": m, "density": d, "pedestrians": rs[0]["pedestrians"], "n": n,
-            "performance_mean": mean, "ci95_low": mean - half, "ci95_high": mean + half,
-            "min_separation_m_mean": float(np.mean([r["min_separation_m"] for r in rs])),
-            "min_separation_m_min": float(np.min([r["min_separation_m"] for r in rs])),
-            "personal_space_time_s_mean": float(np.mean([r["personal_space_time_s"] for r in rs])),
-            "floor_breaches_total": int(sum(r["floor_breaches"] for r in rs)),
-            "geofence_exits_total": int(sum(r["geofence_exits"] for r in rs)),
-        })
+        out.append(
+            {
+                "method": m,
+                "density": d,
+                "pedestrians": rs[0]["pedestrians"],
+                "n": n,
+                "performance_mean": mean,
+                "ci95_low": mean - half,
+                "ci95_high": mean + half,
+                "min_separation_m_mean": float(np.mean([r["min_separation_m"] for r in rs])),
+                "min_separation_m_min": float(np.min([r["min_separation_m"] for r in rs])),
+                "personal_space_time_s_mean": float(np.mean([r["personal_space_time_s"] for r in rs])),
+                "floor_breaches_total": int(sum(r["floor_breaches"] for r in rs)),
+                "geofence_exits_total": int(sum(r["geofence_exits"] for r in rs)),
+            }
+        )
     return out
 
 
@@ -233,7 +291,9 @@ def plot(summary: list[dict], path: Path, title: str = "") -> None:
             continue
         x = [r["density"] for r in s]
         ax.plot(x, [r["performance_mean"] for r in s], marker="o", color=colors[m], label=labels[m])
-        ax.fill_between(x, [r["ci95_low"] for r in s], [r["ci95_high"] for r in s], color=colors[m], alpha=0.2)
+        ax.fill_between(
+            x, [r["ci95_low"] for r in s], [r["ci95_high"] for r in s], color=colors[m], alpha=0.2
+        )
     ax.set_xlabel("pedestrian density [pedestrians/m²]")
     ax.set_ylabel("companion performance ρ (mean, 95 % interval)")
     ax.set_ylim(0, 1)
@@ -247,8 +307,10 @@ def plot(summary: list[dict], path: Path, title: str = "") -> None:
 
 
 def format_summary(summary: list[dict]) -> str:
-    head = f"{'method':<10} {'density':>7} {'peds':>4} {'n':>5} {'perf':>6} {'95% interval':>15} " \
-           f"{'minsep':>6} {'PS s':>5} {'breach':>6} {'exits':>5}"
+    head = (
+        f"{'method':<10} {'density':>7} {'peds':>4} {'n':>5} {'perf':>6} {'95% interval':>15} "
+        f"{'minsep':>6} {'PS s':>5} {'breach':>6} {'exits':>5}"
+    )
     lines = [head, "-" * len(head)]
     for r in summary:
         lines.append(
@@ -260,8 +322,16 @@ def format_summary(summary: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def run_sweep(out_dir: str | Path, experiments: int, *, workers: int = 1, dask_address: str | None = None,
-              seed: int = 0, progress: bool = True, **plan_kw) -> list[dict]:
+def run_sweep(
+    out_dir: str | Path,
+    experiments: int,
+    *,
+    workers: int = 1,
+    dask_address: str | None = None,
+    seed: int = 0,
+    progress: bool = True,
+    **plan_kw,
+) -> list[dict]:
     """Plan, execute and write ``results.csv``, ``summary.csv``, ``performance_vs_density.png``
     into ``out_dir`` (created). Returns the summary rows."""
     out = Path(out_dir)
@@ -272,9 +342,12 @@ def run_sweep(out_dir: str | Path, experiments: int, *, workers: int = 1, dask_a
     summary = summarize(rows)
     _write_csv(out / "summary.csv", summary, list(summary[0].keys()))
     scn = specs[0].scenario
-    plot(summary, out / "performance_vs_density.png",
-         f"{len(rows)} experiments, {specs[0].duration_s:g} s each, scenario '{scn.name}' "
-         f"({scn.area_m2:g} m²)")
+    plot(
+        summary,
+        out / "performance_vs_density.png",
+        f"{len(rows)} experiments, {specs[0].duration_s:g} s each, scenario '{scn.name}' "
+        f"({scn.area_m2:g} m²)",
+    )
     return summary
 
 
@@ -286,19 +359,31 @@ def _log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
 
 
 ASFM_SPACE: dict[str, tuple[float, float]] = {
-    "alpha": (0.1, 1.0), "beta": (0.3, 1.5), "gamma": (0.3, 6.0), "delta": (0.3, 6.0),
-    "k_h": (0.5, 4.0), "c_h": (0.5, 3.0),
+    "alpha": (0.1, 1.0),
+    "beta": (0.3, 1.5),
+    "gamma": (0.3, 12.0),
+    "delta": (0.3, 12.0),
+    "k_h": (0.5, 4.0),
+    "c_h": (0.5, 3.0),
 }
-APF_SPACE: dict[str, tuple[float, float]] = {"xi": (0.5, 4.0), "eta": (0.05, 2.0), "rho0_m": (0.6, 3.0)}
+APF_SPACE: dict[str, tuple[float, float]] = {"xi": (0.25, 4.0), "eta": (0.05, 4.0), "rho0_m": (0.6, 4.0)}
 
 
 BREACH_PENALTY = 0.05
 
 
-def tune(method: str, *, candidates: int = 24, experiments: int = 48, duration_s: float = 30.0,
-         densities: Sequence[float] = (0.07, 0.21, 0.35), seed: int = 0, workers: int = 1,
-         scenario: Scenario | str = "sweep",
-         log: Callable[[str], None] = print) -> tuple[dict[str, float], list[tuple[float, dict]]]:
+def tune(
+    method: str,
+    *,
+    candidates: int = 24,
+    experiments: int = 48,
+    duration_s: float = 30.0,
+    densities: Sequence[float] = (0.07, 0.21, 0.35),
+    seed: int = 0,
+    workers: int = 1,
+    scenario: Scenario | str = "sweep",
+    log: Callable[[str], None] = print,
+) -> tuple[dict[str, float], list[tuple[float, dict]]]:
     """Random search, the same for both methods: the default point plus ``candidates − 1``
     log-uniform draws in the method's box (ASFM_SPACE / APF_SPACE), each scored by the mean
     performance over ``experiments`` tuning-seed experiments of ``duration_s`` split over
@@ -319,13 +404,30 @@ def tune(method: str, *, candidates: int = 24, experiments: int = 48, duration_s
         for d_i, dens in enumerate(densities):
             seeds = tuple(TUNING_SEED_BASE + seed * 1_000_000 + d_i * 1000 + j for j in range(per))
             if method == "asfm_pred":
-                specs.append(BatchSpec(method, float(dens), seeds, scn, duration_s, controller=asfm_params(**pt)))
+                specs.append(
+                    BatchSpec(method, float(dens), seeds, scn, duration_s, controller=asfm_params(**pt))
+                )
             else:
-                specs.append(BatchSpec(method, float(dens), seeds, scn, duration_s,
-                                       controller=asfm_params(**TUNED_ASFM), apf=ApfParams(**pt)))
+                specs.append(
+                    BatchSpec(
+                        method,
+                        float(dens),
+                        seeds,
+                        scn,
+                        duration_s,
+                        controller=asfm_params(**TUNED_ASFM),
+                        apf=ApfParams(**pt),
+                    )
+                )
         rows = execute(specs, workers=workers, progress=False)
-        score = float(np.mean([r["performance"] - BREACH_PENALTY * (r["floor_breaches"] + r["geofence_exits"])
-                               for r in rows]))
+        score = float(
+            np.mean(
+                [
+                    r["performance"] - BREACH_PENALTY * (r["floor_breaches"] + r["geofence_exits"])
+                    for r in rows
+                ]
+            )
+        )
         scored.append((score, pt))
         log(f"{method} candidate {i:2d} score {score:.4f} " + " ".join(f"{k}={v:.3g}" for k, v in pt.items()))
     best = max(scored, key=lambda sp: sp[0])[1]

@@ -64,8 +64,11 @@ class ConstantVelocityPredictor:
 
     def predict(self, history: np.ndarray, steps: int = 10) -> np.ndarray:
         h = np.asarray(history, dtype=float)
-        v = (h[..., -1, :] - h[..., -3, :]) / (2.0 * self.dt_s) if h.shape[-2] >= 3 else \
-            (h[..., -1, :] - h[..., -2, :]) / self.dt_s
+        v = (
+            (h[..., -1, :] - h[..., -3, :]) / (2.0 * self.dt_s)
+            if h.shape[-2] >= 3
+            else (h[..., -1, :] - h[..., -2, :]) / self.dt_s
+        )
         k = np.arange(1, steps + 1, dtype=float)[:, None] * self.dt_s
         return h[..., -1:, :] + v[..., None, :] * k
 
@@ -119,13 +122,23 @@ def _blocked(xy: np.ndarray, scenario: Scenario, clearance: float, person_height
     for b in scenario.boxes:
         if b.min[2] >= person_height:  # overhead: people walk under it
             continue
-        out |= ((xy[..., 0] > b.min[0] - clearance) & (xy[..., 0] < b.max[0] + clearance)
-                & (xy[..., 1] > b.min[1] - clearance) & (xy[..., 1] < b.max[1] + clearance))
+        out |= (
+            (xy[..., 0] > b.min[0] - clearance)
+            & (xy[..., 0] < b.max[0] + clearance)
+            & (xy[..., 1] > b.min[1] - clearance)
+            & (xy[..., 1] < b.max[1] + clearance)
+        )
     return out
 
 
-def _free_points(rng: np.random.Generator, shape: tuple[int, ...], scenario: Scenario, margin: float,
-                 clearance: float, person_height: float) -> np.ndarray:
+def _free_points(
+    rng: np.random.Generator,
+    shape: tuple[int, ...],
+    scenario: Scenario,
+    margin: float,
+    clearance: float,
+    person_height: float,
+) -> np.ndarray:
     """Uniform floor points in the area shrunk by ``margin``, off the obstacles (rejection)."""
     (x0, x1), (y0, y1) = scenario.x_bounds, scenario.y_bounds
     lo = np.array([x0 + margin, y0 + margin])
@@ -141,8 +154,9 @@ def _free_points(rng: np.random.Generator, shape: tuple[int, ...], scenario: Sce
     return pts
 
 
-def _draw_experiment(scenario: Scenario, seed: int, n_dest: int, person_height: float,
-                     companion_xy: tuple[float, float]) -> dict[str, np.ndarray]:
+def _draw_experiment(
+    scenario: Scenario, seed: int, n_dest: int, person_height: float, companion_xy: tuple[float, float]
+) -> dict[str, np.ndarray]:
     """Everything random about one experiment, from its own generator (batch-independent)."""
     rng = np.random.default_rng(seed)
     N = scenario.pedestrians
@@ -174,10 +188,15 @@ def _draw_experiment(scenario: Scenario, seed: int, n_dest: int, person_height: 
         else:  # crowded beyond reason: accept overlap rather than loop forever
             ped[i] = cand[0]
     dest = _free_points(rng, (N, n_dest), scenario, 0.3, 0.5, person_height)
-    speed = np.clip(rng.normal(scenario.pedestrian_speed_mps, scenario.pedestrian_speed_sd_mps, N),
-                    0.3, 1.8)
-    return {"route": route, "heading": np.float64(heading), "drone_xy": drone_xy, "ped": ped,
-            "dest": dest, "speed": speed}
+    speed = np.clip(rng.normal(scenario.pedestrian_speed_mps, scenario.pedestrian_speed_sd_mps, N), 0.3, 1.8)
+    return {
+        "route": route,
+        "heading": np.float64(heading),
+        "drone_xy": drone_xy,
+        "ped": ped,
+        "dest": dest,
+        "speed": speed,
+    }
 
 
 # -- the world ----------------------------------------------------------------------------------
@@ -252,8 +271,10 @@ class World:
 
         cp = self.params.companion
         h = self.crowd_params.person_height_m
-        draws = [_draw_experiment(scenario, int(s), destinations, h, (cp.distance_m, cp.angle_rad))
-                 for s in self.seeds]
+        draws = [
+            _draw_experiment(scenario, int(s), destinations, h, (cp.distance_m, cp.angle_rad))
+            for s in self.seeds
+        ]
         N = scenario.pedestrians
         self.N = N
         self.route = np.stack([d["route"] for d in draws])  # (E, W, 2)
@@ -273,7 +294,9 @@ class World:
         v0[:, 1:] = np.stack([d["speed"] for d in draws]).reshape(E, N)
         to_goal = goal - pos
         dist = np.linalg.norm(to_goal, axis=-1)
-        vel = to_goal / np.where(dist > 1e-9, dist, 1.0)[..., None] * np.where(dist > 1e-9, v0, 0.0)[..., None]
+        vel = (
+            to_goal / np.where(dist > 1e-9, dist, 1.0)[..., None] * np.where(dist > 1e-9, v0, 0.0)[..., None]
+        )
         self.crowd = Crowd(pos, vel, goal, v0, np.ones((E, A), dtype=bool), self.crowd_params)
         self.leg_deadline_s = 2.0 * dist / np.maximum(v0, 0.1) + 5.0
 
@@ -344,12 +367,17 @@ class World:
     def scene(self) -> ctl.Scene:
         """The controller's view of every experiment now (batched over E)."""
         return ctl.Scene(
-            drone_pos=self.drone_pos, drone_vel=self.drone_vel,
-            human_pos=self.human_pos, human_vel=self.human_vel,
+            drone_pos=self.drone_pos,
+            drone_vel=self.drone_vel,
+            human_pos=self.human_pos,
+            human_vel=self.human_vel,
             human_history=self.human_history(),
-            people_pos=self.ped_pos, people_mask=self.ped_mask,
-            cylinders=self.cylinders, cylinders_mask=self.cylinders_mask,
-            boxes=self.boxes, boxes_mask=self.boxes_mask,
+            people_pos=self.ped_pos,
+            people_mask=self.ped_mask,
+            cylinders=self.cylinders,
+            cylinders_mask=self.cylinders_mask,
+            boxes=self.boxes,
+            boxes_mask=self.boxes_mask,
         )
 
     # -- stepping -----------------------------------------------------------------------------
@@ -358,14 +386,19 @@ class World:
         if self.method == "apf":
             from . import apf
 
-            out, self.ctrl_state = apf.step(scene, self.ctrl_state, self.params, self._apf_params,
-                                            self._ctrl_predictor)
+            out, self.ctrl_state = apf.step(
+                scene, self.ctrl_state, self.params, self._apf_params, self._ctrl_predictor
+            )
         else:
             out, self.ctrl_state = ctl.step(scene, self.ctrl_state, self.params, self._ctrl_predictor)
         return out
 
-    def step(self, dt: float | None = None, drone_pos: np.ndarray | None = None,
-             drone_vel: np.ndarray | None = None):
+    def step(
+        self,
+        dt: float | None = None,
+        drone_pos: np.ndarray | None = None,
+        drone_vel: np.ndarray | None = None,
+    ):
         """Advance every experiment by ``dt`` s (default ``dt_s``; not below it, the history ring
         is sized for it). Internal drone: runs the controller step first and returns its
         :class:`~asfm.daemon.controller.StepOutput`. External drone: ``drone_pos`` (E, 3) or (3,)
@@ -378,8 +411,11 @@ class World:
             if drone_pos is None:
                 raise ValueError("drone='external': step() needs drone_pos (the vehicle's true position)")
             self.drone_pos = np.broadcast_to(np.asarray(drone_pos, dtype=float), (self.E, 3)).copy()
-            self.drone_vel = (np.zeros((self.E, 3)) if drone_vel is None
-                              else np.broadcast_to(np.asarray(drone_vel, dtype=float), (self.E, 3)).copy())
+            self.drone_vel = (
+                np.zeros((self.E, 3))
+                if drone_vel is None
+                else np.broadcast_to(np.asarray(drone_vel, dtype=float), (self.E, 3)).copy()
+            )
         else:
             if drone_pos is not None or drone_vel is not None:
                 raise ValueError("drone='internal': the world flies the drone; do not pass drone_pos/vel")
@@ -389,8 +425,12 @@ class World:
             self.last_output = out
 
         self.crowd.step(
-            dt, drone_pos=self.drone_pos, cylinders=self.cylinders, cylinders_mask=self.cylinders_mask,
-            boxes=self.boxes, boxes_mask=self.boxes_mask,
+            dt,
+            drone_pos=self.drone_pos,
+            cylinders=self.cylinders,
+            cylinders_mask=self.cylinders_mask,
+            boxes=self.boxes,
+            boxes_mask=self.boxes_mask,
         )
         self.t += dt
         self.steps += 1
@@ -402,10 +442,13 @@ class World:
             self.drone_pos = self.drone_pos + self.drone_vel * dt
             below = self.drone_pos[:, 2] < 0.0
             self.drone_pos[:, 2] = np.maximum(self.drone_pos[:, 2], 0.0)
-            self.drone_vel[:, 2] = np.where(below, np.maximum(self.drone_vel[:, 2], 0.0), self.drone_vel[:, 2])
+            self.drone_vel[:, 2] = np.where(
+                below, np.maximum(self.drone_vel[:, 2], 0.0), self.drone_vel[:, 2]
+            )
 
-        self.human_heading = update_heading(self.human_vel[:, :2], self.human_heading,
-                                            self.params.companion.heading_deadband_mps)
+        self.human_heading = update_heading(
+            self.human_vel[:, :2], self.human_heading, self.params.companion.heading_deadband_mps
+        )
         self._ring_t[self._ring_head] = self.t
         self._ring_xy[:, self._ring_head] = self.human_pos[:, :2]
         self._ring_head = (self._ring_head + 1) % self._ring_t.size
@@ -428,10 +471,14 @@ class World:
             if pd.any():
                 L = self.dest.shape[2]
                 self.dest_idx = np.where(pd, (self.dest_idx + 1) % L, self.dest_idx)
-                c.goal[:, 1:, :2] = np.take_along_axis(self.dest, self.dest_idx[..., None, None], axis=2)[:, :, 0]
+                c.goal[:, 1:, :2] = np.take_along_axis(self.dest, self.dest_idx[..., None, None], axis=2)[
+                    :, :, 0
+                ]
         if due.any():
             nd = np.linalg.norm(c.goal[..., :2] - c.pos[..., :2], axis=-1)
-            self.leg_deadline_s = np.where(due, t + 2.0 * nd / np.maximum(c.v0, 0.1) + 5.0, self.leg_deadline_s)
+            self.leg_deadline_s = np.where(
+                due, t + 2.0 * nd / np.maximum(c.v0, 0.1) + 5.0, self.leg_deadline_s
+            )
 
     def companion_point(self) -> np.ndarray:
         """(E, 3) where the drone should be now (from the true human state)."""

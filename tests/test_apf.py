@@ -33,8 +33,14 @@ def _scene(drone, people):
     ppl = np.array(people, dtype=float).reshape(-1, 3)
     extra.update(people_pos=ppl, people_mask=np.ones(len(ppl), dtype=bool))
     hist = np.stack([np.zeros(8), np.zeros(8)], axis=-1)
-    return Scene(drone_pos=np.array(drone, dtype=float), drone_vel=np.zeros(3), human_pos=np.zeros(3),
-                 human_vel=np.zeros(3), human_history=hist, **extra)
+    return Scene(
+        drone_pos=np.array(drone, dtype=float),
+        drone_vel=np.zeros(3),
+        human_pos=np.zeros(3),
+        human_vel=np.zeros(3),
+        human_history=hist,
+        **extra,
+    )
 
 
 def test_step_sums_the_fields_of_people_and_the_goal():

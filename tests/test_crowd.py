@@ -31,8 +31,13 @@ def test_walkers_on_collision_course_pass_each_other():
 
 def test_people_step_aside_from_a_low_drone_not_from_a_high_one():
     def lateral(drone_z: float) -> float:
-        c = Crowd(np.array([[[-3.0, 0.0, 0.0]]]), np.array([[[1.2, 0.0, 0.0]]]),
-                  np.array([[[6.0, 0.0, 0.0]]]), np.full((1, 1), 1.2), np.ones((1, 1), dtype=bool))
+        c = Crowd(
+            np.array([[[-3.0, 0.0, 0.0]]]),
+            np.array([[[1.2, 0.0, 0.0]]]),
+            np.array([[[6.0, 0.0, 0.0]]]),
+            np.full((1, 1), 1.2),
+            np.ones((1, 1), dtype=bool),
+        )
         drone = np.array([[0.0, 0.15, drone_z]])
         dev = 0.0
         for _ in range(80):
@@ -45,8 +50,13 @@ def test_people_step_aside_from_a_low_drone_not_from_a_high_one():
 
 
 def test_walkers_go_around_a_pillar():
-    c = Crowd(np.array([[[-4.0, 0.05, 0.0]]]), np.array([[[1.2, 0.0, 0.0]]]),
-              np.array([[[4.0, 0.05, 0.0]]]), np.full((1, 1), 1.2), np.ones((1, 1), dtype=bool))
+    c = Crowd(
+        np.array([[[-4.0, 0.05, 0.0]]]),
+        np.array([[[1.2, 0.0, 0.0]]]),
+        np.array([[[4.0, 0.05, 0.0]]]),
+        np.full((1, 1), 1.2),
+        np.ones((1, 1), dtype=bool),
+    )
     cyl = np.array([[[0.0, 0.0, 0.5, 2.0]]])
     worst = np.inf
     for _ in range(200):
@@ -83,8 +93,15 @@ def test_cutoff_forces_equal_all_pairs_forces_beyond_which_nothing_is_dropped():
     mask = np.ones((E, A), dtype=bool)
     idx, valid = neighbours_dense(pos[..., :2], mask, p.person_cutoff_m + p.skin_m, A)
     got = crowd_accel(pos, vel, goal, np.zeros((E, A)), mask, idx, valid, p)
-    pair = fm.interaction_forces(pos, vel, pos, p.person, agent_height=1.8, other_height=1.8,
-                                 mask=np.broadcast_to(~np.eye(A, dtype=bool), (E, A, A)))
+    pair = fm.interaction_forces(
+        pos,
+        vel,
+        pos,
+        p.person,
+        agent_height=1.8,
+        other_height=1.8,
+        mask=np.broadcast_to(~np.eye(A, dtype=bool), (E, A, A)),
+    )
     dist = np.linalg.norm(pos[:, :, None, :2] - pos[:, None, :, :2], axis=-1)
     inside = (dist < p.person_cutoff_m)[..., None]
     expect = fm.goal_force(pos, vel, goal, p.person.k, 0.0, p.r_slow_m) + np.sum(pair * inside, axis=-2)
@@ -142,8 +159,9 @@ def test_history_is_resampled_at_the_predictor_step():
 
 
 def test_external_drone_is_taken_from_the_caller_and_people_react_to_it():
-    scn = Scenario(name="t", x_bounds=(-10, 10), y_bounds=(-10, 10), waypoints=((-5.0, 0.0), (5.0, 0.0)),
-                   loop=False)
+    scn = Scenario(
+        name="t", x_bounds=(-10, 10), y_bounds=(-10, 10), waypoints=((-5.0, 0.0), (5.0, 0.0)), loop=False
+    )
     w = World(scn, drone="external")
     with pytest.raises(ValueError, match="drone_pos"):
         w.step()
@@ -173,7 +191,9 @@ def test_scenarios_load_by_name_and_bad_keys_are_named():
     base = {"area": {"x": [0, 10], "y": [0, 10]}, "human": {"waypoints": [[1, 1], [9, 9]]}}
     assert scenario_from_dict(base).area_m2 == 100
     with pytest.raises(ScenarioError, match="obstacles.cylinders\\[0\\].radius"):
-        scenario_from_dict({**base, "obstacles": {"cylinders": [{"x": 1, "y": 1, "radius": "big", "height": 2}]}})
+        scenario_from_dict(
+            {**base, "obstacles": {"cylinders": [{"x": 1, "y": 1, "radius": "big", "height": 2}]}}
+        )
     with pytest.raises(ScenarioError, match="'pedestrians.cout'"):
         scenario_from_dict({**base, "pedestrians": {"cout": 3}})
     with pytest.raises(ScenarioError, match="'colour'"):

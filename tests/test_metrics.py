@@ -15,8 +15,17 @@ LEFT = math.pi / 2  # companion angle: the human's left
 
 def _rho(drone, people=(), heading=0.0, params=FINE):
     ppl = np.array(people, dtype=float).reshape(-1, 3)
-    return float(companion_score(np.array(drone, dtype=float), np.zeros(3), np.array(heading), ppl,
-                                 np.ones(len(ppl), dtype=bool), LEFT, params))
+    return float(
+        companion_score(
+            np.array(drone, dtype=float),
+            np.zeros(3),
+            np.array(heading),
+            ppl,
+            np.ones(len(ppl), dtype=bool),
+            LEFT,
+            params,
+        )
+    )
 
 
 def _lens_fraction(R: float, r: float, d: float) -> float:
@@ -90,8 +99,9 @@ def test_accumulator_counts_episodes_time_and_separation():
     none_mask = np.zeros((1, 0), dtype=bool)
     track = [0.45, 0.48, 0.55, 0.65, 0.4, 1.3, 1.3, 1.3]  # distance east of the human, at 1.8 m
     for i, x in enumerate(track):
-        acc.update(0.1 * (i + 1), 0.1, np.array([[x, 0.0, 1.8]]), human, np.array([math.pi / 2]), none,
-                   none_mask)
+        acc.update(
+            0.1 * (i + 1), 0.1, np.array([[x, 0.0, 1.8]]), human, np.array([math.pi / 2]), none, none_mask
+        )
     acc.update(1.0, 0.1, np.array([[6.0, 0.0, 1.8]]), human, np.array([math.pi / 2]), none, none_mask)
     acc.update(1.1, 0.1, np.array([[6.2, 0.0, 1.8]]), human, np.array([math.pi / 2]), none, none_mask)
     acc.update(1.2, 0.1, np.array([[4.0, 0.0, 1.8]]), human, np.array([math.pi / 2]), none, none_mask)

@@ -51,8 +51,9 @@ def test_same_results_for_any_worker_count_and_batch_size(one_worker, tmp_path):
 
 def test_dask_cluster_gives_the_same_results(one_worker, tmp_path):
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
-                                  dashboard_address=None) as cluster:
+    with distributed.LocalCluster(
+        n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None
+    ) as cluster:
         run_sweep(tmp_path, 18, dask_address=cluster.scheduler_address, progress=False, **SMALL)
     assert (tmp_path / "results.csv").read_text() == (one_worker / "results.csv").read_text()
 
@@ -67,8 +68,22 @@ def test_plan_splits_experiments_evenly_over_methods_and_densities():
 
 
 def test_cli_sweep_prints_the_summary(tmp_path, capsys):
-    rc = main(["sweep", "--experiments", "6", "--out", str(tmp_path), "--duration", "2", "--densities",
-               "0,0.1", "--workers", "1", "--quiet"])
+    rc = main(
+        [
+            "sweep",
+            "--experiments",
+            "6",
+            "--out",
+            str(tmp_path),
+            "--duration",
+            "2",
+            "--densities",
+            "0,0.1",
+            "--workers",
+            "1",
+            "--quiet",
+        ]
+    )
     assert rc == 0
     out = capsys.readouterr().out
     assert "asfm_pred" in out and "apf" in out and (tmp_path / "summary.csv").exists()

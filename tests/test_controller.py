@@ -1,0 +1,379 @@
+"""The pure controller step (daemon/controller.py), closed loop with an ideal vehicle that flies
+exactly the command it is sent, and the companion point it steers to."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from asfm.daemon.controller import ControllerState, Scene, empty_scene_arrays, step
+from asfm.daemon.model.companion import companion_point, update_heading
+from asfm.daemon.model.params import CompanionParams, ControllerParams, GuardParams
+
+H_P = 1.8
+DT_PRED = 0.4  # the stub predictor's step
+N_HIST = 6
+
+
+class ConstantVelocity:
+    """Predictor stub: extrapolates the last displacement of the history."""
+
+    dt_s = DT_PRED
+    n_history = 2
+
+    def predict(self, history: np.ndarray, steps: int = 10) -> np.ndarray:
+        last = history[..., -1, :]
+        vel = last - history[..., -2, :]
+        k = np.arange(1, steps + 1, dtype=float)
+        return last[..., None, :] + k[:, None] * vel[..., None, :]
+
+
+class FarOff(ConstantVelocity):
+    """A badly wrong predictor: the human is forecast 10 m east of wherever they are."""
+
+    def predict(self, history: np.ndarray, steps: int = 10) -> np.ndarray:
+        return super().predict(history, steps) + np.array([10.0, 0.0])
+
+
+def _scene(drone, drone_vel, human_at, human_vel, t, people=None, cylinders=None, boxes=None) -> Scene:
+    """One scene; ``human_at(t)`` gives the human's (x, y, z) at time t (for the history)."""
+    hist = np.array([human_at(t - DT_PRED * k)[:2] for k in range(N_HIST - 1, -1, -1)])
+    extra = empty_scene_arrays()
+    if people is not None and len(people):
+        extra["people_pos"] = np.asarray(people, float)
+        extra["people_mask"] = np.ones(len(people), bool)
+    if cylinders is not None and len(cylinders):
+        extra["cylinders"] = np.asarray(cylinders, float)
+        extra["cylinders_mask"] = np.ones(len(cylinders), bool)
+    if boxes is not None and len(boxes):
+        extra["boxes"] = np.asarray(boxes, float)
+        extra["boxes_mask"] = np.ones(len(boxes), bool)
+    return Scene(
+        drone_pos=np.asarray(drone, float), drone_vel=np.asarray(drone_vel, float),
+        human_pos=np.asarray(human_at(t), float), human_vel=np.asarray(human_vel, float),
+        human_history=hist, **extra,
+    )
+
+
+def _walker(u, start=(0.0, 0.0), heading=0.0, stop_at=math.inf):
+    """A human walking straight at u m/s from ``start`` until ``stop_at`` seconds, then standing."""
+
+    def at(t):
+        s = u * min(max(t, -1e9), stop_at)
+        return np.array([start[0] + s * math.cos(heading), start[1] + s * math.sin(heading), 1.7])
+
+    def vel(t):
+        w = u if t < stop_at else 0.0
+        return np.array([w * math.cos(heading), w * math.sin(heading), 0.0])
+
+    return at, vel
+
+
+def _fly(params, drone, human_at, human_vel, seconds, predictor=None, people_at=None):
+    """Closed loop with an ideal vehicle; returns the list of step outputs and drone positions."""
+    predictor = predictor or ConstantVelocity()
+    dt = params.dt_s
+    drone, dv, t = np.asarray(drone, float), np.zeros(3), 0.0
+    scene = _scene(drone, dv, human_at, human_vel(t), t, people=None if people_at is None else people_at(t))
+    state = ControllerState.initial(scene, params)
+    outs, track = [], []
+    for _ in range(int(round(seconds / dt))):
+        out, state = step(scene, state, params, predictor)
+        drone, dv, t = drone + out.velocity * dt, out.velocity, t + dt
+        outs.append(out)
+        track.append(drone)
+        ppl = None if people_at is None else people_at(t)
+        scene = _scene(drone, dv, human_at, human_vel(t), t, people=ppl)
+    return outs, np.array(track)
+
+
+def _expected_lag(p: ControllerParams, u: float) -> float:
+    """Steady along-track offset e [m] of the drone from g_now (negative: behind) for a human
+    walking straight at u: the goal forces balance the damping, both goals on the track,
+    g_pred = g_now + u·T_h ahead (T_h the prediction horizon):
+        α v0 sat((u T_h − e)/r_slow) + β v0 sat(−e/r_slow) = (α + β) u,  sat = clip to [−1, 1].
+    Solved by bisection (the left side falls as e grows)."""
+
+    def excess(e):
+        sat = lambda x: max(-1.0, min(1.0, x))  # noqa: E731
+        lhs = p.alpha * p.desired_speed_mps * sat((u * p.prediction_horizon_s - e) / p.slow_radius_m)
+        lhs += p.beta * p.desired_speed_mps * sat(-e / p.slow_radius_m)
+        return lhs - (p.alpha + p.beta) * u
+
+    lo, hi = -5.0, 5.0
+    for _ in range(100):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if excess(mid) > 0 else (lo, mid)
+    return (lo + hi) / 2
+
+
+# --------------------------------------------------------------------------- companion point
+
+
+def test_companion_point_left_of_the_walking_direction():
+    cp = CompanionParams()  # 1.2 m at +90°, 1.8 m high
+    for heading in (0.0, 0.7, math.pi, -2.0):
+        g = companion_point(np.array([3.0, -1.0]), np.array(heading), cp)
+        left = heading + math.pi / 2
+        want = [3.0 + 1.2 * math.cos(left), -1.0 + 1.2 * math.sin(left), 1.8]
+        np.testing.assert_allclose(g, want, atol=1e-12)
+
+
+def test_heading_is_held_below_the_deadband():
+    held = np.array([0.3, 0.3, 0.3])
+    vel = np.array([[0.0, 1.0], [0.1, 0.1], [-0.19, 0.0]])  # 1 m/s north, then two below 0.2 m/s
+    np.testing.assert_allclose(update_heading(vel, held, 0.2), [math.pi / 2, 0.3, 0.3])
+
+
+def test_predicted_companion_point_is_at_the_horizon():
+    p = ControllerParams()
+    at, vel = _walker(1.2, start=(1.0, 2.0), heading=0.5)
+    scene = _scene([1.0, 3.0, 1.8], [0, 0, 0], at, vel(0.0), 0.0)
+    out, _ = step(scene, ControllerState.initial(scene, p), p, ConstantVelocity())
+    ahead = 1.2 * p.prediction_horizon_s  # CV forecast: the human 1.44 m further along
+    np.testing.assert_allclose(
+        out.companion_pred - out.companion, [ahead * math.cos(0.5), ahead * math.sin(0.5), 0.0], atol=1e-9
+    )
+    left = 0.5 + math.pi / 2
+    want = [1 + 1.2 * math.cos(left), 2 + 1.2 * math.sin(left), 1.8]
+    np.testing.assert_allclose(out.companion, want, atol=1e-12)
+
+
+def test_first_companion_point_of_a_standing_human_is_on_the_drone_side():
+    p = ControllerParams()
+    at, vel = _walker(0.0, start=(1.0, 1.0))
+    for bearing in (0.0, 2.0, -2.5):
+        drone = [1.0 + 3.0 * math.cos(bearing), 1.0 + 3.0 * math.sin(bearing), 1.0]
+        scene = _scene(drone, [0, 0, 0], at, vel(0.0), 0.0)
+        out, state = step(scene, ControllerState.initial(scene, p), p, ConstantVelocity())
+        want = [1.0 + 1.2 * math.cos(bearing), 1.0 + 1.2 * math.sin(bearing), 1.8]
+        np.testing.assert_allclose(out.companion, want, atol=1e-12)
+        np.testing.assert_allclose(out.companion_pred, want, atol=1e-12)  # nobody walks: same point
+
+
+# --------------------------------------------------------------------------- closed loop
+
+
+def test_drone_converges_beside_a_walking_human():
+    p = ControllerParams()
+    u = 1.0
+    at, vel = _walker(u, heading=0.3)
+    # start 1.5 m behind and 0.8 m below the companion point, at rest
+    outs, track = _fly(p, [-1.5, 1.0, 1.0], at, vel, 20.0)
+    err = track - np.array([o.companion for o in outs])
+    fwd = np.array([math.cos(0.3), math.sin(0.3), 0.0])
+    left = np.array([-math.sin(0.3), math.cos(0.3), 0.0])
+    last = err[-250:]  # the last 5 s
+    assert np.linalg.norm(last, axis=1).max() < 0.15  # beside the human, not trailing or orbiting
+    # the residual is the SFM's steady lag along the track, predicted independently
+    np.testing.assert_allclose(last @ fwd, _expected_lag(p, u), atol=0.02)
+    assert np.abs(last @ left).max() < 0.06  # the human's own repulsion pushes it out a little
+    assert np.abs(last[:, 2]).max() < 1e-3  # at the companion height
+    # it walks with the human
+    v = np.array([o.velocity for o in outs[-250:]])
+    np.testing.assert_allclose(v, np.broadcast_to(u * fwd, v.shape), atol=0.01)
+    assert not any(o.floor_active or o.fence_clamped or o.fence_outside for o in outs)
+
+
+def test_steady_lag_without_prediction_is_larger():
+    # "ASFM without prediction" (α = 0) trails by u·r_slow/v0: prediction is what closes the gap.
+    u = 1.2
+    p0 = dataclasses.replace(ControllerParams(), alpha=0.0, beta=1.0)
+    p1 = ControllerParams()
+    at, vel = _walker(u)
+    lags = []
+    for p in (p0, p1):
+        outs, track = _fly(p, [0.0, 1.2, 1.8], at, vel, 12.0)
+        lag = (track[-1] - outs[-1].companion)[0]
+        np.testing.assert_allclose(lag, _expected_lag(p, u), atol=0.02)
+        lags.append(abs(lag))
+    np.testing.assert_allclose(_expected_lag(p0, u), -u * p0.slow_radius_m / p0.desired_speed_mps)
+    assert lags[1] < lags[0] - 0.1
+
+
+def test_drone_settles_at_the_companion_point_when_the_human_stops():
+    p = ControllerParams()
+    at, vel = _walker(1.0, stop_at=4.0)
+    outs, track = _fly(p, [-1.0, 1.5, 1.2], at, vel, 16.0)
+    g = outs[-1].companion
+    np.testing.assert_allclose(g, [4.0, 1.2, 1.8], atol=1e-12)  # heading held: still to the left
+    # at rest the goal pull k·v0·y/r_slow balances the human's repulsion A·exp((d − 1.2 − y)/B)
+    k, v0, rs = p.drone_person.k, p.desired_speed_mps, p.slow_radius_m
+    A, B, d = p.drone_person.A, p.drone_person.B, p.drone_person.d
+    y = 0.0
+    for _ in range(200):
+        y = A * math.exp((d - 1.2 - y) / B) / (k * v0 / rs * (p.alpha + p.beta))
+    np.testing.assert_allclose(track[-1], g + [0.0, y, 0.0], atol=2e-3)
+    assert np.linalg.norm(outs[-1].velocity) < 1e-3
+
+
+def test_alpha_zero_makes_the_prediction_irrelevant():
+    at, vel = _walker(1.1, heading=-0.4)
+    scene = _scene([0.3, 0.5, 1.5], [0.2, 0.1, 0.0], at, vel(0.0), 0.0, people=[[1.5, 1.5, 1.7]])
+    totals = {}
+    for alpha in (0.0, 0.4):
+        p = dataclasses.replace(ControllerParams(), alpha=alpha, beta=1.0 - alpha)
+        s0 = ControllerState.initial(scene, p)
+        a, _ = step(scene, s0, p, ConstantVelocity())
+        b, _ = step(scene, s0, p, FarOff())
+        assert not np.allclose(a.f_goal_pred, b.f_goal_pred)  # the predictions do differ
+        totals[alpha] = (a, b)
+    a, b = totals[0.0]
+    np.testing.assert_array_equal(a.f_total, b.f_total)
+    np.testing.assert_array_equal(a.velocity, b.velocity)
+    a, b = totals[0.4]
+    assert not np.allclose(a.f_total, b.f_total)
+
+
+def test_total_force_is_the_weighted_sum_of_the_reported_components():
+    p = dataclasses.replace(ControllerParams(), alpha=0.3, beta=0.5, gamma=1.3, delta=0.7)
+    at, vel = _walker(0.9)
+    scene = _scene([0.2, 0.9, 1.4], [0.1, 0.0, 0.2], at, vel(0.0), 0.0,
+                   people=[[1.0, 1.8, 1.7]], cylinders=[[0.5, 1.8, 0.3, 2.0]])
+    out, _ = step(scene, ControllerState.initial(scene, p), p, ConstantVelocity())
+    want = (
+        0.3 * out.f_goal_pred + 0.5 * out.f_goal + 1.3 * out.f_people + 0.7 * out.f_obstacles + out.f_height
+    )
+    np.testing.assert_allclose(out.f_total, want, rtol=1e-12)
+    assert np.linalg.norm(out.f_obstacles) > 0 and np.linalg.norm(out.f_people) > 0
+    np.testing.assert_allclose(out.yaw, math.atan2(0.0 - 0.9, 0.0 - 0.2), rtol=1e-12)  # facing the human
+
+
+def _check_limits_on_ordinary_ticks(outs, p, v_start):
+    """Speed, acceleration and jerk of the commands, where no guard overrode the shaper."""
+    sp, dt = p.shaping, p.dt_s
+    v = np.array([v_start] + [o.velocity for o in outs])
+    ordinary = np.array([not (o.floor_active or o.fence_clamped or o.fence_outside) for o in outs])
+    acc = np.diff(v, axis=0) / dt  # acc[i]: into tick i
+    acc_prev = np.concatenate([np.zeros((1, 3)), acc[:-1]])
+    # after an override the shaper restarts from the sent command at rest acceleration
+    prev_ok = np.concatenate([[True], ordinary[:-1]])
+    acc_prev = np.where(prev_ok[:, None], acc_prev, 0.0)
+    tol = 1e-6
+    vel = v[1:][ordinary]
+    assert np.all(np.hypot(vel[:, 0], vel[:, 1]) <= sp.max_speed_h_mps + tol)
+    assert np.all(np.abs(vel[:, 2]) <= sp.max_speed_v_mps + tol)
+    assert np.all(np.linalg.norm(acc[ordinary], axis=1) <= sp.max_accel_mps2 + tol)
+    jerk = np.linalg.norm(acc - acc_prev, axis=1) / dt
+    assert np.all(jerk[ordinary] <= sp.max_jerk_mps3 * (1 + 1e-6) + tol)
+    return ordinary
+
+
+def test_commands_respect_the_shaping_limits_in_a_crowd():
+    p = ControllerParams()
+    at, vel = _walker(1.3, heading=0.2)
+    rng = np.random.default_rng(5)
+    starts = rng.uniform([-2, -4], [12, 6], (8, 2))
+    vels = rng.normal(0, 1.0, (8, 2))
+    fwd, left = np.array([math.cos(0.2), math.sin(0.2)]), np.array([-math.sin(0.2), math.cos(0.2)])
+
+    def people_at(t):
+        # eight wanderers and one walking head-on through the companion point at t = 5 s
+        oncoming = 1.3 * 5.0 * fwd + 1.2 * left - 1.0 * (t - 5.0) * fwd
+        xy = np.vstack([starts + vels * t, oncoming])
+        return np.concatenate([xy, np.full((9, 1), 1.7)], axis=1)
+
+    outs, _ = _fly(p, [-2.0, 2.5, 0.8], at, vel, 12.0, people_at=people_at)
+    ordinary = _check_limits_on_ordinary_ticks(outs, p, np.zeros(3))
+    assert ordinary.mean() > 0.8  # the check covered most of the flight
+    # the crowd did push: the force peaks exceed what the shaper lets through in one tick
+    raw = np.array([o.raw_velocity for o in outs])
+    sent = np.array([o.velocity for o in outs])
+    assert np.max(np.linalg.norm(raw - sent, axis=1)) > p.shaping.max_accel_mps2 * p.dt_s
+
+
+def test_coincident_drone_and_human_is_finite_and_escapes_upwards():
+    p = ControllerParams()
+    at, vel = _walker(0.0)
+    scene = _scene([0.0, 0.0, 1.7], [0.0, 0.0, 0.0], at, vel(0.0), 0.0)
+    out, state = step(scene, ControllerState.initial(scene, p), p, ConstantVelocity())
+    for f in dataclasses.fields(out):
+        assert np.all(np.isfinite(getattr(out, f.name))), f.name
+    assert out.floor_active
+    np.testing.assert_allclose(out.velocity, [0.0, 0.0, p.guards.escape_speed_mps], atol=1e-12)
+
+
+# --------------------------------------------------------------------------- batching
+
+
+def _pad(rows, n, width):
+    arr = np.zeros((n, width))
+    mask = np.zeros(n, bool)
+    if len(rows):
+        arr[: len(rows)] = rows
+    mask[: len(rows)] = True
+    return arr, mask
+
+
+def test_batched_step_equals_single_steps():
+    fence = GuardParams(fence_min=(-6.0, -6.0, 0.3), fence_max=(6.0, 6.0, 3.0))
+    p = dataclasses.replace(ControllerParams(), guards=fence)
+    worlds = [
+        # (drone start, walker, people, cylinders, boxes)
+        ([-1.0, 1.0, 1.0], _walker(1.0, heading=0.0), [[2.0, 0.8, 1.7], [3.0, -1.0, 1.6]],
+         [[1.5, 1.8, 0.3, 2.5]], []),
+        ([0.5, 0.1, 1.8], _walker(0.8, start=(0.5, 0.5), heading=2.0), [], [],
+         [[-1.5, 0.5, 0.0, -0.8, 1.5, 1.0]]),
+        ([5.9, 0.0, 2.9], _walker(0.0, start=(5.0, -1.0)), [[5.5, 0.5, 1.7]], [], []),  # at the fence
+        ([7.0, 3.0, 1.5], _walker(1.4, start=(4.0, 3.0), heading=-1.0), [],
+         [[4.0, 4.0, 0.5, 3.0], [6.0, 2.0, 0.2, 1.0]], [[4.5, 1.0, 0.0, 5.0, 1.5, 2.0]]),  # outside
+    ]
+    E, T = len(worlds), 60
+    P = max(len(w[2]) for w in worlds)
+    C = max(len(w[3]) for w in worlds)
+    K = max(len(w[4]) for w in worlds)
+    pred = ConstantVelocity()
+    dt = p.dt_s
+
+    singles = []
+    for drone, (at, vel), people, cyl, box in worlds:
+        drone, dv, t, seq = np.array(drone, float), np.zeros(3), 0.0, []
+        scene = _scene(drone, dv, at, vel(t), t, people=people, cylinders=cyl, boxes=box)
+        state = ControllerState.initial(scene, p)
+        for _ in range(T):
+            out, state = step(scene, state, p, pred)
+            seq.append(out)
+            drone, dv, t = drone + out.velocity * dt, out.velocity, t + dt
+            scene = _scene(drone, dv, at, vel(t), t, people=people, cylinders=cyl, boxes=box)
+        singles.append(seq)
+
+    def batch_scene(drones, dvs, t):
+        parts = [
+            _scene(drones[e], dvs[e], worlds[e][1][0], worlds[e][1][1](t), t) for e in range(E)
+        ]
+        pp = [_pad(w[2], P, 3) for w in worlds]
+        cc = [_pad(w[3], C, 4) for w in worlds]
+        bb = [_pad(w[4], K, 6) for w in worlds]
+        return Scene(
+            drone_pos=drones.copy(), drone_vel=dvs.copy(),
+            human_pos=np.stack([s.human_pos for s in parts]),
+            human_vel=np.stack([s.human_vel for s in parts]),
+            human_history=np.stack([s.human_history for s in parts]),
+            people_pos=np.stack([x[0] for x in pp]), people_mask=np.stack([x[1] for x in pp]),
+            cylinders=np.stack([x[0] for x in cc]), cylinders_mask=np.stack([x[1] for x in cc]),
+            boxes=np.stack([x[0] for x in bb]), boxes_mask=np.stack([x[1] for x in bb]),
+        )
+
+    drones = np.array([w[0] for w in worlds], float)
+    dvs, t = np.zeros((E, 3)), 0.0
+    scene = batch_scene(drones, dvs, t)
+    state = ControllerState.initial(scene, p)
+    seen = set()
+    for i in range(T):
+        out, state = step(scene, state, p, pred)
+        for f in dataclasses.fields(out):
+            got = getattr(out, f.name)
+            assert got.shape[0] == E, f.name
+            for e in range(E):
+                np.testing.assert_allclose(
+                    got[e], getattr(singles[e][i], f.name), rtol=1e-12, atol=1e-12,
+                    err_msg=f"{f.name}, scene {e}, tick {i}",
+                )
+        guards = ("floor_active", "fence_clamped", "fence_outside")
+        seen |= {name for name in guards if np.any(getattr(out, name))}
+        drones, dvs, t = drones + out.velocity * dt, out.velocity, t + dt
+        scene = batch_scene(drones, dvs, t)
+    # the comparison went through the guards' branches too
+    assert seen == {"floor_active", "fence_clamped", "fence_outside"}

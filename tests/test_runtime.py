@@ -1,0 +1,540 @@
+"""The control daemon's runtime in-process: the real :class:`Daemon` on a loopback Zenoh
+endpoint, a simulated PX4 on loopback UDP, and this test as mocap source and operator.
+
+Each test runs one daemon inside ``asyncio.run``. The daemon's loop is the test's loop, so
+everything the test does that blocks (opening a Zenoh session, Zenoh queries) runs in a worker
+thread and the daemon keeps ticking meanwhile. The mocap feed is a thread publishing
+:class:`MocapFrame`s at 100 Hz: the human standing still, the drone where the simulated vehicle
+truly is, and one pedestrian; it can hide the human or slip crafted payloads into its stream.
+The simulated vehicle gets its position estimate from the vision poses the daemon forwards.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import socket
+import tempfile
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+
+import msgspec
+import pytest
+
+from asfm.cli.common import query_status, send_control
+from asfm.daemon.config import load_config
+from asfm.daemon.runtime import Daemon
+from asfm.drivers.zenoh_io import make_config, open_session
+from asfm.schemas import (
+    Body,
+    ControlReply,
+    ControlRequest,
+    Keys,
+    MocapFrame,
+    SchemaError,
+    Telemetry,
+    Transition,
+    decode,
+    encode,
+)
+from asfm.sim.vehicle import SimVehicle
+from asfm.sim.world import default_predictor
+
+pytestmark = pytest.mark.integration
+
+RATE_HZ = 50.0
+FEED_HZ = 100.0
+HUMAN = (2.0, 0.0, 0.0)
+PEDESTRIAN = (-3.0, 4.0, 0.0)
+HUMAN_TIMEOUT_S = 0.4
+HUMAN_LAND_TIMEOUT_S = 1.5
+BATTERY_LAND_PCT = 20.0
+TYPE_MASK_VELOCITY_YAW = 2503
+TYPE_MASK_VELOCITY_YAW_RATE = 1479
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Feed(threading.Thread):
+    """The mocap system: one frame every 1/FEED_HZ s, plus crafted payloads slipped in between.
+
+    Sequence numbers are allocated in this thread only, so a crafted frame that must count as
+    fresh (a NaN frame) is never overtaken by a good one.
+    """
+
+    def __init__(self, session, key: str, sim: SimVehicle) -> None:
+        super().__init__(name="test-mocap-feed", daemon=True)
+        self.pub = session.declare_publisher(key)
+        self.sim = sim
+        self.human: tuple[float, float, float] | None = HUMAN  # None: the human is not seen
+        self.seq = 0
+        self.published_seqs: dict[str, list[int]] = {}
+        self._inject: deque[tuple[str, Callable[[int], bytes]]] = deque()
+        self._stop = threading.Event()
+
+    def frame(self, seq: int, *, human=..., schema: int = 1) -> MocapFrame:
+        ts = self.sim.true_state()
+        human = self.human if human is ... else human
+        bodies = [Body(name="drone1", kind="drone", position=ts.position, orientation=ts.orientation),
+                  Body(name="ped1", kind="pedestrian", position=PEDESTRIAN)]
+        if human is not None:
+            bodies.append(Body(name="human", kind="human", position=human))
+        return MocapFrame(schema=schema, seq=seq, stamp_s=time.monotonic(), source="test", bodies=bodies)
+
+    def inject(self, label: str, make: Callable[[int], bytes]) -> None:
+        self._inject.append((label, make))
+
+    def run(self) -> None:
+        period = 1.0 / FEED_HZ
+        next_s = time.monotonic()
+        while not self._stop.is_set():
+            while self._inject:
+                label, make = self._inject.popleft()
+                self.seq += 1
+                self.published_seqs.setdefault(label, []).append(self.seq)
+                self.pub.put(make(self.seq))
+            self.seq += 1
+            self.pub.put(encode(self.frame(self.seq)))
+            next_s += period
+            self._stop.wait(max(0.0, next_s - time.monotonic()))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.join(2.0)
+        self.pub.undeclare()
+
+
+class Rig:
+    """Daemon + simulated vehicle + mocap feed + an operator's Zenoh session, all on loopback."""
+
+    def __init__(self, **overrides) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        udp = free_port(socket.SOCK_DGRAM)
+        over = {
+            "mavlink": {"url": f"udpin:127.0.0.1:{udp}", "heartbeat_timeout_s": 0.8,
+                        "command_timeout_s": 0.5},
+            "control": {"rate_hz": RATE_HZ, "takeoff_height_m": 1.5, "takeoff_timeout_s": 10.0,
+                        "land_timeout_s": 10.0},
+            "supervisor": {"human_timeout_s": HUMAN_TIMEOUT_S, "human_land_timeout_s": HUMAN_LAND_TIMEOUT_S,
+                           "drone_timeout_s": 0.5, "drone_land_timeout_s": 3.0,
+                           "battery_land_pct": BATTERY_LAND_PCT},
+        }
+        for section, values in overrides.items():
+            over.setdefault(section, {}).update(values)
+        self.cfg = load_config(None, over)
+        self.keys = Keys(self.cfg.site, self.cfg.drone)
+        self.sim = SimVehicle(f"udpout:127.0.0.1:{udp}", autopilot="px4", heartbeat_rate_hz=5.0,
+                              status_rate_hz=5.0, takeoff_speed_mps=3.0, land_speed_mps=2.0)
+        self.lock = threading.Lock()
+        self.telemetry: list[tuple[float, Telemetry]] = []
+        self.events: list[Transition] = []
+        self.bad_messages = 0
+
+    # ------------------------------------------------------------------ lifecycle
+    async def __aenter__(self) -> Rig:
+        self.sim.start()
+        self.daemon = Daemon(self.cfg, predictor=default_predictor(),
+                             zenoh_config=make_config("listen", endpoint=self.endpoint))
+        self.task = asyncio.ensure_future(self.daemon.run())
+        self.session = await self._connect()
+        self._subs = [self.session.declare_subscriber(self.keys.telemetry, self._on_tel),
+                      self.session.declare_subscriber(self.keys.events, self._on_evt)]
+        self.feed = Feed(self.session, self.keys.mocap, self.sim)
+        self.feed.start()
+        await self.wait(lambda: self.daemon.vehicle.state().connected, 10, "the vehicle link")
+        await self.wait(lambda: (t := self.latest()) is not None and t.human_position is not None
+                        and t.drone_position is not None, 10, "telemetry with human and drone")
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        self.feed.stop()
+        self.daemon.stop()
+        try:
+            await asyncio.wait_for(self.task, 10.0)
+        finally:
+            for s in self._subs:
+                s.undeclare()
+            await asyncio.to_thread(self.session.close)
+            self.sim.stop()
+
+    async def _connect(self):
+        deadline = time.monotonic() + 10.0
+        while True:
+            if self.task.done():
+                self.task.result()  # the daemon failed to start: raise its error here
+            try:
+                conf = make_config("connect", endpoint=self.endpoint, connect_timeout_ms=500)
+                return await asyncio.to_thread(open_session, conf, what="test operator")
+            except Exception:
+                if time.monotonic() > deadline:
+                    raise
+                await asyncio.sleep(0.1)
+
+    def _on_tel(self, sample) -> None:
+        try:
+            t = decode(Telemetry, sample.payload.to_bytes())
+        except SchemaError:
+            self.bad_messages += 1
+            return
+        with self.lock:
+            self.telemetry.append((time.monotonic(), t))
+
+    def _on_evt(self, sample) -> None:
+        try:
+            t = decode(Transition, sample.payload.to_bytes())
+        except SchemaError:
+            self.bad_messages += 1
+            return
+        with self.lock:
+            self.events.append(t)
+
+    # ------------------------------------------------------------------ observing
+    def latest(self) -> Telemetry | None:
+        with self.lock:
+            return self.telemetry[-1][1] if self.telemetry else None
+
+    def since(self, t0: float) -> list[Telemetry]:
+        with self.lock:
+            return [t for now, t in self.telemetry if now >= t0]
+
+    def transitions(self) -> list[Transition]:
+        with self.lock:
+            return list(self.events)
+
+    def _describe(self) -> str:
+        t = self.latest()
+        where = f"state {t.state} ({t.reason})" if t else "no telemetry"
+        trans = " → ".join(f"{e.to_state} ({e.reason})" for e in self.transitions())
+        return f"{where}; transitions: {trans or 'none'}; sim mode {self.sim.mode}"
+
+    async def wait(self, pred: Callable[[], bool], timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not pred():
+            if self.task.done():
+                self.task.result()
+                raise AssertionError(f"the daemon exited while waiting for {what}")
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no {what} within {timeout_s:g} s: {self._describe()}")
+            await asyncio.sleep(0.02)
+
+    async def wait_state(self, state: str, timeout_s: float = 10.0) -> Telemetry:
+        await self.wait(lambda: (t := self.latest()) is not None and t.state == state, timeout_s,
+                        f"state {state}")
+        return self.latest()
+
+    async def settle(self, seconds: float) -> None:
+        await asyncio.sleep(seconds)
+        if self.task.done():
+            self.task.result()
+            raise AssertionError("the daemon exited")
+
+    # ------------------------------------------------------------------ operating
+    async def control(self, command: str) -> ControlReply:
+        return await asyncio.to_thread(send_control, self.session, self.keys, command, 3.0, "test")
+
+    async def query(self, key: str, payload: bytes | None, timeout_s: float = 2.0) -> list[bytes]:
+        def run() -> list[bytes]:
+            kw = {} if payload is None else {"payload": payload}
+            return [r.ok.payload.to_bytes() for r in self.session.get(key, timeout=timeout_s, **kw)
+                    if r.ok is not None]
+        return await asyncio.to_thread(run)
+
+    async def status(self, timeout_s: float = 2.0):
+        return await asyncio.to_thread(query_status, self.session, self.keys, timeout_s)
+
+    async def take_off(self) -> None:
+        reply = await self.control("takeoff")
+        assert reply.ok, reply.message
+        await self.wait_state("FOLLOW", 15.0)
+
+    def sim_setpoint_age_s(self) -> float:
+        sp = self.sim.last_setpoint()
+        return math.inf if sp is None else time.monotonic() - sp.stamp_s
+
+
+def run(coro) -> None:
+    asyncio.run(asyncio.wait_for(coro, 60.0))
+
+
+def _drop_counts(t: Telemetry) -> tuple[int, int, int]:
+    c = t.counters
+    return c["decode_errors"], c["dropped_nonfinite"], c["dropped_old"]
+
+
+# ====================================================================== bad input and queries
+
+
+def test_bad_mocap_and_bad_queries_are_counted_never_crash_and_good_frames_keep_flowing():
+    async def scenario():
+        async with Rig() as rig:
+            feed = rig.feed
+            before = rig.latest()
+            d0, n0, o0 = _drop_counts(before)
+
+            def unknown_kind(seq: int) -> bytes:
+                raw = msgspec.to_builtins(feed.frame(seq))
+                raw["bodies"][0]["kind"] = "alien"
+                return msgspec.msgpack.encode(raw)
+
+            def with_human(pos):
+                return lambda seq: encode(feed.frame(seq, human=pos))
+
+            bad = [
+                ("garbage", lambda seq: b"\xc1 not msgpack at all"),
+                ("garbage", lambda seq: b""),
+                ("garbage", lambda seq: msgspec.msgpack.encode({"seq": seq, "bodies": "nope"})),
+                ("schema", lambda seq: encode(feed.frame(seq, schema=2))),
+                ("schema", unknown_kind),
+                ("nonfinite", with_human((math.nan, 0.0, 0.0))),
+                ("nonfinite", with_human((1.0, math.inf, 0.0))),
+                ("nonfinite", lambda seq: encode(msgspec.structs.replace(feed.frame(seq), stamp_s=math.nan))),
+                ("old", lambda seq: encode(feed.frame(1))),
+                ("old", lambda seq: encode(feed.frame(feed.seq - 5))),
+            ]
+            for label, make in bad:
+                feed.inject(label, make)
+
+            def counted() -> bool:
+                d, n, o = _drop_counts(rig.latest())
+                return d - d0 >= 5 and n - n0 >= 3 and o - o0 >= 2
+
+            await rig.wait(counted, 5.0, "bad frames counted in telemetry")
+            await rig.settle(0.3)  # good frames keep arriving: none of them may be counted as bad
+            d, n, o = _drop_counts(rig.latest())
+            assert (d - d0, n - n0, o - o0) == (5, 3, 2), "every bad frame counted once, no good frame"
+
+            # Good frames are still used: the human moves and the telemetry follows.
+            nan_seqs = feed.published_seqs["nonfinite"]
+            feed.human = (3.0, 1.0, 0.0)
+            await rig.wait(lambda: rig.latest().human_position == (3.0, 1.0, 0.0), 2.0,
+                           "telemetry following the human after the bad frames")
+            after = rig.latest()
+            assert after.frame_seq > max(nan_seqs)
+            assert after.counters["accepted"] > before.counters["accepted"]
+            assert all(math.isfinite(x) for x in after.human_position + after.drone_position)
+            assert after.state == "IDLE"
+
+            # Control queries with bad payloads: refused, with the reason, and counted.
+            replies = await rig.query(rig.keys.control, b"\xc1\xc1 garbage")
+            assert len(replies) == 1
+            r = decode(ControlReply, replies[0])
+            assert r.ok is False and r.state == "IDLE"
+            assert "ControlRequest" in r.message and "undecodable" in r.message
+            r = decode(ControlReply, (await rig.query(rig.keys.control, encode(ControlRequest(command="fly"))))[0])
+            assert r.ok is False and "$.command" in r.message and "fly" in r.message
+            r = decode(ControlReply, (await rig.query(rig.keys.control, None))[0])
+            assert r.ok is False and "ControlRequest" in r.message
+            # A well-formed command that makes no sense now is refused with a reason, not an error.
+            r = await rig.control("resume")
+            assert r.ok is False and "FAILSAFE" in r.message
+
+            st = await rig.status()
+            assert st is not None, "status query not answered"
+            assert (st.state, st.vehicle_connected, st.human_seen, st.drone_seen) == ("IDLE", True, True, True)
+            assert st.counters["bad_queries"] == 3
+            assert st.counters["decode_errors"] - d0 == 5
+            assert st.uptime_s > 0
+            assert rig.bad_messages == 0  # everything the daemon published decodes
+            assert not rig.task.done()
+
+    run(scenario())
+
+
+# ====================================================================== systemd notify and ticks
+
+
+def test_systemd_notify_tick_rate_and_a_stalled_loop(monkeypatch):
+    sock_dir = tempfile.mkdtemp(prefix="asfm-notify-")
+    path = os.path.join(sock_dir, "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    sock.setblocking(False)
+    watchdog_usec = 200_000  # ping every 0.1 s
+    monkeypatch.setenv("NOTIFY_SOCKET", path)
+    monkeypatch.setenv("WATCHDOG_USEC", str(watchdog_usec))
+    got: list[tuple[float, str]] = []
+
+    def drain() -> list[tuple[float, str]]:
+        while True:
+            try:
+                got.append((time.monotonic(), sock.recv(4096).decode()))
+            except BlockingIOError:
+                return got
+
+    def pings_between(a: float, b: float) -> int:
+        return sum(1 for t, m in drain() if m == "WATCHDOG=1" and a <= t < b)
+
+    async def scenario():
+        async with Rig() as rig:
+            ready = [m for _, m in drain() if m.startswith("READY=1")]
+            assert len(ready) == 1 and "STATUS=IDLE" in ready[0]
+
+            # Ticks keep the control rate; the telemetry says so.
+            t0 = time.monotonic()
+            ticks0 = rig.latest().counters["ticks"]
+            await rig.settle(1.5)
+            t1 = time.monotonic()
+            last = rig.latest()
+            measured = (last.counters["ticks"] - ticks0) / (t1 - t0)
+            assert 0.7 * RATE_HZ <= measured <= 1.1 * RATE_HZ, f"{measured:.1f} ticks/s"
+            assert 0.7 * RATE_HZ <= last.tick_rate_hz <= 1.1 * RATE_HZ + 1
+            assert len(rig.since(t0)) >= 0.7 * RATE_HZ * (t1 - t0), "telemetry on every tick"
+            assert "overruns" in last.counters
+            assert 8 <= pings_between(t0 + 0.2, t1) <= 16, "WATCHDOG=1 every half WATCHDOG_USEC"
+
+            # A state change is reported to systemd.
+            r = await rig.control("land")  # on the ground: straight to LANDED
+            assert r.ok and r.state == "LANDED"
+            await rig.settle(0.1)
+            assert any(m.startswith("STATUS=LANDED") for _, m in drain())
+
+            # A stalled loop: status goes unanswered, the watchdog goes quiet, overruns are counted;
+            # afterwards the ticks resume on the grid instead of bursting to catch up.
+            overruns0 = rig.latest().counters["overruns"]
+            status = asyncio.ensure_future(rig.status(timeout_s=0.4))
+            await asyncio.sleep(0.05)  # the query is on its way
+            stall_s = time.monotonic()
+            time.sleep(0.8)  # blocks the daemon's loop (the test shares it)
+            stall_e = time.monotonic()
+            assert await status is None, "a stalled daemon must not look healthy"
+            assert pings_between(stall_s + 0.01, stall_e) == 0
+            await rig.settle(1.2)
+            t2 = time.monotonic()
+            after = rig.latest()
+            assert after.counters["overruns"] - overruns0 >= 0.5 * 0.8 * RATE_HZ
+            assert 0.6 * RATE_HZ <= after.tick_rate_hz <= 1.1 * RATE_HZ + 1, "no catch-up burst"
+            assert pings_between(stall_e + 0.2, t2) >= 5, "the watchdog pings again"
+            st = await rig.status()
+            assert st is not None and st.state == "LANDED"
+            assert not rig.task.done()
+        assert any(m == "STOPPING=1" for _, m in drain())
+
+    try:
+        run(scenario())
+    finally:
+        sock.close()
+        os.unlink(path)
+        os.rmdir(sock_dir)
+
+
+# ====================================================================== flights
+
+
+def test_operator_flight_and_losing_the_human():
+    async def scenario():
+        async with Rig() as rig:
+            sim = rig.sim
+            r = await rig.control("takeoff")
+            assert r.ok and r.state == "TAKEOFF", r.message
+            await rig.wait_state("FOLLOW", 15.0)
+            assert [e.to_state for e in rig.transitions()] == ["TAKEOFF", "FOLLOW"]
+            assert sim.true_state().position[2] > 1.0 and sim.mode == "OFFBOARD"
+
+            # Following: setpoints reach the vehicle, ≥ 20 per second, velocity + yaw.
+            n0 = sim.counters["setpoints"]
+            await rig.settle(1.0)
+            assert sim.counters["setpoints"] - n0 >= 20
+            assert rig.sim_setpoint_age_s() < 0.2
+            assert sim.last_setpoint().type_mask == TYPE_MASK_VELOCITY_YAW
+            following = [t for t in rig.since(time.monotonic() - 0.8) if t.state == "FOLLOW"]
+            assert following and all(t.setpoint is not None and t.forces is not None for t in following)
+            assert following[-1].setpoint_rate_hz >= 20
+
+            # The human disappears: HOLD with zero velocity, then LANDING.
+            rig.feed.human = None
+            hidden = time.monotonic()
+            await rig.wait_state("HOLD", 3.0)
+            await rig.settle(0.3)
+            held = [t for t in rig.since(hidden) if t.state == "HOLD" and t.setpoint is not None]
+            assert held and all(t.setpoint.velocity == (0.0, 0.0, 0.0) for t in held)
+            sp = sim.last_setpoint()
+            assert rig.sim_setpoint_age_s() < 0.2 and sim.mode == "OFFBOARD"
+            assert sp.velocity_ned == (0.0, 0.0, 0.0) and sp.type_mask == TYPE_MASK_VELOCITY_YAW_RATE
+            await rig.wait_state("LANDING", 5.0)
+            await rig.wait_state("LANDED", 10.0)
+            ev = {e.to_state: e for e in rig.transitions()}
+            assert "human not seen" in ev["HOLD"].reason and "human not seen" in ev["LANDING"].reason
+            assert ev["HOLD"].stamp_s - hidden >= HUMAN_TIMEOUT_S - 0.05
+            assert ev["LANDING"].stamp_s - hidden >= HUMAN_LAND_TIMEOUT_S - 0.05
+            assert sim.true_state().on_ground and not sim.armed
+
+            # The human is back: take off again, then the operator lands.
+            rig.feed.human = HUMAN
+            await rig.settle(0.2)
+            await rig.take_off()
+            r = await rig.control("land")
+            assert r.ok, r.message
+            await rig.wait_state("LANDING", 2.0)
+            await rig.wait_state("LANDED", 10.0)
+            assert [e.to_state for e in rig.transitions()] == [
+                "TAKEOFF", "FOLLOW", "HOLD", "LANDING", "LANDED", "TAKEOFF", "FOLLOW", "LANDING", "LANDED"]
+            assert rig.transitions()[-2].reason == "operator: land"
+            assert sim.true_state().on_ground and not sim.armed
+            st = await rig.status()
+            assert st.state == "LANDED"
+
+    run(scenario())
+
+
+def test_link_loss_pilot_takeover_and_low_battery():
+    async def scenario():
+        async with Rig() as rig:
+            sim = rig.sim
+            await rig.take_off()
+
+            # Link lost: FAILSAFE, reported with its reason; nothing more is streamed.
+            sim.pause_link()
+            await rig.wait_state("FAILSAFE", 5.0)
+            failsafe = rig.transitions()[-1]
+            assert failsafe.to_state == "FAILSAFE" and failsafe.reason == "vehicle link lost"
+            sent0 = rig.latest().counters["setpoints"]
+            await rig.settle(0.3)
+            quiet = rig.since(time.monotonic() - 0.25)
+            assert quiet and all(t.setpoint is None for t in quiet)
+            assert rig.latest().counters["setpoints"] == sent0
+
+            # Link back: still FAILSAFE, still silent, until the operator resumes.
+            received0 = sim.counters["setpoints"]
+            sim.resume_link()
+            await rig.wait(lambda: rig.daemon.vehicle.state().connected, 5.0, "the link back")
+            await rig.settle(1.0)
+            assert rig.latest().state == "FAILSAFE"
+            assert sim.counters["setpoints"] == received0, "setpoints sent while in FAILSAFE"
+            st = await rig.status()
+            assert st.state == "FAILSAFE" and st.vehicle_connected
+            r = await rig.control("resume")
+            assert r.ok and r.state == "HOLD", r.message
+            await rig.wait_state("FOLLOW", 8.0)
+            assert sim.mode == "OFFBOARD" and rig.sim_setpoint_age_s() < 0.2
+
+            # The pilot takes over: IDLE, and the daemon stops commanding.
+            sim.pilot_set_mode("POSCTL")
+            await rig.wait_state("IDLE", 3.0)
+            assert "POSCTL" in rig.transitions()[-1].reason
+            await rig.settle(0.2)
+            received1 = sim.counters["setpoints"]
+            await rig.settle(0.5)
+            assert sim.counters["setpoints"] == received1, "setpoints sent after a pilot takeover"
+            assert sim.mode == "POSCTL"
+
+            # The operator asks to follow again; then the battery runs low: LANDING.
+            r = await rig.control("follow")
+            assert r.ok, r.message
+            await rig.wait_state("FOLLOW", 8.0)
+            sim.set_battery_pct(10)
+            await rig.wait_state("LANDING", 3.0)
+            assert rig.transitions()[-1].reason.startswith("battery low")
+            await rig.wait_state("LANDED", 10.0)
+            assert sim.true_state().on_ground
+            assert [e.to_state for e in rig.transitions()] == [
+                "TAKEOFF", "FOLLOW", "FAILSAFE", "HOLD", "FOLLOW", "IDLE", "HOLD", "FOLLOW", "LANDING", "LANDED"]
+
+    run(scenario())
+
