@@ -7,6 +7,11 @@ batch dimensions ``...`` (none for the daemon, ``(E,)`` for the sweep).
 One tick, in order (shared/DESIGN.md):
   predictor → companion point now and predicted → ASFM forces + height force
   → low-pass → velocity limits (speed, accel, jerk) → separation floor → geofence clamp.
+
+The velocity v in the force laws is the step's own last command (the model's velocity, as in
+the thesis's semi-implicit integration v ← v + F·dt), not the measured one: a velocity-controlled
+vehicle tracks that command, and the mocap velocity — noisier and a vehicle lag behind — would
+feed the vehicle's own dynamics back into the damping terms.
 """
 
 from __future__ import annotations
