@@ -184,7 +184,8 @@ def _demo(args) -> int:
             _wait(lambda: query_status(session, keys, 0.5) is not None, 15.0, procs, "the daemon's status")
             world = _spawn(["sim", "world", "--scenario", args.scenario, "--autopilot", args.autopilot,
                             "--zenoh-endpoint", endpoint, "--mavlink-url", f"udpout:127.0.0.1:{port}",
-                            "--duration", str(args.duration + 60.0)], log_dir / "world.log")
+                            "--duration", str(args.duration + 60.0), "--wait-for-follow"],
+                           log_dir / "world.log")
             procs.append(("simulated world", world))
 
             def ready() -> bool:

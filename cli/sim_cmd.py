@@ -15,6 +15,10 @@ def register(sub) -> None:
     w.add_argument("--rate", type=float, default=120.0, help="mocap frame rate [Hz]")
     w.add_argument("--noise", type=float, default=0.002, help="mocap position noise σ [m]")
     w.add_argument("--duration", type=float, default=0.0, help="seconds to run (0 = until stopped)")
+    w.add_argument("--start-height", type=float, default=0.0,
+                   help="people wait until the drone is this high [m] (0 = walk from the start)")
+    w.add_argument("--wait-for-follow", action="store_true",
+                   help="people wait until the daemon's telemetry reports FOLLOW (what the demo uses)")
     w.add_argument("--zenoh-endpoint", default=None, metavar="EP")
     w.add_argument("--zenoh-config", default=None, metavar="FILE")
     w.add_argument("--site", default="lab")
@@ -47,7 +51,9 @@ def _world(args) -> int:
     with SimVehicle(args.mavlink_url, autopilot=args.autopilot, home_enu=(start[0], start[1], 0.0)) as veh:
         with connect(args, wait_s=10.0, what="asfm sim world") as session:
             feed = MocapFeed(scenario, session, Keys(args.site, args.drone), veh, rate_hz=args.rate,
-                             noise_m=args.noise, drone_name=args.drone).start()
+                             noise_m=args.noise, drone_name=args.drone,
+                             start_height_m=args.start_height,
+                             wait_for_follow=args.wait_for_follow).start()
             stop.wait(args.duration if args.duration > 0 else None)
             feed.stop()
     return 0

@@ -6,7 +6,8 @@ batch dimensions ``...`` (none for the daemon, ``(E,)`` for the sweep).
 
 One tick, in order (shared/DESIGN.md):
   predictor → companion point now and predicted → ASFM forces + height force
-  → low-pass → velocity limits (speed, accel, jerk) → separation floor → geofence clamp.
+  → low-pass → approach envelope near people → velocity limits (speed, accel, jerk)
+  → separation floor → geofence clamp.
 
 The velocity v in the force laws is the step's own last command (the model's velocity, as in
 the thesis's semi-implicit integration v ← v + F·dt), not the measured one: a velocity-controlled
@@ -23,7 +24,7 @@ import numpy as np
 
 from .model import forces as fm
 from .model.companion import companion_point, update_heading
-from .model.guards import geofence_clamp, nearest_of, separation_floor
+from .model.guards import approach_limit, geofence_clamp, nearest_of, separation_floor
 from .model.params import ControllerParams
 from .model.shaping import ShapingState, limit_velocity, lowpass
 
@@ -100,6 +101,7 @@ class StepOutput:
     companion: np.ndarray  # (..., 3)
     companion_pred: np.ndarray  # (..., 3)
     nearest_person_m: np.ndarray  # (...) including the accompanied human
+    approach_limited: np.ndarray  # (...) bool: the approach-speed envelope cut the target
     floor_active: np.ndarray  # (...) bool
     fence_clamped: np.ndarray  # (...) bool
     fence_outside: np.ndarray  # (...) bool
@@ -121,7 +123,8 @@ def step(
     cp = params.companion
 
     # Companion point now.
-    heading = update_heading(scene.human_vel[..., :2], state.heading, cp.heading_deadband_mps)
+    turn = cp.heading_rate_max_radps * dt
+    heading = update_heading(scene.human_vel[..., :2], state.heading, cp.heading_deadband_mps, turn)
     g_now = companion_point(scene.human_pos[..., :2], heading, cp)
 
     # Predicted companion point: the forecast human position at the horizon, heading from the
@@ -131,7 +134,10 @@ def step(
     pred = predictor.predict(scene.human_history, steps)
     prev_pt = pred[..., k - 1, :] if k > 0 else scene.human_history[..., -1, :]
     pred_vel = (pred[..., k, :] - prev_pt) / predictor.dt_s
-    heading_pred = update_heading(pred_vel, heading, cp.heading_deadband_mps)
+    # The forecast may turn; the predicted point may not swing further than the limit allows.
+    horizon_s = (k + 1) * predictor.dt_s
+    heading_pred = update_heading(pred_vel, heading, cp.heading_deadband_mps,
+                                  cp.heading_rate_max_radps * horizon_s)
     g_pred = companion_point(pred[..., k, :], heading_pred, cp)
 
     # Forces on the drone (unweighted components), thesis ASFM total with height compensation.
@@ -157,10 +163,14 @@ def step(
     sp = params.shaping
     f_lp = lowpass(state.shaping.force_lp, f_total, dt, sp.force_tau_s)
     raw = fm.clip_speed(v_model + f_lp * dt, sp.max_speed_h_mps, sp.max_speed_v_mps)
-    v_shaped, a_shaped = limit_velocity(state.shaping, raw, dt, sp)
+    # The approach envelope shapes the target, so braking near people is smooth too; the hard
+    # floor after the shaper stays the last resort.
+    n_people, d_people = geometry[0][..., 0, :, :], geometry[1][..., 0, :]
+    target, braking = approach_limit(raw, n_people, d_people, people_mask, params.guards)
+    v_shaped, a_shaped = limit_velocity(state.shaping, target, dt, sp)
 
     # Guards: safety beats smoothness.
-    dist, away = nearest_of(geometry[0][..., 0, :, :], geometry[1][..., 0, :], people_mask)
+    dist, away = nearest_of(n_people, d_people, people_mask)
     v_cmd, floor_on = separation_floor(v_shaped, dist, away, params.guards)
     v_cmd, fenced, outside = geofence_clamp(r, v_cmd, params.guards)
     overridden = floor_on | fenced | outside
@@ -178,7 +188,7 @@ def step(
         f_goal=f_goal, f_goal_pred=f_goal_pred, f_people=f_people, f_obstacles=f_obst,
         f_height=f_height, f_total=f_total, f_filtered=f_lp,
         prediction=pred, companion=g_now, companion_pred=g_pred, nearest_person_m=dist,
-        floor_active=floor_on, fence_clamped=fenced, fence_outside=outside,
+        approach_limited=braking, floor_active=floor_on, fence_clamped=fenced, fence_outside=outside,
     )
     new_state = ControllerState(ShapingState(force_lp=f_lp, vel=new_vel, acc=new_acc), heading)
     return out, new_state

@@ -291,6 +291,8 @@ class Daemon:
                     self._ctrl = ControllerState.initial(scene, self.cfg.model)
                 out, self._ctrl = step(scene, self._ctrl, self.cfg.model, self.predictor)
                 v = out.velocity
+                if out.approach_limited:
+                    guards.append("approach")
                 if out.floor_active:
                     guards.append("separation_floor")
                 if out.fence_clamped:

@@ -3,7 +3,9 @@
 
 The world (crowd, accompanied human, obstacles) steps at the feed rate; the drone's true
 pose comes from :class:`SimVehicle`, which the daemon flies over real MAVLink. Published
-positions get Gaussian noise (``noise_m`` per axis), the way a mocap system's would.
+positions get Gaussian noise (``noise_m`` per axis), the way a mocap system's would. With
+``start_height_m`` > 0 the people stand still until the drone is that high (the accompanied
+person waits for the drone to take off).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import time
 
 import numpy as np
 
-from asfm.schemas import Body, Box, Cylinder, Keys, MocapFrame, encode
+from asfm.schemas import Body, Box, Cylinder, Keys, MocapFrame, SchemaError, Telemetry, decode, encode
 
 from .scenario import Scenario
 from .world import World
@@ -45,7 +47,8 @@ class MocapFeed:
 
     def __init__(self, scenario: Scenario, session, keys: Keys, vehicle, *, rate_hz: float = 120.0,
                  noise_m: float = 0.002, seed: int | None = None, human_name: str = "human",
-                 drone_name: str = "drone1") -> None:
+                 drone_name: str = "drone1", start_height_m: float = 0.0,
+                 wait_for_follow: bool = False) -> None:
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self.scenario = scenario
@@ -60,6 +63,14 @@ class MocapFeed:
         self._obstacles = obstacle_bodies(scenario)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        # The world stands still until the drone is this high (or, with wait_for_follow, until the
+        # daemon reports FOLLOW): the person waits for their drone.
+        self.start_height_m = start_height_m
+        self.started = start_height_m <= 0 and not wait_for_follow
+        self._follow_seen = threading.Event()
+        self._wait_for_follow = wait_for_follow
+        if wait_for_follow:
+            self._tel_sub = session.declare_subscriber(keys.telemetry, self._on_telemetry)
         self.seq = 0
         self.overruns = 0
 
@@ -82,10 +93,23 @@ class MocapFeed:
         bodies += self._obstacles
         return MocapFrame(seq=self.seq, stamp_s=stamp_s, source="sim", bodies=bodies)
 
+    def _on_telemetry(self, sample) -> None:  # Zenoh thread: only sets an Event
+        try:
+            if decode(Telemetry, sample.payload.to_bytes()).state == "FOLLOW":
+                self._follow_seen.set()
+        except SchemaError:
+            pass
+
     def tick(self, dt: float) -> None:
         truth = self.vehicle.true_state()
-        self.world.step(dt, drone_pos=np.asarray(truth.position, dtype=float)[None],
-                        drone_vel=np.asarray(truth.velocity, dtype=float)[None])
+        ready = self._follow_seen.is_set() if self._wait_for_follow else True
+        if not self.started and ready and truth.position[2] >= self.start_height_m:
+            self.started = True
+            log.info("drone at %.2f m%s: the world starts walking", truth.position[2],
+                     " and following" if self._wait_for_follow else "")
+        if self.started:
+            self.world.step(dt, drone_pos=np.asarray(truth.position, dtype=float)[None],
+                            drone_vel=np.asarray(truth.velocity, dtype=float)[None])
         self.seq += 1
         self._pub.put(encode(self.frame(time.monotonic())))
 

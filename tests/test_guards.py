@@ -14,7 +14,7 @@ from asfm.daemon.model.params import GuardParams
 
 H_P = 1.8
 G = GuardParams(
-    separation_floor_m=0.5, escape_speed_mps=0.8,
+    separation_floor_m=0.5, floor_reaction_m=0.0, escape_speed_mps=0.8,
     fence_min=(-5.0, -4.0, 0.3), fence_max=(5.0, 4.0, 4.0),
     fence_margin_m=0.3, fence_brake_mps2=2.0, return_speed_mps=0.5,
 )
@@ -168,3 +168,12 @@ def test_a_drone_flying_the_clamped_command_never_leaves_the_fence(start_frac, c
         assert not outside
         pos = pos + v * dt
         assert np.all(pos >= lo) and np.all(pos <= hi)
+
+
+def test_floor_acts_a_reaction_distance_early():
+    g = GuardParams(separation_floor_m=0.5, floor_reaction_m=0.3, escape_speed_mps=1.5)
+    away = np.array([0.0, 1.0, 0.0])
+    v, active = separation_floor(np.array([0.0, -1.0, 0.0]), np.array(0.75), away, g)
+    assert active and np.allclose(v, [0.0, 1.5, 0.0])
+    v, active = separation_floor(np.array([0.0, -1.0, 0.0]), np.array(0.85), away, g)
+    assert not active and np.allclose(v, [0.0, -1.0, 0.0])

@@ -10,15 +10,27 @@ the human's left], h_c [m above the floor] from :class:`CompanionParams`.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .params import CompanionParams
 
 
-def update_heading(vel_xy: np.ndarray, held: np.ndarray, deadband_mps: float) -> np.ndarray:
-    """θ_h = atan2(v_y, v_x) while |v_xy| ≥ deadband, else the held heading. (..., 2), (...) → (...)."""
+def update_heading(
+    vel_xy: np.ndarray, held: np.ndarray, deadband_mps: float, max_step_rad: float = math.inf
+) -> np.ndarray:
+    """θ_h = atan2(v_y, v_x) while |v_xy| ≥ deadband, else the held heading; the change from the
+    held heading is limited to ±``max_step_rad`` (the shorter way round). (..., 2), (...) → (...).
+
+    The limit makes the companion point swing round the human at most ω·d_c m/s (ω the heading
+    rate limit): a walker turning a corner would otherwise throw the point 1.7 m in one tick, and
+    a point that moves faster than the drone can fly only drags it across the person."""
     speed = np.hypot(vel_xy[..., 0], vel_xy[..., 1])
     fresh = np.arctan2(vel_xy[..., 1], vel_xy[..., 0])
+    if math.isfinite(max_step_rad):
+        turn = np.remainder(fresh - held + math.pi, 2 * math.pi) - math.pi
+        fresh = held + np.clip(turn, -max_step_rad, max_step_rad)
     return np.where(speed >= deadband_mps, fresh, held)
 
 

@@ -36,13 +36,30 @@ def nearest_of(n_hat: np.ndarray, dist: np.ndarray, mask: np.ndarray) -> tuple[n
     return d, n
 
 
+def approach_limit(
+    vel_cmd: np.ndarray, n_hat: np.ndarray, dist: np.ndarray, mask: np.ndarray, params: GuardParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """Limit the command's speed of approach towards each person j to the braking curve
+    u_j ≤ √(2·a_b·max(0, r_j − r_floor − buffer)) [m/s], u_j = −v·n̂_j, a_b ``approach_brake_mps2``.
+
+    Only the excess approach is removed (Σ_j max(0, u_j − u_max,j)·n̂_j is added back), so motion
+    round a person is untouched. vel (..., 3), n̂ (..., P, 3), r (..., P), mask (..., P) →
+    (command (..., 3), active (...))."""
+    room = np.maximum(0.0, dist - params.separation_floor_m - params.approach_buffer_m)
+    u_max = np.sqrt(2.0 * params.approach_brake_mps2 * room)
+    u = -(n_hat * vel_cmd[..., None, :]).sum(axis=-1)
+    excess = np.where(mask, np.maximum(0.0, u - u_max), 0.0)
+    active = (excess > 1e-12).any(axis=-1)
+    return vel_cmd + (excess[..., None] * n_hat).sum(axis=-2), active
+
+
 def separation_floor(
     vel_cmd: np.ndarray, distance: np.ndarray, away: np.ndarray, params: GuardParams
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Hard floor: where the nearest person is closer than ``separation_floor_m`` the command is
-    ``escape_speed_mps`` straight away from that person, whatever the forces say.
-    Returns (command (..., 3), active (...))."""
-    active = distance < params.separation_floor_m
+    """Hard floor: where the nearest person is closer than ``separation_floor_m`` +
+    ``floor_reaction_m`` the command is ``escape_speed_mps`` straight away from that person,
+    whatever the forces say. Returns (command (..., 3), active (...))."""
+    active = distance < params.separation_floor_m + params.floor_reaction_m
     escape = away * params.escape_speed_mps
     return np.where(active[..., None], escape, vel_cmd), active
 

@@ -54,13 +54,15 @@ class CompanionParams:
     """Where the drone flies relative to the human (companion point).
 
     distance_m d_c, angle_rad φ_c (positive = the human's left), height_m h_c above the floor,
-    heading_deadband_mps: below this walking speed the human's heading is held.
+    heading_deadband_mps: below this walking speed the human's heading is held;
+    heading_rate_max_radps: the companion point's heading turns at most this fast (inf: no limit).
     """
 
     distance_m: float = 1.2
     angle_rad: float = math.pi / 2
     height_m: float = 1.8
     heading_deadband_mps: float = 0.2
+    heading_rate_max_radps: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -86,15 +88,23 @@ class ShapingParams:
 class GuardParams:
     """Pure safety guards applied inside the controller step.
 
-    separation_floor_m: hard floor on the drone–person body distance; inside it the command is
-    straight away from the nearest person at escape_speed_mps. Geofence: an axis-aligned box
-    [fence_min, fence_max] (ENU m); the outward velocity component is limited to the braking
-    curve sqrt(2·fence_brake_mps2·(distance to wall − fence_margin_m)); outside the box the
-    command returns inward at return_speed_mps.
+    separation_floor_m: hard floor on the drone–person body distance. Within
+    separation_floor_m + floor_reaction_m the command is straight away from the nearest person at
+    escape_speed_mps: the guard acts a reaction distance early, because a vehicle with ~0.25 s of
+    lag meeting a walker at 1.3 m/s closes ~0.3 m before its escape takes hold. Before the floor, the speed of
+    approach towards each person is limited to the braking curve
+    √(2·approach_brake_mps2·max(0, r − floor − approach_buffer_m)), so the drone can stop (the
+    buffer covers the vehicle's lag) and goes round people instead of through them.
+    Geofence: an axis-aligned box [fence_min, fence_max] (ENU m); the outward velocity
+    component is limited to the braking curve sqrt(2·fence_brake_mps2·(distance to wall −
+    fence_margin_m)); outside the box the command returns inward at return_speed_mps.
     """
 
     separation_floor_m: float = 0.5
+    floor_reaction_m: float = 0.3
     escape_speed_mps: float = 1.5
+    approach_brake_mps2: float = 1.5
+    approach_buffer_m: float = 0.2
     fence_min: tuple[float, float, float] = (-50.0, -50.0, 0.3)
     fence_max: tuple[float, float, float] = (50.0, 50.0, 4.0)
     fence_margin_m: float = 0.3
@@ -113,11 +123,11 @@ class ControllerParams:
     dt_s: float = 0.02
     alpha: float = 0.4
     beta: float = 0.6
-    gamma: float = 1.0
+    gamma: float = 2.0
     delta: float = 1.0
     drone_person: SocialParams = DRONE_PERSON
     obstacle: ObstacleParams = field(default_factory=ObstacleParams)
-    desired_speed_mps: float = 2.0  # v0 of the drone's goal force
+    desired_speed_mps: float = 2.5  # v0 of the drone's goal force
     slow_radius_m: float = 0.6  # r_slow: inside it the desired speed falls linearly to 0
     person_height_m: float = 1.8
     prediction_horizon_s: float = 1.2
