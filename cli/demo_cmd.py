@@ -31,7 +31,7 @@ SETTLE_S = 5.0  # companion error is scored after this long in FOLLOW
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="closed-loop simulated demo: take off, accompany the human, land")
-    p.add_argument("--scenario", default="plaza", help="scenario name or TOML file (default plaza)")
+    p.add_argument("--scenario", default="promenade", help="scenario name or TOML file (default promenade)")
     p.add_argument("--duration", type=float, default=60.0, help="seconds from take-off request to landed")
     p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
     p.add_argument("--report", default=None, metavar="PATH", help="write a JSON report here")

@@ -9,7 +9,7 @@ def register(sub) -> None:
     p = sub.add_parser("sim", help="the simulated world (what the demo starts)")
     s = p.add_subparsers(dest="sim_command", metavar="PART", required=True)
     w = s.add_parser("world", help="crowd and human publishing mocap over Zenoh + a simulated vehicle")
-    w.add_argument("--scenario", default="plaza", help="scenario name or TOML file")
+    w.add_argument("--scenario", default="promenade", help="scenario name or TOML file")
     w.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
     w.add_argument("--mavlink-url", default="udpout:127.0.0.1:14540", help="where the daemon listens")
     w.add_argument("--rate", type=float, default=120.0, help="mocap frame rate [Hz]")

@@ -47,7 +47,9 @@ class Scene:
     drone_pos, drone_vel, human_pos, human_vel: (..., 3).
     human_history: (..., H, 2) the human's floor positions resampled at the predictor's step,
     oldest first, the last row being now; H ≥ predictor.n_history.
-    people_pos (..., P, 3) other persons (not the accompanied human), people_mask (..., P).
+    people_pos (..., P, 3) other persons (not the accompanied human), people_mask (..., P),
+    people_vel (..., P, 3) their velocities where known (the approach envelope then brakes on the
+    closing speed, so the drone gives way to someone walking at it).
     cylinders (..., C, 4) [x, y, radius, height] and boxes (..., K, 6) [min xyz, max xyz],
     with masks; all masks are False for padding.
     """
@@ -63,6 +65,7 @@ class Scene:
     cylinders_mask: np.ndarray
     boxes: np.ndarray
     boxes_mask: np.ndarray
+    people_vel: np.ndarray | None = None  # (..., P, 3) other persons' velocities (None: unknown)
 
 
 @dataclass(frozen=True)
@@ -166,7 +169,10 @@ def step(
     # The approach envelope shapes the target, so braking near people is smooth too; the hard
     # floor after the shaper stays the last resort.
     n_people, d_people = geometry[0][..., 0, :, :], geometry[1][..., 0, :]
-    target, braking = approach_limit(raw, n_people, d_people, people_mask, params.guards)
+    people_vel = None
+    if scene.people_vel is not None:
+        people_vel = np.concatenate([scene.human_vel[..., None, :], scene.people_vel], axis=-2)
+    target, braking = approach_limit(raw, n_people, d_people, people_mask, params.guards, people_vel)
     v_shaped, a_shaped = limit_velocity(state.shaping, target, dt, sp)
 
     # Guards: safety beats smoothness.

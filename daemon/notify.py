@@ -24,6 +24,10 @@ class Notifier:
         self.errors = 0
         self._last_ping = -1e18
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) if self.address else None
+        if self._sock is not None:
+            # Called from the control loop: a receiver that falls behind (its datagram queue holds
+            # only ~10) must cost a counted error, never a blocked loop.
+            self._sock.setblocking(False)
 
     @property
     def enabled(self) -> bool:

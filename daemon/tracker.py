@@ -245,7 +245,8 @@ class Tracker:
         live = (now_s - self._recv[:n]) <= PEOPLE_TIMEOUT_S
         live[[h, d]] = False
         code = self._code[:n]
-        people = self._pos[:n][live & (code <= 1)]
+        is_person = live & (code <= 1)
+        people = self._pos[:n][is_person]
         obst = np.flatnonzero(live & (code == 3))
         cyl = [self._cyl_rows[i] for i in obst if self._cyl_rows[i] is not None]
         box = [self._box_rows[i] for i in obst if self._box_rows[i] is not None]
@@ -256,4 +257,5 @@ class Tracker:
             people_pos=people, people_mask=np.ones(len(people), dtype=bool),
             cylinders=np.array(cyl, dtype=float).reshape(-1, 4), cylinders_mask=np.ones(len(cyl), dtype=bool),
             boxes=np.array(box, dtype=float).reshape(-1, 6), boxes_mask=np.ones(len(box), dtype=bool),
+            people_vel=self._vel[:n][is_person],
         )

@@ -156,6 +156,17 @@ def test_first_companion_point_of_a_standing_human_is_on_the_drone_side():
 # --------------------------------------------------------------------------- closed loop
 
 
+def _push_out(p) -> float:
+    """At rest the goal pull (α+β)·k·v0·y/r_slow balances the human's repulsion
+    γ·A·exp((d − 1.2 − y)/B) (w = 1 for a still drone): solve for the outward offset y."""
+    k, v0, rs = p.drone_person.k, p.desired_speed_mps, p.slow_radius_m
+    A, B, d = p.drone_person.A, p.drone_person.B, p.drone_person.d
+    y = 0.0
+    for _ in range(200):
+        y = p.gamma * A * math.exp((d - 1.2 - y) / B) / (k * v0 / rs * (p.alpha + p.beta))
+    return y
+
+
 def test_drone_converges_beside_a_walking_human():
     p = ControllerParams()
     u = 1.0
@@ -169,7 +180,8 @@ def test_drone_converges_beside_a_walking_human():
     assert np.linalg.norm(last, axis=1).max() < 0.15  # beside the human, not trailing or orbiting
     # the residual is the SFM's steady lag along the track, predicted independently
     np.testing.assert_allclose(last @ fwd, _expected_lag(p, u), atol=0.02)
-    assert np.abs(last @ left).max() < 0.06  # the human's own repulsion pushes it out a little
+    # the human's own repulsion pushes it out a little: at most the standing equilibrium (w = 1)
+    assert np.abs(last @ left).max() <= _push_out(p) + 0.01
     assert np.abs(last[:, 2]).max() < 1e-3  # at the companion height
     # it walks with the human
     v = np.array([o.velocity for o in outs[-250:]])
@@ -199,13 +211,7 @@ def test_drone_settles_at_the_companion_point_when_the_human_stops():
     outs, track = _fly(p, [-1.0, 1.5, 1.2], at, vel, 16.0)
     g = outs[-1].companion
     np.testing.assert_allclose(g, [4.0, 1.2, 1.8], atol=1e-12)  # heading held: still to the left
-    # at rest the goal pull k·v0·y/r_slow balances the human's repulsion A·exp((d − 1.2 − y)/B)
-    k, v0, rs = p.drone_person.k, p.desired_speed_mps, p.slow_radius_m
-    A, B, d = p.drone_person.A, p.drone_person.B, p.drone_person.d
-    y = 0.0
-    for _ in range(200):
-        y = A * math.exp((d - 1.2 - y) / B) / (k * v0 / rs * (p.alpha + p.beta))
-    np.testing.assert_allclose(track[-1], g + [0.0, y, 0.0], atol=2e-3)
+    np.testing.assert_allclose(track[-1], g + [0.0, _push_out(p), 0.0], atol=2e-3)
     assert np.linalg.norm(outs[-1].velocity) < 1e-3
 
 

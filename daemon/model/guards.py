@@ -37,17 +37,21 @@ def nearest_of(n_hat: np.ndarray, dist: np.ndarray, mask: np.ndarray) -> tuple[n
 
 
 def approach_limit(
-    vel_cmd: np.ndarray, n_hat: np.ndarray, dist: np.ndarray, mask: np.ndarray, params: GuardParams
+    vel_cmd: np.ndarray, n_hat: np.ndarray, dist: np.ndarray, mask: np.ndarray, params: GuardParams,
+    people_vel: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Limit the command's speed of approach towards each person j to the braking curve
-    u_j ≤ √(2·a_b·max(0, r_j − r_floor − buffer)) [m/s], u_j = −v·n̂_j, a_b ``approach_brake_mps2``.
+    """Limit the closing speed towards each person j to the braking curve
+    u_j ≤ √(2·a_b·max(0, r_j − r_floor − buffer)) [m/s], u_j = −(v − v_j)·n̂_j, a_b
+    ``approach_brake_mps2``, v_j the person's velocity (0 when unknown): near someone walking at
+    the drone, the drone gives way before the hard floor has to act.
 
-    Only the excess approach is removed (Σ_j max(0, u_j − u_max,j)·n̂_j is added back), so motion
-    round a person is untouched. vel (..., 3), n̂ (..., P, 3), r (..., P), mask (..., P) →
-    (command (..., 3), active (...))."""
+    Only the excess closing speed is removed (Σ_j max(0, u_j − u_max,j)·n̂_j is added back), so
+    motion round a person is untouched. vel (..., 3), n̂ (..., P, 3), r (..., P), mask (..., P),
+    people_vel (..., P, 3) or None → (command (..., 3), active (...))."""
     room = np.maximum(0.0, dist - params.separation_floor_m - params.approach_buffer_m)
     u_max = np.sqrt(2.0 * params.approach_brake_mps2 * room)
-    u = -(n_hat * vel_cmd[..., None, :]).sum(axis=-1)
+    rel = vel_cmd[..., None, :] if people_vel is None else vel_cmd[..., None, :] - people_vel
+    u = -(n_hat * rel).sum(axis=-1)
     excess = np.where(mask, np.maximum(0.0, u - u_max), 0.0)
     active = (excess > 1e-12).any(axis=-1)
     return vel_cmd + (excess[..., None] * n_hat).sum(axis=-2), active

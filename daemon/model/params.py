@@ -77,7 +77,7 @@ class HeightParams:
 class ShapingParams:
     """Command shaping: force low-pass and velocity-command limits (inf disables a limit)."""
 
-    force_tau_s: float = 0.15
+    force_tau_s: float = 0.08
     max_speed_h_mps: float = 2.5
     max_speed_v_mps: float = 1.0
     max_accel_mps2: float = 3.0
@@ -128,7 +128,7 @@ class ControllerParams:
     drone_person: SocialParams = DRONE_PERSON
     obstacle: ObstacleParams = field(default_factory=ObstacleParams)
     desired_speed_mps: float = 2.5  # v0 of the drone's goal force
-    slow_radius_m: float = 0.6  # r_slow: inside it the desired speed falls linearly to 0
+    slow_radius_m: float = 1.2  # r_slow: inside it the desired speed falls linearly to 0
     person_height_m: float = 1.8
     prediction_horizon_s: float = 1.2
     prediction_steps: int = 10

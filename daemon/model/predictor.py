@@ -335,12 +335,11 @@ class DirectHeadingRegression:
 
     (ψ_0 is left out: with it the two partitions of unity would be collinear.) The speed bins
     are the "damping learned per speed". W and V hold a 2×2 block per bin, lag and horizon
-    (no bias: the forecast is
-    equivariant to translation and rotation, and mirrored tracks are added when fitting so
-    that it is left/right symmetric too). Each horizon is fitted directly (not recursively),
-    minimising the mean L2 error Σ |p̂ − p| (the ADE/FDE criterion, not its square) by
-    iteratively reweighted least squares (``irls_iter`` rounds, weights 1/max(e, ``irls_floor_m``)),
-    with a tiny ridge ``ridge`` for conditioning.
+    (no bias: the forecast is equivariant to translation and rotation, and mirrored tracks
+    are added when fitting so that it is left/right symmetric too). Each horizon is fitted
+    directly (not recursively), minimising the mean L2 error Σ |p̂ − p| (the ADE/FDE
+    criterion, not its square) by iteratively reweighted least squares (``irls_iter``
+    rounds, weights 1/max(e, ``irls_floor_m``)), with a tiny ``ridge`` for conditioning.
 
     Why the jitter bins: hand-annotated tracks (ETH/BIWI) are 3–4× more jittery than the
     spline-smoothed UCY ones; on jittery tracks the best velocity estimate averages several
@@ -364,7 +363,7 @@ class DirectHeadingRegression:
         horizon: int = 12,
         dt_s: float = 0.4,
         jitter_knots_m: tuple[float, ...] = (0.0, 0.03, 0.06, 0.12, 0.25),
-        noise_aug_m: tuple[float, ...] = (0.0, 0.01, 0.02, 0.04),
+        noise_aug_m: tuple[float, ...] = (0.0, 0.03, 0.06),
         irls_iter: int = 2,
         ridge: float = 1e-6,
         random_state: int | None = 0,
