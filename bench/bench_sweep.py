@@ -9,6 +9,7 @@ Also measures the cost per experiment-step of each method at each density (``--p
 from __future__ import annotations
 
 import argparse
+import resource
 import shutil
 import time
 from pathlib import Path
@@ -41,8 +42,11 @@ def main() -> None:
         profile()
         return
     t0 = time.perf_counter()
+    r0s, r0c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     summary = run_sweep(args.out, args.experiments, workers=args.workers)
     wall = time.perf_counter() - t0
+    r1s, r1c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = sum(b.ru_utime - a.ru_utime + b.ru_stime - a.ru_stime for a, b in ((r0s, r1s), (r0c, r1c)))
     print(format_summary(summary))
     here = Path(__file__).resolve().parent
     shutil.copy(Path(args.out) / "performance_vs_density.png", here / "performance_vs_density.png")
@@ -50,7 +54,8 @@ def main() -> None:
     n = sum(r["n"] for r in summary)
     print(
         f"\n{n} experiments x 60 s simulated, {args.workers} workers: {wall:.1f} s wall "
-        f"({wall / 60:.2f} min); target <= 300 s"
+        f"({wall / 60:.2f} min), {cpu:.0f} CPU s (= {cpu / args.workers:.0f} s wall on {args.workers} "
+        f"idle cores); target <= 300 s"
     )
 
 

@@ -12,6 +12,7 @@ import sys
 GROUPS = [
     "schemas_cmd",  # asfm schemas export DIR
     "forces_cmd",  # asfm forces (print the forces of an example scene)
+    "predict",  # asfm predict eval|train (human path predictor on ETH/UCY)
     "run_cmd",  # asfm run --config FILE (the daemon)
     "demo_cmd",  # asfm demo (closed-loop simulated demo)
     "sim_cmd",  # asfm sim world|vehicle (the simulated world on its own)

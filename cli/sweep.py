@@ -94,7 +94,7 @@ def _run(args) -> int:
         kw["methods"] = methods
 
     if args.tune:
-        return _tune(args, sw, scenario)
+        return _tune(args, sw, scenario, kw)
     try:
         summary = sw.run_sweep(
             args.out,
@@ -112,12 +112,13 @@ def _run(args) -> int:
     return 0
 
 
-def _tune(args, sw, scenario) -> int:
+def _tune(args, sw, scenario, kw) -> int:
     import csv
 
     os.makedirs(args.out, exist_ok=True)
     rows = []
-    for method in ("asfm_pred", "apf"):
+    wanted = [m for m in ("asfm_pred", "apf") if m in kw.get("methods", ("asfm_pred", "apf"))]
+    for method in wanted:
         best, scored = sw.tune(
             method, candidates=args.candidates, seed=args.seed, workers=args.workers, scenario=scenario
         )
@@ -132,7 +133,7 @@ def _tune(args, sw, scenario) -> int:
                     "chosen": pt is best,
                 }
             )
-    path = os.path.join(args.out, "tuning.csv")
+    path = os.path.join(args.out, f"tuning_{'_'.join(wanted)}.csv")
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
         w.writeheader()

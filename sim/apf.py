@@ -11,8 +11,9 @@ g_pred, weighted by w = ``pred_weight``), the same sensing (ρ_j is the body dis
 person — vertical segments — and the surface distance to each obstacle, n̂_j pointing away from
 it) and the same command shaping as the daemon (low-pass, speed, acceleration and jerk limits,
 ``asfm.daemon.model.shaping``). The daemon's separation floor and geofence clamp are safety
-layers of the daemon, not part of the method: they are off by default (``guards=False``) so the
-evaluation measures what the method itself does; ``guards=True`` adds them.
+layers of the daemon, not part of the method, and so is its approach-speed envelope near
+people: all three are off by default (``guards=False``) so the evaluation measures what the
+method itself does; ``guards=True`` adds them as the daemon's step applies them.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import numpy as np
 from asfm.daemon.controller import ControllerState, Scene, StepOutput, _with_human
 from asfm.daemon.model import forces as fm
 from asfm.daemon.model.companion import companion_point, update_heading
-from asfm.daemon.model.guards import geofence_clamp, nearest_person, separation_floor
+from asfm.daemon.model.guards import approach_limit, geofence_clamp, nearest_of, separation_floor
 from asfm.daemon.model.params import ControllerParams
 from asfm.daemon.model.shaping import ShapingState, limit_velocity, lowpass
 
@@ -112,11 +113,12 @@ def step(
     sp = params.shaping
     f_lp = lowpass(state.shaping.force_lp, total, dt, sp.force_tau_s)
     raw = fm.clip_speed(f_lp, sp.max_speed_h_mps, sp.max_speed_v_mps)
-    v_shaped, a_shaped = limit_velocity(state.shaping, raw, dt, sp)
-    dist, away = nearest_person(r, people, people_mask, params.person_height_m)
+    no = np.zeros(r.shape[:-1], dtype=bool)
+    target, braking = approach_limit(raw, n_p, rho_p, people_mask, params.guards) if apf.guards else (raw, no)
+    v_shaped, a_shaped = limit_velocity(state.shaping, target, dt, sp)
+    dist, away = nearest_of(n_p, rho_p, people_mask)
     v_cmd = v_shaped
-    no = np.zeros(dist.shape, dtype=bool)
-    floor_on, fenced, outside = no, no, no
+    floor_on, fenced = no, no
     if apf.guards:
         v_cmd, floor_on = separation_floor(v_cmd, dist, away, params.guards)
         v_cmd, fenced, outside = geofence_clamp(r, v_cmd, params.guards)
@@ -145,6 +147,7 @@ def step(
         companion=g_now,
         companion_pred=g_pred,
         nearest_person_m=dist,
+        approach_limited=braking,
         floor_active=floor_on,
         fence_clamped=fenced,
         fence_outside=outside,

@@ -19,9 +19,8 @@ Areas are estimated on a fixed, deterministic set of ``samples`` points filling 
 area each (a Vogel / sunflower spiral), so ρ is the mean of the per-point scores. An
 experiment's performance is the mean of ρ over the steps after ``settle_s`` (5 s).
 
-Only the ``near_people`` people nearest to the drone are tested against C: a person farther
-than personal_radius + drone_radius (0.85 m) from the drone cannot cover a point of R, and more
-than 8 people cannot stand within 0.85 m of one point.
+Only people closer than personal_radius + drone_radius (0.85 m) to the drone are tested
+against C: a person farther away cannot cover a point of R.
 
 Per experiment also: ``min_separation_m`` the smallest body distance from the drone (a point)
 to any person (a vertical segment of ``person_height_m``) — the distance the daemon's separation
@@ -59,7 +58,6 @@ class MetricParams:
     social_radius_m: float = 3.0
     settle_s: float = 5.0
     samples: int = 64
-    near_people: int = 8
     person_height_m: float = 1.8
     separation_floor_m: float = 0.5
     breach_hysteresis_m: float = 0.1
@@ -84,37 +82,43 @@ def companion_score(
     samples: np.ndarray | None = None,
 ) -> np.ndarray:
     """ρ(t) for every experiment. drone_pos, human_pos (..., 3); heading (...) [rad];
-    people_pos (..., P, 3) the *other* people with people_mask (..., P). → (...) in [0, 1]."""
+    people_pos (..., P, 3) the *other* people with people_mask (..., P). → (...) in [0, 1].
+
+    The angular test |bearing| ≤ half-angle is done as û · q ≥ cos(half-angle) · |q| (no arctan);
+    only people whose personal space can reach the footprint are tested against C."""
     pts = footprint_samples(params.samples, params.drone_radius_m) if samples is None else samples
-    q = drone_pos[..., None, :2] + pts  # (..., M, 2)
-    rel = q - human_pos[..., None, :2]
-    d_h = np.hypot(rel[..., 0], rel[..., 1])
-    bearing = np.arctan2(rel[..., 1], rel[..., 0]) - (heading[..., None] + companion_angle_rad)
-    bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
+    qx = drone_pos[..., 0, None] + pts[:, 0]  # (..., M)
+    qy = drone_pos[..., 1, None] + pts[:, 1]
+    rx = qx - human_pos[..., 0, None]
+    ry = qy - human_pos[..., 1, None]
+    d2 = rx * rx + ry * ry
+    d_h = np.sqrt(d2)
+    ang = np.asarray(heading) + companion_angle_rad
+    dot = rx * np.cos(ang)[..., None] + ry * np.sin(ang)[..., None]
     z = drone_pos[..., 2]
     band = (z >= params.band_min_m) & (z <= params.band_max_m)
     in_b = (
         (d_h >= params.companion_inner_m)
         & (d_h <= params.companion_outer_m)
-        & (np.abs(bearing) <= params.companion_half_angle_rad)
+        & (dot >= math.cos(params.companion_half_angle_rad) * d_h)
         & band[..., None]
     )
-    in_a = d_h <= params.social_radius_m
-    in_c = d_h < params.personal_radius_m
-    P = people_pos.shape[-2]
-    if P:
-        dxy = people_pos[..., :2] - drone_pos[..., None, :2]
-        d2 = np.where(people_mask, dxy[..., 0] ** 2 + dxy[..., 1] ** 2, np.inf)
-        k = min(params.near_people, P)
-        if k < P:
-            j = np.argpartition(d2, k - 1, axis=-1)[..., :k]
-            near = np.take_along_axis(people_pos[..., :2], j[..., None], axis=-2)
-            near_ok = np.isfinite(np.take_along_axis(d2, j, axis=-1))
-        else:
-            near, near_ok = people_pos[..., :2], people_mask
-        dp = q[..., :, None, :] - near[..., None, :, :]  # (..., M, k, 2)
-        inside = (dp[..., 0] ** 2 + dp[..., 1] ** 2 < params.personal_radius_m**2) & near_ok[..., None, :]
-        in_c = in_c | inside.any(axis=-1)
+    in_a = d2 <= params.social_radius_m**2
+    in_c = d2 < params.personal_radius_m**2
+    if people_pos.shape[-2]:
+        dx = people_pos[..., 0] - drone_pos[..., 0, None]
+        dy = people_pos[..., 1] - drone_pos[..., 1, None]
+        reach = (params.personal_radius_m + params.drone_radius_m) ** 2
+        near = people_mask & (dx * dx + dy * dy < reach)
+        k = int(near.sum(axis=-1).max(initial=0))
+        if k:
+            j = np.argsort(~near, axis=-1, kind="stable")[..., :k]
+            ok = np.take_along_axis(near, j, axis=-1)[..., None, :]
+            px = np.take_along_axis(people_pos[..., 0], j, axis=-1)[..., None, :]
+            py = np.take_along_axis(people_pos[..., 1], j, axis=-1)[..., None, :]
+            ex = qx[..., None] - px
+            ey = qy[..., None] - py
+            in_c = in_c | ((ex * ex + ey * ey < params.personal_radius_m**2) & ok).any(axis=-1)
     score = (in_b & ~in_c).astype(float) + 0.5 * (in_a & ~in_b & ~in_c)
     return score.mean(axis=-1)
 

@@ -46,9 +46,14 @@ RESULT_FIELDS = (
     "geofence_exits",
 )
 
-# Chosen by `tune` (bench/RESULTS.md, "## Sweep"): same procedure and budget for both methods.
-TUNED_ASFM = dict(alpha=0.4, beta=0.6, gamma=1.0, delta=1.0, k_h=2.0, c_h=1.0)
-TUNED_APF = dict(xi=1.5, eta=0.3, rho0_m=1.5)
+# Chosen by `tune` (bench/RESULTS.md, "## Sweep"): the same random search, budget and tuning seeds
+# for both methods (24 candidates x 48 experiments x 30 s, the shipped predictor).
+# The daemon's defaults (ControllerParams) are alpha=0.4 beta=0.6 gamma=1 delta=1 k_h=2 c_h=1.
+TUNED_ASFM = dict(alpha=0.7201, beta=0.3167, gamma=4.427, delta=0.5735, k_h=3.010, c_h=1.319)
+TUNED_APF = dict(xi=0.2972, eta=0.8308, rho0_m=3.024)
+# The starting points of the search (candidate 0).
+DEFAULT_ASFM = dict(alpha=0.4, beta=0.6, gamma=1.0, delta=1.0, k_h=2.0, c_h=1.0)
+DEFAULT_APF = dict(xi=1.5, eta=0.3, rho0_m=1.5)
 
 
 def asfm_params(
@@ -392,8 +397,7 @@ def tune(
     if method not in ("asfm_pred", "apf"):
         raise ValueError("tune: method must be 'asfm_pred' or 'apf'")
     space = ASFM_SPACE if method == "asfm_pred" else APF_SPACE
-    default = dict(TUNED_ASFM) if method == "asfm_pred" else dict(TUNED_APF)
-    default = {k: default[k] for k in space}
+    default = dict(DEFAULT_ASFM) if method == "asfm_pred" else dict(DEFAULT_APF)
     rng = np.random.default_rng(seed + (1 if method == "apf" else 0))
     points = [default] + [{k: _log_uniform(rng, *space[k]) for k in space} for _ in range(candidates - 1)]
     scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
@@ -415,7 +419,7 @@ def tune(
                         seeds,
                         scn,
                         duration_s,
-                        controller=asfm_params(**TUNED_ASFM),
+                        controller=asfm_params(**DEFAULT_ASFM),
                         apf=ApfParams(**pt),
                     )
                 )

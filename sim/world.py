@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -88,12 +89,21 @@ class HoldPredictor:
 
 def default_predictor():
     """The daemon's shipped predictor (``asfm.daemon.model.predictor.load_predictor()``), or the
-    constant-velocity stand-in where that module is not available."""
+    constant-velocity stand-in where that module or its weights file is not available (with a
+    warning: results then differ from the shipped model's)."""
     try:
         from asfm.daemon.model.predictor import load_predictor
     except ImportError:
         return ConstantVelocityPredictor()
-    return load_predictor()
+    try:
+        return load_predictor()
+    except FileNotFoundError as exc:
+        warnings.warn(
+            f"shipped predictor unavailable ({exc}); using a constant-velocity stand-in",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return ConstantVelocityPredictor()
 
 
 # -- method parameters ------------------------------------------------------------------------
@@ -154,6 +164,35 @@ def _free_points(
     return pts
 
 
+def _place_apart(
+    rng: np.random.Generator, n: int, scenario: Scenario, keep_out: np.ndarray, person_height: float
+) -> np.ndarray:
+    """n floor points off the obstacles, >= 1.5 m from ``keep_out`` points and >= 0.6 m apart:
+    greedy acceptance over a pool of uniform candidates (drawn again while too few fit)."""
+    out = np.zeros((0, 2))
+    for _ in range(20):
+        if len(out) >= n:
+            break
+        pool = _free_points(rng, (max(4 * (n - len(out)), 16),), scenario, 0.2, 0.4, person_height)
+        far = np.all(
+            np.hypot(pool[:, None, 0] - keep_out[None, :, 0], pool[:, None, 1] - keep_out[None, :, 1]) > 1.5,
+            axis=1,
+        )
+        pool = pool[far]
+        d_pool = np.hypot(pool[:, None, 0] - pool[None, :, 0], pool[:, None, 1] - pool[None, :, 1]) <= 0.6
+        d_out = np.hypot(pool[:, None, 0] - out[None, :, 0], pool[:, None, 1] - out[None, :, 1]) <= 0.6
+        blocked = d_out.any(axis=1)
+        for c in range(len(pool)):
+            if len(out) >= n:
+                break
+            if not blocked[c]:
+                out = np.concatenate([out, pool[c : c + 1]])
+                blocked |= d_pool[c]
+    if len(out) < n:  # crowded beyond reason: accept overlap rather than loop forever
+        out = np.concatenate([out, _free_points(rng, (n - len(out),), scenario, 0.2, 0.4, person_height)])
+    return out
+
+
 def _draw_experiment(
     scenario: Scenario, seed: int, n_dest: int, person_height: float, companion_xy: tuple[float, float]
 ) -> dict[str, np.ndarray]:
@@ -171,22 +210,11 @@ def _draw_experiment(
     d_c, phi = companion_xy
     drone_xy = start + d_c * np.array([math.cos(heading + phi), math.sin(heading + phi)])
     # Pedestrians: off obstacles, apart from each other, clear of the human and the drone.
-    ped = np.zeros((N, 2))
     keep_out = [start, drone_xy]
     if scenario.drone_start is not None:
         keep_out.append(np.array(scenario.drone_start[:2]))
     keep_out = np.array(keep_out)
-    for i in range(N):
-        for _ in range(100):
-            cand = _free_points(rng, (16,), scenario, 0.2, 0.4, person_height)
-            ok = np.all(np.hypot(*(cand[:, None, :] - keep_out[None]).transpose(2, 0, 1)) > 1.5, axis=1)
-            if i:
-                ok &= np.all(np.hypot(*(cand[:, None, :] - ped[None, :i]).transpose(2, 0, 1)) > 0.6, axis=1)
-            if ok.any():
-                ped[i] = cand[np.argmax(ok)]
-                break
-        else:  # crowded beyond reason: accept overlap rather than loop forever
-            ped[i] = cand[0]
+    ped = _place_apart(rng, N, scenario, keep_out, person_height)
     dest = _free_points(rng, (N, n_dest), scenario, 0.3, 0.5, person_height)
     speed = np.clip(rng.normal(scenario.pedestrian_speed_mps, scenario.pedestrian_speed_sd_mps, N), 0.3, 1.8)
     return {
@@ -455,30 +483,28 @@ class World:
         return out
 
     def _update_goals(self) -> None:
-        c, E, t = self.crowd, self.E, self.t
-        r = self.arrive_radius_m
-        dist = np.linalg.norm(c.goal[..., :2] - c.pos[..., :2], axis=-1)  # (E, A)
-        due = (dist < r) | (t > self.leg_deadline_s)
-        # The human: next waypoint (cycled if the route loops, else stays at the last one).
-        W = self.route.shape[1]
-        hd = due[:, 0]
-        if hd.any():
-            nxt = (self.route_idx + 1) % W if self.scenario.loop else np.minimum(self.route_idx + 1, W - 1)
-            self.route_idx = np.where(hd, nxt, self.route_idx)
-            c.goal[:, 0, :2] = self.route[np.arange(E), self.route_idx]
-        if self.N:
-            pd = due[:, 1:]
-            if pd.any():
-                L = self.dest.shape[2]
-                self.dest_idx = np.where(pd, (self.dest_idx + 1) % L, self.dest_idx)
-                c.goal[:, 1:, :2] = np.take_along_axis(self.dest, self.dest_idx[..., None, None], axis=2)[
-                    :, :, 0
-                ]
-        if due.any():
-            nd = np.linalg.norm(c.goal[..., :2] - c.pos[..., :2], axis=-1)
-            self.leg_deadline_s = np.where(
-                due, t + 2.0 * nd / np.maximum(c.v0, 0.1) + 5.0, self.leg_deadline_s
-            )
+        """Next goal for every agent that arrived (within ``arrive_radius_m``) or overran its
+        leg deadline (2 × straight-line time + 5 s: a walker stuck behind an obstacle moves on)."""
+        c, t = self.crowd, self.t
+        gx = c.goal[..., 0] - c.pos[..., 0]
+        gy = c.goal[..., 1] - c.pos[..., 1]
+        due = (gx * gx + gy * gy < self.arrive_radius_m**2) | (t > self.leg_deadline_s)
+        e_i, a_i = np.nonzero(due)
+        if e_i.size == 0:
+            return
+        human = a_i == 0
+        if human.any():  # next waypoint, cycled if the route loops, else held at the last one
+            eh = e_i[human]
+            W = self.route.shape[1]
+            nxt = self.route_idx[eh] + 1
+            self.route_idx[eh] = nxt % W if self.scenario.loop else np.minimum(nxt, W - 1)
+            c.goal[eh, 0, :2] = self.route[eh, self.route_idx[eh]]
+        ep, ap = e_i[~human], a_i[~human] - 1
+        if ep.size:  # next pre-drawn destination
+            self.dest_idx[ep, ap] = (self.dest_idx[ep, ap] + 1) % self.dest.shape[2]
+            c.goal[ep, ap + 1, :2] = self.dest[ep, ap, self.dest_idx[ep, ap]]
+        leg = np.hypot(c.goal[e_i, a_i, 0] - c.pos[e_i, a_i, 0], c.goal[e_i, a_i, 1] - c.pos[e_i, a_i, 1])
+        self.leg_deadline_s[e_i, a_i] = t + 2.0 * leg / np.maximum(c.v0[e_i, a_i], 0.1) + 5.0
 
     def companion_point(self) -> np.ndarray:
         """(E, 3) where the drone should be now (from the true human state)."""
