@@ -174,15 +174,16 @@ def test_external_drone_is_taken_from_the_caller_and_people_react_to_it():
     assert w.human_pos[0, 0] > 3.0
 
 
-def test_internal_drone_accompanies_the_human_in_the_demo_scenario():
-    w = World("plaza", experiments=1)
+@pytest.mark.parametrize("scenario", ["promenade", "plaza"])
+def test_internal_drone_accompanies_the_human_in_the_demo_scenario(scenario):
+    w = World(scenario, experiments=1)
     err, sep = [], np.inf
     for _ in range(int(30 / 0.05)):
         out = w.step()
         err.append(float(np.linalg.norm(w.drone_pos[0] - w.companion_point()[0])))
         sep = min(sep, float(out.nearest_person_m[0]))
     assert np.median(err[200:]) < 0.5  # 1.2 m to the left at 1.8 m, after take-off from the floor
-    assert sep > 0.25  # never touches anybody (the footprint radius); see bench/RESULTS.md for floor breaches
+    assert sep >= 0.5  # the separation floor holds
 
 
 def test_scenarios_load_by_name_and_bad_keys_are_named():

@@ -45,8 +45,13 @@ def test_sweep_writes_every_output_file(one_worker):
 def test_same_results_for_any_worker_count_and_batch_size(one_worker, tmp_path):
     run_sweep(tmp_path / "w2", 18, workers=2, progress=False, **SMALL)
     assert (tmp_path / "w2" / "results.csv").read_text() == (one_worker / "results.csv").read_text()
+    # Another batch size regroups experiments: equal up to floating-point rounding.
     run_sweep(tmp_path / "b3", 18, workers=1, progress=False, **{**SMALL, "batch_size": 3})
-    assert (tmp_path / "b3" / "results.csv").read_text() == (one_worker / "results.csv").read_text()
+    a, b = _read(tmp_path / "b3" / "results.csv"), _read(one_worker / "results.csv")
+    assert [(r["method"], r["seed"]) for r in a] == [(r["method"], r["seed"]) for r in b]
+    for ra, rb in zip(a, b, strict=True):
+        for k in ("performance", "min_separation_m", "personal_space_time_s"):
+            assert float(ra[k]) == pytest.approx(float(rb[k]), rel=1e-6, abs=1e-9)
 
 
 def test_dask_cluster_gives_the_same_results(one_worker, tmp_path):

@@ -133,6 +133,6 @@ def limit_velocity(
             good = feasible(a_safe + mid[..., None] * (a1 - a_safe))
             lo = np.where(good, mid, lo)
             hi = np.where(good, hi, mid)
-        t = np.where(ok, 1.0, lo)
-        a = a_safe + t[..., None] * (a1 - a_safe)
+        # Feasible rows keep a1 exactly, so a row's result never depends on its batch-mates.
+        a = np.where(ok[..., None], a1, a_safe + lo[..., None] * (a1 - a_safe))
     return v0 + a * dt, a
