@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import signal
+import sys
 import time
 from collections import deque
 
@@ -52,6 +53,8 @@ from .supervisor import Facts, Supervisor
 from .tracker import Tracker
 
 log = logging.getLogger("asfm.daemon")
+
+SWITCH_INTERVAL_S = 0.0005
 
 
 def _t3(a) -> tuple[float, float, float]:
@@ -109,6 +112,9 @@ class Daemon:
 
     # ================================================================ lifecycle
     async def run(self) -> int:
+        # The MAVLink reader and Zenoh's Python callbacks share the GIL with the loop; the default
+        # 5 ms switch interval would let one of them hold the loop that long when it has a frame.
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         loop = asyncio.get_running_loop()
         self._loop = loop
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -176,6 +182,8 @@ class Daemon:
 
     # ================================================================ inputs
     def _on_frames(self, items: list[tuple[float, bytes]]) -> None:
+        newest = None
+        newest_recv_s = items[-1][0]
         for recv_s, data in items:
             try:
                 frame = decode(MocapFrame, data)
@@ -185,9 +193,11 @@ class Daemon:
                     log.warning("dropped mocap frame (%d so far): %s", n, exc)
                 continue
             if self.tracker.ingest(frame, recv_s):
-                self._forward_vision(frame, recv_s)
+                newest = frame
         if self._armed and self.tracker.last_seq != self._last_tick_seq:
-            self._fire()
+            self._fire()  # the tick first: it is what the frame's latency is measured to
+        if newest is not None:
+            self._forward_vision(newest, newest_recv_s)
 
     def _forward_vision(self, frame: MocapFrame, now_s: float) -> None:
         """The drone's mocap pose to the autopilot's estimator (the driver limits the rate)."""

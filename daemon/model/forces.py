@@ -27,8 +27,8 @@ _EPS = 1e-9
 
 def norm(v: np.ndarray) -> np.ndarray:
     """|v| over the last axis."""
-    # ndarray methods skip numpy's Python-level dispatch: this runs thousands of times a second.
-    return np.sqrt((v * v).sum(axis=-1))
+    # einsum skips the temporary and the generic reduction: this runs thousands of times a tick.
+    return np.sqrt(np.einsum("...i,...i->...", v, v))
 
 
 def unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -80,6 +80,8 @@ def _direction_with_fallback(offset: np.ndarray, agent_vel: np.ndarray) -> tuple
     """n̂ = offset/|offset|; for coincident bodies (|offset| = 0) the agent backs off along −ê,
     or along +x when still, so the force stays finite and defined."""
     n, dist = unit(offset)
+    if (dist > _EPS).all():  # the usual case: no coincident bodies
+        return n, dist
     e, speed = unit(agent_vel)
     fallback = np.where((speed > _EPS)[..., None], -e, np.array([1.0, 0.0, 0.0]))
     fallback = np.broadcast_to(fallback[..., None, :], n.shape)
