@@ -118,6 +118,33 @@ def _with_human(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     return pos, mask
 
 
+def companion_targets(
+    scene: Scene, held_heading: np.ndarray, params: ControllerParams, predictor: Predictor
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The goals of one tick, shared by every method flown (ASFM here, the APF baseline in
+    ``asfm.sim.apf``): (heading θ_h (...), companion point now (..., 3), forecast (..., S, 2),
+    predicted companion point (..., 3)).
+
+    The predicted point is the companion point of the forecast human position at
+    ``prediction_horizon_s``, its heading from the forecast's own displacement there; both
+    headings turn at most ``heading_rate_max_radps`` (the predicted one relative to now, over the
+    horizon)."""
+    cp = params.companion
+    turn = cp.heading_rate_max_radps * params.dt_s
+    heading = update_heading(scene.human_vel[..., :2], held_heading, cp.heading_deadband_mps, turn)
+    g_now = companion_point(scene.human_pos[..., :2], heading, cp)
+    k = max(int(round(params.prediction_horizon_s / predictor.dt_s)), 1) - 1  # horizon index
+    steps = max(params.prediction_steps, k + 1)  # forecast at least as far as the horizon
+    pred = predictor.predict(scene.human_history, steps)
+    prev_pt = pred[..., k - 1, :] if k > 0 else scene.human_history[..., -1, :]
+    pred_vel = (pred[..., k, :] - prev_pt) / predictor.dt_s
+    horizon_s = (k + 1) * predictor.dt_s
+    heading_pred = update_heading(pred_vel, heading, cp.heading_deadband_mps,
+                                  cp.heading_rate_max_radps * horizon_s)
+    g_pred = companion_point(pred[..., k, :], heading_pred, cp)
+    return heading, g_now, pred, g_pred
+
+
 def step(
     scene: Scene, state: ControllerState, params: ControllerParams, predictor: Predictor
 ) -> tuple[StepOutput, ControllerState]:
@@ -125,23 +152,7 @@ def step(
     dt = params.dt_s
     cp = params.companion
 
-    # Companion point now.
-    turn = cp.heading_rate_max_radps * dt
-    heading = update_heading(scene.human_vel[..., :2], state.heading, cp.heading_deadband_mps, turn)
-    g_now = companion_point(scene.human_pos[..., :2], heading, cp)
-
-    # Predicted companion point: the forecast human position at the horizon, heading from the
-    # forecast's own displacement there (held heading if the forecast stands still).
-    k = max(int(round(params.prediction_horizon_s / predictor.dt_s)), 1) - 1  # horizon index
-    steps = max(params.prediction_steps, k + 1)  # forecast at least as far as the horizon
-    pred = predictor.predict(scene.human_history, steps)
-    prev_pt = pred[..., k - 1, :] if k > 0 else scene.human_history[..., -1, :]
-    pred_vel = (pred[..., k, :] - prev_pt) / predictor.dt_s
-    # The forecast may turn; the predicted point may not swing further than the limit allows.
-    horizon_s = (k + 1) * predictor.dt_s
-    heading_pred = update_heading(pred_vel, heading, cp.heading_deadband_mps,
-                                  cp.heading_rate_max_radps * horizon_s)
-    g_pred = companion_point(pred[..., k, :], heading_pred, cp)
+    heading, g_now, pred, g_pred = companion_targets(scene, state.heading, params, predictor)
 
     # Forces on the drone (unweighted components), thesis ASFM total with height compensation.
     r, v_model = scene.drone_pos, state.shaping.vel

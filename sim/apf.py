@@ -22,9 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from asfm.daemon.controller import ControllerState, Scene, StepOutput, _with_human
+from asfm.daemon.controller import ControllerState, Scene, StepOutput, _with_human, companion_targets
 from asfm.daemon.model import forces as fm
-from asfm.daemon.model.companion import companion_point, update_heading
 from asfm.daemon.model.guards import approach_limit, geofence_clamp, nearest_of, separation_floor
 from asfm.daemon.model.params import ControllerParams
 from asfm.daemon.model.shaping import ShapingState, limit_velocity, lowpass
@@ -78,17 +77,7 @@ def step(
 ) -> tuple[StepOutput, ControllerState]:
     """One APF tick, the same contract as :func:`asfm.daemon.controller.step` (pure, batched)."""
     dt = params.dt_s
-    cp = params.companion
-    heading = update_heading(scene.human_vel[..., :2], state.heading, cp.heading_deadband_mps)
-    g_now = companion_point(scene.human_pos[..., :2], heading, cp)
-    steps = max(params.prediction_steps, 1)
-    pred = predictor.predict(scene.human_history, steps)
-    k = int(np.clip(round(params.prediction_horizon_s / predictor.dt_s), 1, steps)) - 1
-    prev_pt = pred[..., k - 1, :] if k > 0 else scene.human_history[..., -1, :]
-    heading_pred = update_heading(
-        (pred[..., k, :] - prev_pt) / predictor.dt_s, heading, cp.heading_deadband_mps
-    )
-    g_pred = companion_point(pred[..., k, :], heading_pred, cp)
+    heading, g_now, pred, g_pred = companion_targets(scene, state.heading, params, predictor)
 
     r = scene.drone_pos
     a_now = attraction(r, g_now, apf.xi, apf.saturation_m)
