@@ -406,6 +406,7 @@ class World:
             cylinders_mask=self.cylinders_mask,
             boxes=self.boxes,
             boxes_mask=self.boxes_mask,
+            people_vel=self.ped_vel,  # as the live tracker gives the daemon
         )
 
     # -- stepping -----------------------------------------------------------------------------
