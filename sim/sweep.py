@@ -48,9 +48,10 @@ RESULT_FIELDS = (
 
 # Chosen by `tune` (bench/RESULTS.md, "## Sweep"): the same random search, budget and tuning seeds
 # for both methods (24 candidates x 48 experiments x 30 s, the shipped predictor).
-# The daemon's defaults (ControllerParams) are alpha=0.4 beta=0.6 gamma=1 delta=1 k_h=2 c_h=1.
-TUNED_ASFM = dict(alpha=0.7201, beta=0.3167, gamma=4.427, delta=0.5735, k_h=3.010, c_h=1.319)
-TUNED_APF = dict(xi=0.2972, eta=0.8308, rho0_m=3.024)
+# The daemon's defaults (ControllerParams) are alpha=0.4 beta=0.6 gamma=2 delta=1 k_h=2 c_h=1
+# (chosen for closed-loop stability with a lagging vehicle; see bench/RESULTS.md).
+TUNED_ASFM = dict(alpha=0.1583, beta=1.367, gamma=1.154, delta=0.4427, k_h=1.850, c_h=2.633)
+TUNED_APF = dict(xi=0.3768, eta=1.815, rho0_m=2.193)
 # The starting points of the search (candidate 0).
 DEFAULT_ASFM = dict(alpha=0.4, beta=0.6, gamma=1.0, delta=1.0, k_h=2.0, c_h=1.0)
 DEFAULT_APF = dict(xi=1.5, eta=0.3, rho0_m=1.5)
