@@ -108,7 +108,6 @@ class Daemon:
         self._guided_task: asyncio.Task | None = None
         self._stop = asyncio.Event()
         self._seq = 0
-        self._last_setpoint: Setpoint | None = None
 
     # ================================================================ lifecycle
     async def run(self) -> int:
@@ -331,7 +330,6 @@ class Daemon:
             sent_s = None
             self._streaming_since = None
             self._ctrl = None
-        self._last_setpoint = setpoint
         if self.cfg.control.telemetry:
             self._publish_telemetry(now, sent_s, scene, out, setpoint, guards)
 
