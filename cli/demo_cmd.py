@@ -161,8 +161,10 @@ def _demo(args) -> int:
 
     from asfm.drivers.zenoh_io import default_endpoint
 
+    from .scenario_arg import scenario_from_arg
     from .watch_cmd import summary_line
 
+    scenario_from_arg(args.scenario)  # a bad scenario is reported here, before anything starts
     endpoint = args.zenoh_endpoint or default_endpoint()
     args.zenoh_endpoint = endpoint
     keys = Keys(args.site, args.drone)

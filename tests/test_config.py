@@ -50,3 +50,11 @@ def test_cli_run_reports_config_error(tmp_path, capsys):
     cfg.write_text("[control]\nrate_hz = -1\n")
     assert main(["run", "--config", str(cfg)]) == 2
     assert "control.rate_hz: must be > 0" in capsys.readouterr().err
+
+
+def test_demo_names_a_bad_scenario_before_starting_anything(capsys):
+    from asfm.cli.main import main
+
+    assert main(["demo", "--scenario", "no-such-scene", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "scenario 'no-such-scene'" in err and "promenade" in err
