@@ -110,7 +110,7 @@ class StepOutput:
     fence_outside: np.ndarray  # (...) bool
 
 
-def _with_human(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+def people_with_human(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """People seen by the drone: the accompanied human first, then the others."""
     human = scene.human_pos[..., None, :]
     pos = np.concatenate([human, scene.people_pos], axis=-2)
@@ -159,7 +159,7 @@ def step(
     v0, rs, kk = params.desired_speed_mps, params.slow_radius_m, params.drone_person.k
     f_goal = fm.goal_force(r, v_model, g_now, kk, v0, rs)
     f_goal_pred = fm.goal_force(r, v_model, g_pred, kk, v0, rs)
-    people, people_mask = _with_human(scene)
+    people, people_mask = people_with_human(scene)
     geometry = fm.pair_geometry(r[..., None, :], 0.0, people, params.person_height_m, v_model[..., None, :])
     f_people = fm.person_force_sum(
         r, v_model, people, params.drone_person, person_height=params.person_height_m,

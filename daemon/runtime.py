@@ -46,7 +46,7 @@ from asfm.schemas import (
 )
 
 from .config import DaemonConfig
-from .controller import ControllerState, step
+from .controller import ControllerState, people_with_human, step
 from .model.guards import geofence_clamp, nearest_person, separation_floor
 from .notify import Notifier
 from .supervisor import Facts, Supervisor
@@ -336,8 +336,7 @@ class Daemon:
     def _hold_guards(self, scene, v):
         """HOLD still keeps the floor from people and the fence: zero velocity through the guards."""
         m = self.cfg.model
-        people = np.concatenate([scene.human_pos[None], scene.people_pos], axis=0)
-        mask = np.ones(len(people), dtype=bool)
+        people, mask = people_with_human(scene)
         dist, away = nearest_person(scene.drone_pos, people, mask, m.person_height_m)
         v, floor_on = separation_floor(v, dist, away, m.guards)
         v, clamped, outside = geofence_clamp(scene.drone_pos, v, m.guards)
@@ -390,9 +389,9 @@ class Daemon:
             if out is not None:
                 nearest = float(out.nearest_person_m)
             else:
-                people = np.concatenate([scene.human_pos[None], scene.people_pos], axis=0)
-                nearest = float(nearest_person(scene.drone_pos, people, np.ones(len(people), bool),
-                                               self.cfg.model.person_height_m)[0])
+                people, mask = people_with_human(scene)
+                h = self.cfg.model.person_height_m
+                nearest = float(nearest_person(scene.drone_pos, people, mask, h)[0])
         latency = age = None
         if tr.last_frame_stamp_s is not None:
             age = (now - tr.last_frame_recv_s) * 1000.0

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from asfm.daemon.controller import ControllerState, Scene, StepOutput, _with_human, companion_targets
+from asfm.daemon.controller import ControllerState, Scene, StepOutput, companion_targets, people_with_human
 from asfm.daemon.model import forces as fm
 from asfm.daemon.model.guards import approach_limit, geofence_clamp, nearest_of, separation_floor
 from asfm.daemon.model.params import ControllerParams
@@ -82,7 +82,7 @@ def step(
     r = scene.drone_pos
     a_now = attraction(r, g_now, apf.xi, apf.saturation_m)
     a_pred = attraction(r, g_pred, apf.xi, apf.saturation_m)
-    people, people_mask = _with_human(scene)
+    people, people_mask = people_with_human(scene)
     off = fm.segment_offset(r[..., None, :], 0.0, people, params.person_height_m)[..., 0, :, :]
     n_p, rho_p = fm.unit(off)
     v_people = repulsion(rho_p, n_p, people_mask, apf.eta, apf.rho0_m, apf.rho_min_m)
