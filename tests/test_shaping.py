@@ -182,3 +182,56 @@ def test_lowpass_is_exact_for_a_constant_input():
     for n in range(1, 51):
         f = lowpass(f, x, dt, tau)
         np.testing.assert_allclose(f, x + (f0 - x) * math.exp(-n * dt / tau), rtol=1e-10)
+
+
+def _bisection_reference(state, target, dt, p, iters=12):
+    """The limiter's search written out the slow, obvious way: per row, bisect the fraction of
+    the way from the safe step (acceleration ramped down at the jerk limit) to the desired step
+    for the largest one that keeps speed and rest velocity inside the limits."""
+    from asfm.daemon.model import shaping as sh
+
+    v0, a0 = state.vel, state.acc
+    t = sh.clip_speed(target, p.max_speed_h_mps, p.max_speed_v_mps)
+    a_des = sh._desired_accel(t - v0, dt, p)
+    js = p.max_jerk_mps3 * dt
+    a1 = sh._clamp_norm(a0 + sh._clamp_norm(a_des - a0, js), p.max_accel_mps2)
+    out = np.array(a1)
+    for i in np.ndindex(v0.shape[:-1]):
+        def ok(a, i=i):
+            v = v0[i] + a * dt
+            rest = sh.rest_velocity(v, a, dt, p.max_jerk_mps3)
+            return bool(sh.within_speed(v, p) & sh.within_speed(rest, p))
+
+        if ok(a1[i]):
+            continue
+        m0 = float(np.linalg.norm(a0[i]))
+        safe = a0[i] * (max(m0 - js, 0.0) / m0) if m0 > 0 else np.zeros(3)
+        lo, hi = 0.0, 1.0
+        for _ in range(iters):
+            mid = (lo + hi) / 2
+            lo, hi = (mid, hi) if ok(safe + mid * (a1[i] - safe)) else (lo, mid)
+        out[i] = safe + lo * (a1[i] - safe)
+    return v0 + out * dt, out
+
+
+def test_limiter_search_equals_bisection_on_saturating_commands():
+    """The batched grid search gives exactly the bisection's command, also when only some rows of
+    the batch saturate (a row's result never depends on its batch-mates)."""
+    rng = np.random.default_rng(7)
+    searched = 0
+    for _ in range(60):
+        p = ShapingParams(force_tau_s=0.0, max_speed_h_mps=float(rng.uniform(0.3, 3)),
+                          max_speed_v_mps=float(rng.uniform(0.2, 1.5)),
+                          max_accel_mps2=float(rng.uniform(0.5, 5)),
+                          max_jerk_mps3=float(rng.uniform(0.5, 30)))
+        dt = float(rng.uniform(0.01, 0.3))
+        state = ShapingState.initial(rng.normal(0, 1, (4, 3)), p)
+        for _ in range(15):
+            target = rng.normal(0, 3, (4, 3))
+            v, a = limit_velocity(state, target, dt, p)
+            v_ref, a_ref = _bisection_reference(state, target, dt, p)
+            np.testing.assert_allclose(a, a_ref, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(v, v_ref, rtol=1e-12, atol=1e-12)
+            searched += int(np.any(np.abs(a - _bisection_reference(state, target, dt, p, iters=0)[1]) > 0))
+            state = ShapingState(state.force_lp, v, a)
+    assert searched > 50  # the search path really ran

@@ -26,12 +26,12 @@ def update_heading(
     The limit makes the companion point swing round the human at most ω·d_c m/s (ω the heading
     rate limit): a walker turning a corner would otherwise throw the point 1.7 m in one tick, and
     a point that moves faster than the drone can fly only drags it across the person."""
-    speed = np.hypot(vel_xy[..., 0], vel_xy[..., 1])
-    fresh = np.arctan2(vel_xy[..., 1], vel_xy[..., 0])
+    vx, vy = vel_xy[..., 0], vel_xy[..., 1]
+    fresh = np.arctan2(vy, vx)
     if math.isfinite(max_step_rad):
         turn = np.remainder(fresh - held + math.pi, 2 * math.pi) - math.pi
-        fresh = held + np.clip(turn, -max_step_rad, max_step_rad)
-    return np.where(speed >= deadband_mps, fresh, held)
+        fresh = held + np.minimum(np.maximum(turn, -max_step_rad), max_step_rad)
+    return np.where(np.hypot(vx, vy) >= deadband_mps, fresh, held)
 
 
 def companion_point(human_xy: np.ndarray, heading: np.ndarray, params: CompanionParams) -> np.ndarray:

@@ -27,8 +27,11 @@ _EPS = 1e-9
 
 def norm(v: np.ndarray) -> np.ndarray:
     """|v| over the last axis."""
-    # einsum skips the temporary and the generic reduction: this runs thousands of times a tick.
-    return np.sqrt(np.einsum("...i,...i->...", v, v))
+    # Not np.vecdot (faster at the daemon's batch of one): it may hand the sum to BLAS, whose
+    # summation order depends on the array layout, and a row's result would then depend on
+    # its batch-mates (the sweep must equal single runs bit for bit). The multiply-and-reduce
+    # sums the components in order whatever the layout.
+    return np.sqrt((v * v).sum(axis=-1))
 
 
 def unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -65,15 +68,15 @@ def segment_offset(
     """
     a = agent_pos[..., :, None, :]
     o = other_pos[..., None, :, :]
-    dxy = a[..., :2] - o[..., :2]
-    a_lo = np.zeros_like(a[..., 2]) if agent_height > 0 else a[..., 2]
-    a_hi = np.full_like(a[..., 2], agent_height) if agent_height > 0 else a[..., 2]
-    o_lo = np.zeros_like(o[..., 2]) if other_height > 0 else o[..., 2]
-    o_hi = np.full_like(o[..., 2], other_height) if other_height > 0 else o[..., 2]
-    # Vertical gap between the two z intervals, signed from other to agent (0 when they overlap).
-    dz = np.where(a_lo > o_hi, a_lo - o_hi, np.where(a_hi < o_lo, a_hi - o_lo, 0.0))
-    dxy, dz = np.broadcast_arrays(dxy, dz[..., None])
-    return np.concatenate([dxy, dz[..., :1]], axis=-1)
+    out = np.empty(np.broadcast(a, o).shape)
+    np.subtract(a[..., :2], o[..., :2], out=out[..., :2])
+    # z intervals as plain floats where they are fixed: one array operation fewer each
+    a_lo, a_hi = (0.0, agent_height) if agent_height > 0 else (a[..., 2], a[..., 2])
+    o_lo, o_hi = (0.0, other_height) if other_height > 0 else (o[..., 2], o[..., 2])
+    # Vertical gap between the two z intervals, signed from other to agent (0 when they overlap):
+    # at most one of the two terms is non-zero.
+    np.subtract(np.maximum(a_lo - o_hi, 0.0), np.maximum(o_lo - a_hi, 0.0), out=out[..., 2])
+    return out
 
 
 def _direction_with_fallback(offset: np.ndarray, agent_vel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -96,7 +99,7 @@ def anisotropy(n_hat: np.ndarray, agent_vel: np.ndarray, lam: float, still_speed
     n_hat (..., A, P, 3), agent_vel (..., A, 3) → (..., A, P).
     """
     e, speed = unit(agent_vel)
-    cos_phi = -np.sum(n_hat * e[..., None, :], axis=-1)
+    cos_phi = -(n_hat @ e[..., :, None])[..., 0]
     cos_phi = np.where((speed > still_speed)[..., None], cos_phi, 1.0)
     return lam + (1.0 - lam) * (1.0 + cos_phi) / 2.0
 
@@ -144,14 +147,19 @@ def interaction_from_geometry(
     still_speed: float = 0.05,
 ) -> np.ndarray:
     """:func:`interaction_forces` from precomputed :func:`pair_geometry` (same equation)."""
+    return _interaction_magnitude(n_hat, dist, agent_vel, params, mask, still_speed)[..., None] * n_hat
+
+
+def _interaction_magnitude(n_hat, dist, agent_vel, params: SocialParams, mask, still_speed) -> np.ndarray:
+    """|f_j| = A · exp((d − r_j)/B) · w(φ_j), zero where ``mask`` is False: (..., A, P)."""
     w = anisotropy(n_hat, agent_vel, params.lam, still_speed)
-    # exp of a large positive number cannot occur for r >= 0, but clip keeps bad inputs finite.
+    # exp of a large positive number cannot occur for r >= 0, but the cap keeps bad inputs finite.
     mag = params.A * np.exp(np.minimum((params.d - dist) / params.B, 50.0)) * w
     if mask is not None:
         if mask.ndim == dist.ndim - 1:  # (..., P): broadcast over agents
             mask = mask[..., None, :]
         mag = np.where(mask, mag, 0.0)
-    return mag[..., None] * n_hat
+    return mag
 
 
 def person_force_sum(
@@ -170,8 +178,10 @@ def person_force_sum(
     v = agent_vel[..., None, :]
     if geometry is None:
         geometry = pair_geometry(agent_pos[..., None, :], 0.0, people_pos, person_height, v)
-    f = interaction_from_geometry(*geometry, v, params, mask=mask, still_speed=still_speed)
-    return f.sum(axis=(-3, -2))
+    n_hat, dist = geometry
+    mag = _interaction_magnitude(n_hat, dist, v, params, mask, still_speed)  # (..., 1, P)
+    # Σ_j |f_j| n̂_j as one (1, P) @ (P, 3) product per experiment
+    return (mag[..., None, :] @ n_hat)[..., 0, 0, :]
 
 
 def cylinder_offset(pos: np.ndarray, cylinders: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -185,21 +195,32 @@ def cylinder_offset(pos: np.ndarray, cylinders: np.ndarray) -> tuple[np.ndarray,
     c = cylinders[..., None, :, :]
     rx, ry = p[..., 0] - c[..., 0], p[..., 1] - c[..., 1]
     rho = np.sqrt(rx * rx + ry * ry)
-    ok = rho > _EPS
-    inv = 1.0 / np.where(ok, rho, 1.0)
-    # Radial unit vector; +x on the axis, where no direction is defined.
-    ux, uy = np.where(ok, rx * inv, 1.0), np.where(ok, ry * inv, 0.0)
     radius, height = c[..., 2], c[..., 3]
     dh = np.maximum(rho - radius, 0.0)  # horizontal distance beyond the wall
     z = p[..., 2]
-    dz = z - np.clip(z, 0.0, height)  # vertical distance beyond the top (or below the floor)
+    # vertical distance beyond the top (> 0) or below the floor (< 0); at most one term is non-zero
+    dz = np.maximum(z - height, 0.0) - np.maximum(-z, 0.0)
     dist = np.sqrt(dh * dh + dz * dz)
+    n_hat = np.empty(dist.shape + (3,))
+    if (rho > _EPS).all() and (dist > _EPS).all():
+        # The usual case, every point off every axis and outside every solid:
+        # n̂ = (û_radial · dh, dz) / dist with û_radial = (rx, ry) / rho, rounded exactly as the
+        # general branch rounds it, so that no row's result depends on its batch-mates.
+        inv, invd = 1.0 / rho, 1.0 / dist
+        np.multiply(rx * inv * dh, invd, out=n_hat[..., 0])
+        np.multiply(ry * inv * dh, invd, out=n_hat[..., 1])
+        np.multiply(dz, invd, out=n_hat[..., 2])
+    else:
+        ok = rho > _EPS
+        inv = 1.0 / np.where(ok, rho, 1.0)
+        # Radial unit vector; +x on the axis, where no direction is defined.
+        ux, uy = np.where(ok, rx * inv, 1.0), np.where(ok, ry * inv, 0.0)
+        big = dist > _EPS
+        invd = np.where(big, 1.0 / np.where(big, dist, 1.0), 0.0)
+        n_hat[..., 0] = np.where(big, ux * dh * invd, ux)
+        n_hat[..., 1] = np.where(big, uy * dh * invd, uy)
+        n_hat[..., 2] = dz * invd
     inside = (rho < radius) & (dz == 0.0)
-    big = dist > _EPS
-    invd = np.where(big, 1.0 / np.where(big, dist, 1.0), 0.0)
-    n_hat = np.stack(
-        [np.where(big, ux * dh * invd, ux), np.where(big, uy * dh * invd, uy), dz * invd], axis=-1
-    )
     r_o = np.where(inside, rho - radius, dist)
     return r_o, n_hat
 
@@ -258,7 +279,8 @@ def obstacle_forces(
             mag = np.where(mask[..., None, :], mag, 0.0)
         if horizontal_only:
             n_hat = n_hat * np.array([1.0, 1.0, 0.0])
-        total = total + np.sum(mag[..., None] * n_hat, axis=-2)
+        # Σ_o |f_o| n̂_o per agent as a (1, O) @ (O, 3) product
+        total = total + (mag[..., None, :] @ n_hat)[..., 0, :]
     return total
 
 
@@ -297,13 +319,13 @@ def asfm_total(
 def clip_speed(vel: np.ndarray, max_h: float, max_v: float) -> np.ndarray:
     """Limit horizontal speed |v_xy| ≤ max_h and vertical |v_z| ≤ max_v (m/s), separately."""
     vx, vy = vel[..., 0], vel[..., 1]
-    sh = np.sqrt(vx * vx + vy * vy)
     if math.isinf(max_h):
         out = np.array(vel, dtype=float)
     else:
+        sh = np.sqrt(vx * vx + vy * vy)
         scale = max_h / np.maximum(sh, max_h) if max_h > 0 else np.zeros_like(sh)
         out = vel * scale[..., None]
-    out[..., 2] = np.clip(vel[..., 2], -max_v, max_v)
+    out[..., 2] = np.minimum(np.maximum(vel[..., 2], -max_v), max_v)
     return out
 
 

@@ -11,6 +11,8 @@ import numpy as np
 from .forces import segment_offset, unit
 from .params import GuardParams
 
+_UP = np.array([0.0, 0.0, 1.0])
+
 
 def nearest_person(
     drone_pos: np.ndarray, people_pos: np.ndarray, mask: np.ndarray, person_height: float
@@ -28,11 +30,11 @@ def nearest_of(n_hat: np.ndarray, dist: np.ndarray, mask: np.ndarray) -> tuple[n
     dist = np.where(mask, dist, np.inf)
     if dist.shape[-1] == 0:
         return np.full(dist.shape[:-1], np.inf), np.zeros(dist.shape[:-1] + (3,))
-    j = np.argmin(dist, axis=-1)
-    d = np.take_along_axis(dist, j[..., None], axis=-1)[..., 0]
+    j = dist.argmin(axis=-1)
+    d = dist.min(axis=-1)
     n = np.take_along_axis(n_hat, j[..., None, None], axis=-2)[..., 0, :]
     # Coincident: no direction away; climbing is the safe choice.
-    n = np.where((d > 1e-9)[..., None], n, np.array([0.0, 0.0, 1.0]))
+    n = np.where((d > 1e-9)[..., None], n, _UP)
     return d, n
 
 
@@ -79,14 +81,15 @@ def geofence_clamp(
     the box is removed before the wall. Outside the box the command on that axis is
     ``return_speed_mps`` inward. Returns (command, clamped (...), outside (...)).
     """
-    lo = np.asarray(params.fence_min, dtype=float)
-    hi = np.asarray(params.fence_max, dtype=float)
+    lo, hi = params.fence_min_array, params.fence_max_array
     a_b, m = params.fence_brake_mps2, params.fence_margin_m
     v_hi = np.sqrt(2 * a_b * np.maximum(0.0, hi - pos - m))
     v_lo = -np.sqrt(2 * a_b * np.maximum(0.0, pos - lo - m))
-    v = np.clip(vel_cmd, v_lo, v_hi)
+    v = np.minimum(np.maximum(vel_cmd, v_lo), v_hi)
     below, above = pos < lo, pos > hi
-    v = np.where(below, params.return_speed_mps, np.where(above, -params.return_speed_mps, v))
-    outside = np.any(below | above, axis=-1)
-    clamped = np.any(np.abs(v - vel_cmd) > 1e-12, axis=-1)
+    out_any = below | above
+    if out_any.any():
+        v = np.where(below, params.return_speed_mps, np.where(above, -params.return_speed_mps, v))
+    outside = out_any.any(axis=-1)
+    clamped = (np.abs(v - vel_cmd) > 1e-12).any(axis=-1)
     return v, clamped, outside

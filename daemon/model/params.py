@@ -8,6 +8,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+
+def _frozen_array(values) -> np.ndarray:
+    a = np.array(values, dtype=float)
+    a.flags.writeable = False
+    return a
 
 
 @dataclass(frozen=True)
@@ -110,6 +119,16 @@ class GuardParams:
     fence_margin_m: float = 0.3
     fence_brake_mps2: float = 2.0
     return_speed_mps: float = 0.5
+
+    @cached_property
+    def fence_min_array(self) -> np.ndarray:
+        """``fence_min`` as a read-only array (built once, not every tick)."""
+        return _frozen_array(self.fence_min)
+
+    @cached_property
+    def fence_max_array(self) -> np.ndarray:
+        """``fence_max`` as a read-only array (built once, not every tick)."""
+        return _frozen_array(self.fence_max)
 
 
 @dataclass(frozen=True)

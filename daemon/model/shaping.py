@@ -16,7 +16,11 @@ easing off before it reaches a speed limit. The shaper keeps the invariant that 
 jerk limit — lies inside the speed limits. Ramping down at the jerk limit always keeps that
 invariant (the rest velocity does not move), so a feasible step always exists; each tick
 takes the most aggressive step towards the target on the segment between that safe step and
-the desired one that still keeps the invariant (bisection, fixed iteration count).
+the desired one that still keeps the invariant: the largest fraction k/4096 of the way that is
+feasible, found by a two-stage grid search (65 fractions, then 65 between the last feasible one
+and the next), each stage one batched feasibility test. Feasibility is monotone along the
+segment, so this is exactly the result of 12 bisection steps at 2 array passes instead of 12:
+the daemon runs one drone, where numpy's per-call overhead is the cost.
 The desired acceleration towards a target velocity follows the braking curve
 m = −J·dt/2 + √((J·dt/2)² + 2·J·|Δv|), the discrete form of a = √(2·J·|Δv|), so the command
 converges to a constant target without overshoot beyond one tick's rounding.
@@ -32,7 +36,7 @@ import numpy as np
 from .forces import clip_speed, norm
 from .params import ShapingParams
 
-_BISECT_ITERS = 12
+_GRID = 64  # fractions per stage: resolution 1 / _GRID² = 1/4096
 _TOL = 1e-9
 
 
@@ -60,10 +64,12 @@ def lowpass(prev: np.ndarray, x: np.ndarray, dt: float, tau_s: float) -> np.ndar
 
 
 def _clamp_norm(v: np.ndarray, limit: float) -> np.ndarray:
+    """v scaled down to |v| ≤ limit (unchanged inside: limit / max(|v|, limit) is exactly 1)."""
     if math.isinf(limit):
         return v
-    n = norm(v)
-    return v * np.where(n > limit, limit / np.where(n > 0, n, 1.0), 1.0)[..., None]
+    if limit <= 0:
+        return np.zeros_like(v)
+    return v * (limit / np.maximum(norm(v), limit))[..., None]
 
 
 def rest_velocity(vel: np.ndarray, acc: np.ndarray, dt: float, max_jerk: float) -> np.ndarray:
@@ -74,9 +80,8 @@ def rest_velocity(vel: np.ndarray, acc: np.ndarray, dt: float, max_jerk: float) 
     m = norm(acc)
     q = max_jerk * dt
     n = np.floor(m / q)
-    total = n * m - q * n * (n + 1.0) / 2.0
-    a_hat = acc / np.where(m > 0, m, 1.0)[..., None]
-    return vel + dt * total[..., None] * a_hat
+    total = n * (m - q * (n + 1.0) / 2.0)
+    return vel + acc * (dt * total / np.where(m > 0, m, 1.0))[..., None]
 
 
 def within_speed(vel: np.ndarray, params: ShapingParams) -> np.ndarray:
@@ -90,10 +95,10 @@ def _desired_accel(err: np.ndarray, dt: float, p: ShapingParams) -> np.ndarray:
     want = mag / dt
     if not math.isinf(p.max_jerk_mps3):
         h = p.max_jerk_mps3 * dt / 2.0
-        brake = -h + np.sqrt(h * h + 2.0 * p.max_jerk_mps3 * mag)
+        brake = np.sqrt(h * h + 2.0 * p.max_jerk_mps3 * mag) - h
         want = np.minimum(want, brake)
     want = np.minimum(want, p.max_accel_mps2)
-    return err / np.where(mag > 0, mag, 1.0)[..., None] * want[..., None]
+    return err * (want / np.where(mag > 0, mag, 1.0))[..., None]
 
 
 def limit_velocity(
@@ -110,11 +115,6 @@ def limit_velocity(
     # Clamp into the jerk ball around a0, then project onto the accel ball; projection onto a
     # convex set is non-expansive, so the result stays inside the jerk ball (a0 is inside both).
     a1 = _clamp_norm(a0 + _clamp_norm(a_des - a0, jerk_step), params.max_accel_mps2)
-    m0 = norm(a0)
-    if math.isinf(jerk_step):
-        a_safe = np.zeros_like(a0)
-    else:
-        a_safe = a0 * (np.maximum(m0 - jerk_step, 0.0) / np.where(m0 > 0, m0, 1.0))[..., None]
 
     def feasible(a: np.ndarray) -> np.ndarray:
         v = v0 + a * dt
@@ -123,16 +123,34 @@ def limit_velocity(
         )
 
     ok = feasible(a1)
-    if np.all(ok):
-        a = a1
+    if ok.all():
+        return v0 + a1 * dt, a1
+    # Only the rows whose desired step breaks the invariant are searched.
+    a1f, a0f, v0f = a1.reshape(-1, 3), a0.reshape(-1, 3), v0.reshape(-1, 3)
+    rows = np.flatnonzero(~ok.reshape(-1))
+    a_start, v_start = a0f[rows], v0f[rows][:, None, :]
+    if math.isinf(jerk_step):
+        a_safe = np.zeros_like(a_start)
     else:
-        lo = np.zeros(ok.shape)
-        hi = np.ones(ok.shape)
-        for _ in range(_BISECT_ITERS):
-            mid = (lo + hi) / 2.0
-            good = feasible(a_safe + mid[..., None] * (a1 - a_safe))
-            lo = np.where(good, mid, lo)
-            hi = np.where(good, hi, mid)
-        # Feasible rows keep a1 exactly, so a row's result never depends on its batch-mates.
-        a = np.where(ok[..., None], a1, a_safe + lo[..., None] * (a1 - a_safe))
+        m0 = norm(a_start)
+        a_safe = a_start * (np.maximum(m0 - jerk_step, 0.0) / np.where(m0 > 0, m0, 1.0))[:, None]
+    span = a1f[rows] - a_safe
+    steps = np.arange(_GRID + 1.0)
+
+    def last_feasible(base: np.ndarray, scale: float) -> np.ndarray:
+        """Per row, the largest i with fractions base + j·scale feasible for every j ≤ i
+        (j = 0 is known feasible), as base + i·scale."""
+        frac = base[:, None] + steps[None, :] * scale
+        a = a_safe[:, None, :] + frac[..., None] * span[:, None, :]
+        v = v_start + a * dt
+        good = within_speed(v, params) & within_speed(rest_velocity(v, a, dt, params.max_jerk_mps3), params)
+        good[:, 0] = True
+        first_bad = np.where(good.all(axis=1), _GRID + 1, (~good).argmax(axis=1))
+        return base + (first_bad - 1) * scale
+
+    coarse = last_feasible(np.zeros(len(rows)), 1.0 / _GRID)
+    frac = np.minimum(last_feasible(coarse, 1.0 / _GRID**2), 1.0)
+    a_out = a1f.copy()
+    a_out[rows] = a_safe + frac[:, None] * span
+    a = a_out.reshape(a1.shape)
     return v0 + a * dt, a
