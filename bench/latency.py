@@ -11,6 +11,12 @@ One run, two measurements on the same machine, same payloads, same 240 Hz rate:
    the same tick names the mocap frame it used (matched on the float32 velocity). Latency =
    that frame's publication → the setpoint datagram received here.
 
+Both measurements use the same clocks: CLOCK_REALTIME read just before the frame is handed to
+Zenoh, and the kernel's receive timestamp of the datagram (SO_TIMESTAMPNS), so the bench's own
+threads (publisher, tap, telemetry decoding) waiting for this process's GIL add nothing to
+either figure. The simulated vehicle runs in its own process for the same reason; it shares
+its true pose with the publisher through shared memory.
+
 Run: python bench/latency.py [--seconds 20] [--json out.json]
 """
 
@@ -20,8 +26,10 @@ import argparse
 import asyncio
 import json
 import math
+import multiprocessing as mp
 import os
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -44,6 +52,27 @@ def cpu_seconds(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         parts = f.read().rsplit(")", 1)[1].split()
     return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
+
+
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # = SCM_TIMESTAMPNS on Linux
+
+
+def stamped_socket() -> socket.socket:
+    """A UDP socket on loopback whose datagrams carry the kernel's receive time."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    return s
+
+
+def recv_stamped(sock: socket.socket, n: int = 4096) -> tuple[bytes, tuple, float]:
+    """(data, sender, kernel receive time in CLOCK_REALTIME seconds)."""
+    data, anc, _flags, addr = sock.recvmsg(n, socket.CMSG_SPACE(16))
+    for level, kind, raw in anc:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+            sec, nsec = struct.unpack("qq", raw[:16])
+            return data, addr, sec + nsec * 1e-9
+    return data, addr, time.time()  # no stamp (not Linux): the next best thing
 
 
 def stats(xs_ms: list[float]) -> dict:
@@ -115,7 +144,7 @@ class Publisher(threading.Thread):
             p, q = self.drone_state()
             frame = make_frame(self.scene, seq, p, q)
             data = self.encode(frame)
-            t = time.monotonic()
+            t = time.time()  # CLOCK_REALTIME, the clock of the kernel's receive stamps
             self.pub.put(data)
             self.sent[seq] = t
             nxt += period
@@ -157,8 +186,7 @@ def measure_hop(seconds: float) -> dict:
     from asfm.schemas import Keys
 
     ep = f"tcp/127.0.0.1:{free_port()}"
-    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    rx.bind(("127.0.0.1", 0))
+    rx = stamped_socket()
     rx.settimeout(0.5)
     child = subprocess.Popen([sys.executable, __file__, "--hop-echo", ep, str(rx.getsockname()[1])])
     try:
@@ -170,10 +198,10 @@ def measure_hop(seconds: float) -> dict:
             t_end = time.monotonic() + seconds
             while time.monotonic() < t_end:
                 try:
-                    data = rx.recv(64)
+                    data, _, t_rx = recv_stamped(rx, 64)
                 except TimeoutError:
                     continue
-                got[int.from_bytes(data, "little")] = time.monotonic()
+                got[int.from_bytes(data, "little")] = t_rx
             pub.stop.set()
             pub.join()
     finally:
@@ -195,8 +223,7 @@ class Tap(threading.Thread):
         self.mav.robust_parsing = True
         self.vehicle_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.vehicle_side.bind(("127.0.0.1", 0))
-        self.daemon_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.daemon_side.bind(("127.0.0.1", 0))
+        self.daemon_side = stamped_socket()
         self.daemon_addr = ("127.0.0.1", daemon_port)
         self.vehicle_addr = None
         self.setpoints: list[tuple[float, tuple]] = []
@@ -212,8 +239,10 @@ class Tap(threading.Thread):
         while not self.stop.is_set():
             r, _, _ = select.select([self.vehicle_side, self.daemon_side], [], [], 0.2)
             for sock in r:
-                data, addr = sock.recvfrom(4096)
-                now = time.monotonic()
+                if sock is self.daemon_side:
+                    data, addr, now = recv_stamped(sock)
+                else:
+                    data, addr = sock.recvfrom(4096)
                 if sock is self.vehicle_side:
                     self.vehicle_addr = addr
                     self.daemon_side.sendto(data, self.daemon_addr)
@@ -226,12 +255,22 @@ class Tap(threading.Thread):
                             self.setpoints.append((now, key))
 
 
+def vehicle_main(url: str, pose, stop) -> None:
+    """Child process: the simulated PX4, its true pose written to shared memory at 500 Hz."""
+    from asfm.sim.vehicle import SimVehicle
+
+    with SimVehicle(url, autopilot="px4", home_enu=(4.0, -1.2, 0.0)) as sim:
+        while not stop.is_set():
+            st = sim.true_state()
+            pose[:] = (*st.position, *st.orientation)
+            time.sleep(0.002)
+
+
 def measure_daemon(seconds: float) -> dict:
     import zenoh
 
     from asfm.drivers.zenoh_io import make_config
     from asfm.schemas import ControlRequest, Keys, Telemetry, decode, encode
-    from asfm.sim.vehicle import SimVehicle
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     dport = free_port(socket.SOCK_DGRAM)
@@ -242,12 +281,16 @@ def measure_daemon(seconds: float) -> dict:
     keys = Keys()
     tel: list[Telemetry] = []
     try:
-        with SimVehicle(f"udpout:127.0.0.1:{tap.port}", autopilot="px4", home_enu=(4.0, -1.2, 0.0)) as sim:
-            time.sleep(1.5)
+        ctx = mp.get_context("spawn")
+        pose, stop = ctx.Array("d", [4.0, -1.2, 0.0, 0.0, 0.0, 0.0, 1.0]), ctx.Event()
+        sim = ctx.Process(target=vehicle_main, args=(f"udpout:127.0.0.1:{tap.port}", pose, stop), daemon=True)
+        sim.start()
+        try:
+            time.sleep(2.5)
             with zenoh.open(make_config("connect", endpoint=ep, connect_timeout_ms=5000)) as s:
                 def drone():
-                    st = sim.true_state()
-                    return st.position, st.orientation
+                    p = pose[:]
+                    return tuple(p[:3]), tuple(p[3:])
 
                 pub = Publisher(s, keys.mocap, drone)
                 _sub = s.declare_subscriber(keys.telemetry, lambda smp: tel.append(
@@ -270,6 +313,9 @@ def measure_daemon(seconds: float) -> dict:
                 window_tel, window_sp = tel[n0:], tap.setpoints[sp0:]
                 pub.stop.set()
                 pub.join()
+        finally:
+            stop.set()
+            sim.join(5)
     finally:
         daemon.terminate()
         daemon.wait(10)

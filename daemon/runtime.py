@@ -202,11 +202,12 @@ class Daemon:
         """The drone's mocap pose to the autopilot's estimator (the driver limits the rate)."""
         if self.cfg.mavlink.vision_rate_hz <= 0:
             return
-        drone = self.tracker.drone
-        if drone is None or drone.stamp_s != frame.stamp_s:
+        name = self.cfg.bodies.drone
+        pos = self.tracker.position_of(name)
+        if pos is None or self.tracker.stamp_of(name) != frame.stamp_s:
             return
         try:
-            if self.vehicle.send_vision_pose(drone.pos, self.tracker.drone_orientation, frame.stamp_s):
+            if self.vehicle.send_vision_pose(pos, self.tracker.drone_orientation, frame.stamp_s):
                 self.counters["vision_sent"] += 1
         except Exception as exc:
             self.counters["send_errors"] += 1
@@ -258,32 +259,30 @@ class Daemon:
         self._loop.call_at(self._next_deadline, self._arm)
 
     def _facts(self, now: float, vs=None) -> Facts:
-        vs = vs or self.vehicle.state()
-        drone_z = self.tracker.drone.pos[2] if self.tracker.drone is not None else None
+        vs = vs or self.vehicle.flags()
+        drone = self.tracker.position_of(self.cfg.bodies.drone)
         in_air = vs.landed_state in ("in_air", "takeoff", "landing") or (
-            vs.landed_state == "unknown" and vs.armed and drone_z is not None and drone_z > 0.3
+            vs.landed_state == "unknown" and vs.armed and drone is not None and drone[2] > 0.3
         )
         return Facts(
             now_s=now,
             human_age_s=self.tracker.age_s(self.cfg.bodies.human, now),
             drone_age_s=self.tracker.age_s(self.cfg.bodies.drone, now),
             vehicle_connected=vs.connected, guided=vs.guided, armed=vs.armed, in_air=in_air,
-            battery_pct=vs.battery_pct, fence_outside=self._fence_outside(),
+            battery_pct=vs.battery_pct, fence_outside=self._fence_outside(drone),
         )
 
-    def _fence_outside(self) -> bool:
-        d = self.tracker.drone
-        if d is None:
+    def _fence_outside(self, drone: np.ndarray | None) -> bool:
+        if drone is None:
             return False
         g = self.cfg.model.guards
-        return bool(np.any(d.pos < np.asarray(g.fence_min)) or np.any(d.pos > np.asarray(g.fence_max)))
+        return bool((drone < g.fence_min_array).any() or (drone > g.fence_max_array).any())
 
     def _tick(self) -> None:
         now = time.monotonic()
         self.counters["ticks"] += 1
         self._tick_times.append(now)
-        self.notifier.watchdog(now)
-        vs = self.vehicle.state()
+        vs = self.vehicle.flags()
         facts = self._facts(now, vs)
         sup = self.supervisor
         state = sup.update(facts)
@@ -330,6 +329,8 @@ class Daemon:
             sent_s = None
             self._streaming_since = None
             self._ctrl = None
+        # after the setpoint is out: none of this is on its latency path
+        self.notifier.watchdog(now)
         if self.cfg.control.telemetry:
             self._publish_telemetry(now, sent_s, scene, out, setpoint, guards)
 
@@ -362,7 +363,12 @@ class Daemon:
             await asyncio.sleep(1.0)
 
     def _rate(self, times: deque[float], now: float) -> float:
-        n = sum(1 for t in times if now - t <= 1.0)
+        """Events in the last second (the deque is in time order: count from the newest)."""
+        n = 0
+        for t in reversed(times):
+            if now - t > 1.0:
+                break
+            n += 1
         return float(n)
 
     def _publish_telemetry(self, now, sent_s, scene, out, setpoint, guards) -> None:

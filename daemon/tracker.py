@@ -11,14 +11,17 @@ v ← v + (1 − e^(−Δt/τ)) (Δp/Δt − v), τ = ``velocity_tau_s`` (mocap 
 for 80 ms of lag).
 
 Human history: floor positions stored every ``history_dt_s / 8`` and linearly resampled at the
-predictor's step ending at the latest sample (padded with the oldest position while the
+predictor's step ending at the latest pose (padded with the oldest position while the
 track is young, i.e. a standing start).
+
+Obstacle geometry follows the obstacle: cylinders and boxes are placed at the body's latest
+position every tick (a moved obstacle is where the mocap last saw it).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,16 +61,32 @@ class Counters:
 
 
 _KIND_CODE = {"human": 0, "pedestrian": 1, "drone": 2, "obstacle": 3}
+_NO_SHAPE, _CYLINDER, _BOX = 0, 1, 2
+_ch = itertools.chain.from_iterable
 
 
-def _shape_rows(pos: np.ndarray, shape: Cylinder | Box | None) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Obstacle geometry in the controller's layout: cylinder [x, y, r, h] or box [min xyz, max xyz]."""
+def _shape_params(shape: Cylinder | Box | None) -> tuple[int, tuple[float, float, float]]:
+    """(kind, parameters) of an obstacle's geometry: cylinder (radius, height, 0), box size."""
     if isinstance(shape, Cylinder):
-        return np.array([pos[0], pos[1], shape.radius_m, shape.height_m]), None
+        return _CYLINDER, (shape.radius_m, shape.height_m, 0.0)
     if isinstance(shape, Box):
-        sx, sy, sz = shape.size_m
-        return None, np.array([pos[0] - sx / 2, pos[1] - sy / 2, 0.0, pos[0] + sx / 2, pos[1] + sy / 2, sz])
-    return None, None
+        return _BOX, tuple(shape.size_m)
+    return _NO_SHAPE, (0.0, 0.0, 0.0)
+
+
+@dataclass
+class _Layout:
+    """What a frame's list of (name, kind, valid) maps to; rebuilt only when that list changes
+    (a live mocap system sends the same bodies in the same order frame after frame)."""
+
+    key: tuple
+    keep: list[int] | None  # body indices of the valid bodies, None when all are valid
+    n_invalid: int
+    slots: np.ndarray  # slot of each kept body
+    where: slice | np.ndarray  # ``slots`` as a slice when they are consecutive (views, not copies)
+    obstacles: list[tuple[int, int]]  # (body index, slot) of the kept obstacles
+    drone_body: int | None  # body index of the drone, if kept
+    human_kept: bool
 
 
 @dataclass
@@ -88,29 +107,36 @@ class Tracker:
     drone_orientation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
 
     def __post_init__(self) -> None:
-        self._hist: deque[tuple[float, float, float]] = deque()
         self._hist_keep_s = (self.history_len + 2) * self.history_dt_s
+        # Human floor history (t, x, y), oldest first, in rows [_h0, _h0 + _hn) of a buffer with
+        # one spare row after the end for the current pose (see human_history).
+        self._hbuf = np.zeros((16 * (self.history_len + 2) + 1, 3))
+        self._h0 = self._hn = 0
+        self._hoffs = self.history_dt_s * np.arange(self.history_len - 1, -1, -1)
         self._slot: dict[str, int] = {}
         self._names: list[str] = []
         self._kinds: list[str] = []
         self._shapes: list[Cylinder | Box | None] = []
-        self._cyl_rows: list[np.ndarray | None] = []
-        self._box_rows: list[np.ndarray | None] = []
+        self._layout: _Layout | None = None
         self._alloc(16)
 
     def _alloc(self, n: int) -> None:
         old = len(getattr(self, "_stamp", ()))
+
         def grow(a, fill, shape=()):
             out = np.full((n, *shape), fill, dtype=float)
             if old:
                 out[:old] = a
             return out
+
         self._pos = grow(getattr(self, "_pos", None), 0.0, (3,))
         self._vel = grow(getattr(self, "_vel", None), 0.0, (3,))
         self._stamp = grow(getattr(self, "_stamp", None), -math.inf)
         self._recv = grow(getattr(self, "_recv", None), -math.inf)
         self._glitch = grow(getattr(self, "_glitch", None), 0.0)
         self._code = grow(getattr(self, "_code", None), -1.0)
+        self._shape_kind = grow(getattr(self, "_shape_kind", None), float(_NO_SHAPE))
+        self._shape_par = grow(getattr(self, "_shape_par", None), 0.0, (3,))
 
     def _slot_of(self, name: str, kind: str) -> int:
         i = self._slot.get(name)
@@ -122,13 +148,27 @@ class Tracker:
             self._names.append(name)
             self._kinds.append(kind)
             self._shapes.append(None)
-            self._cyl_rows.append(None)
-            self._box_rows.append(None)
         elif self._kinds[i] != kind:  # a body that changes kind starts a fresh track
             self._kinds[i] = kind
             self._stamp[i] = -math.inf
+            self._shapes[i] = None
+            self._shape_kind[i] = _NO_SHAPE
         self._code[i] = _KIND_CODE[kind]
         return i
+
+    def _layout_of(self, bodies: list, key: tuple) -> _Layout:
+        keep = [k for k, b in enumerate(bodies) if b.valid]
+        slots = np.array([self._slot_of(bodies[k].name, bodies[k].kind) for k in keep], dtype=np.intp)
+        n = len(slots)
+        consecutive = n > 0 and bool(np.all(slots == np.arange(slots[0], slots[0] + n)))
+        drone = [k for k in keep if bodies[k].name == self.drone_name]
+        return _Layout(
+            key=key, keep=None if n == len(bodies) else keep, n_invalid=len(bodies) - n, slots=slots,
+            where=slice(int(slots[0]), int(slots[0]) + n) if consecutive else slots,
+            obstacles=[(k, int(slots[j])) for j, k in enumerate(keep) if bodies[k].kind == "obstacle"],
+            drone_body=drone[0] if drone else None,
+            human_kept=any(bodies[k].name == self.human_name for k in keep),
+        )
 
     # ------------------------------------------------------------------ ingest
     def ingest(self, frame: MocapFrame, recv_s: float) -> bool:
@@ -138,68 +178,80 @@ class Tracker:
             self.counters.dropped_old += 1
             return False
         bodies = frame.bodies
-        pos = np.array([b.position for b in bodies], dtype=float).reshape(-1, 3)
-        quat = np.array([b.orientation for b in bodies], dtype=float).reshape(-1, 4)
-        if not (math.isfinite(frame.stamp_s) and np.isfinite(pos).all() and np.isfinite(quat).all()):
+        nb = len(bodies)
+        # position and orientation of every body in one array call
+        rows = np.fromiter(_ch([b.position + b.orientation for b in bodies]), float, 7 * nb).reshape(nb, 7)
+        if not (math.isfinite(frame.stamp_s) and np.isfinite(rows).all()):
             self.counters.dropped_nonfinite += 1
             return False
         self.last_seq = frame.seq
         self.last_frame_stamp_s = frame.stamp_s
         self.last_frame_recv_s = recv_s
         self.counters.accepted += 1
-        keep = [k for k, b in enumerate(bodies) if b.valid]
-        self.counters.invalid_bodies += len(bodies) - len(keep)
-        if not keep:
+        key = tuple([(b.name, b.kind, b.valid) for b in bodies])
+        lay = self._layout
+        if lay is None or lay.key != key:
+            lay = self._layout = self._layout_of(bodies, key)
+        self.counters.invalid_bodies += lay.n_invalid
+        if not len(lay.slots):
             return True
-        if len(keep) != len(bodies):
-            pos = pos[keep]
-        slots = np.array([self._slot_of(bodies[k].name, bodies[k].kind) for k in keep])
-        self._update(slots, pos, frame.stamp_s, recv_s)
-        for j, k in enumerate(keep):
-            b = bodies[k]
-            i = slots[j]
-            if b.kind == "obstacle" and (b.shape != self._shapes[i] or self._cyl_rows[i] is None
-                                         and self._box_rows[i] is None):
-                self._shapes[i] = b.shape
-                self._cyl_rows[i], self._box_rows[i] = _shape_rows(self._pos[i], b.shape)
-            if b.name == self.drone_name:
-                self.drone_orientation = b.orientation
+        pos = rows[:, :3] if lay.keep is None else rows[lay.keep, :3]
+        self._update(lay, pos, frame.stamp_s, recv_s)
+        for k, i in lay.obstacles:
+            shape = bodies[k].shape
+            if shape != self._shapes[i] or self._shape_kind[i] == _NO_SHAPE:
+                self._shapes[i] = shape
+                kind, par = _shape_params(shape)
+                self._shape_kind[i] = kind
+                self._shape_par[i] = par
+        if lay.drone_body is not None:
+            self.drone_orientation = bodies[lay.drone_body].orientation
         h = self._slot.get(self.human_name)
-        if h is not None and self._stamp[h] == frame.stamp_s:
+        if lay.human_kept and self._stamp[h] == frame.stamp_s:
             self._record_history(frame.stamp_s, self._pos[h])
         return True
 
-    def _update(self, idx: np.ndarray, p: np.ndarray, stamp_s: float, recv_s: float) -> None:
+    def _update(self, lay: _Layout, p: np.ndarray, stamp_s: float, recv_s: float) -> None:
+        idx = lay.where
         dt = stamp_s - self._stamp[idx]
         fresh = ~(dt <= RESET_GAP_S)  # new body, or unseen too long: no velocity across the gap
         moved = ~fresh & (dt > 0)
         safe_dt = np.where(moved, dt, 1.0)
-        raw_v = (p - self._pos[idx]) / safe_dt[:, None]
+        old_pos, vel, g = self._pos[idx], self._vel[idx], self._glitch[idx]
+        raw_v = (p - old_pos) / safe_dt[:, None]
         speed = np.sqrt((raw_v * raw_v).sum(axis=1))
-        g = self._glitch[idx]
         # A glitch (marker swap, reflection) is ignored; three in a row: the body really moved.
         glitch = moved & (speed > self.max_speed_mps) & (g < 3)
         take = fresh | (moved & ~glitch)
-        a = np.where(g == 0, 1.0 - np.exp(-safe_dt / self.velocity_tau_s), 0.0)
-        vel = self._vel[idx]
-        new_vel = np.where((moved & ~glitch & (g == 0))[:, None], vel + a[:, None] * (raw_v - vel), 0.0)
-        self._vel[idx] = np.where(take[:, None], new_vel, vel)
-        self._pos[idx] = np.where(take[:, None], p, self._pos[idx])
+        smooth = moved & ~glitch & (g == 0)
+        a = 1.0 - np.exp(-safe_dt / self.velocity_tau_s)
+        new_vel = np.where(smooth[:, None], vel + a[:, None] * (raw_v - vel), 0.0)
+        take_c = take[:, None]
+        self._vel[idx] = np.where(take_c, new_vel, vel)
+        self._pos[idx] = np.where(take_c, p, old_pos)
         self._stamp[idx] = np.where(take, stamp_s, self._stamp[idx])
         self._recv[idx] = np.where(take, recv_s, self._recv[idx])
         self._glitch[idx] = np.where(glitch, g + 1, np.where(take, 0.0, g))
-        n_glitch = int(glitch.sum())
-        if n_glitch:
-            self.counters.glitches += n_glitch
-        h = self._slot.get(self.human_name)
-        if h is not None and fresh.any() and h in idx[fresh]:
-            self._hist.clear()
+        if glitch.any():
+            self.counters.glitches += int(glitch.sum())
+        if lay.human_kept and fresh.any():
+            h = self._slot[self.human_name]
+            if h in lay.slots[fresh]:
+                self._h0 = self._hn = 0  # a fresh human track: no history across the gap
 
     def _record_history(self, stamp_s: float, p: np.ndarray) -> None:
-        if not self._hist or stamp_s - self._hist[-1][0] >= self.history_dt_s / 8:
-            self._hist.append((stamp_s, float(p[0]), float(p[1])))
-            while stamp_s - self._hist[0][0] > self._hist_keep_s:
-                self._hist.popleft()
+        n, h0 = self._hn, self._h0
+        if n and stamp_s - self._hbuf[h0 + n - 1, 0] < self.history_dt_s / 8:
+            return
+        if h0 + n + 1 >= len(self._hbuf):  # full: move the live rows to the front (amortised)
+            self._hbuf[:n] = self._hbuf[h0:h0 + n]
+            h0 = self._h0 = 0
+        self._hbuf[h0 + n] = (stamp_s, p[0], p[1])
+        n += 1
+        while stamp_s - self._hbuf[h0, 0] > self._hist_keep_s:
+            h0 += 1
+            n -= 1
+        self._h0, self._hn = h0, n
 
     # ------------------------------------------------------------------ queries
     def _track(self, i: int) -> Track:
@@ -225,16 +277,36 @@ class Tracker:
         i = self._slot.get(self.drone_name)
         return None if i is None or self._stamp[i] == -math.inf else self._track(i)
 
+    def position_of(self, name: str) -> np.ndarray | None:
+        """The latest position of a body (a read-only view, no Track built), or None if unseen."""
+        i = self._slot.get(name)
+        if i is None or self._stamp[i] == -math.inf:
+            return None
+        v = self._pos[i]
+        v.flags.writeable = False  # a view of the tracker's state: look, don't touch
+        return v
+
+    def stamp_of(self, name: str) -> float | None:
+        """Source stamp of a body's latest accepted pose, or None if unseen."""
+        i = self._slot.get(name)
+        return None if i is None or self._stamp[i] == -math.inf else float(self._stamp[i])
+
     def human_history(self) -> np.ndarray:
         """(history_len, 2) floor positions at ``history_dt_s`` spacing, oldest first."""
-        h = np.array(self._hist, dtype=float)
-        human = self.human
-        if human is not None and human.stamp_s > h[-1, 0]:  # end exactly at the latest pose
-            h = np.vstack([h, [human.stamp_s, human.pos[0], human.pos[1]]])
-        t_end = h[-1, 0]
-        ts = t_end - self.history_dt_s * np.arange(self.history_len - 1, -1, -1)
+        i = self._slot.get(self.human_name)
+        n, h0 = self._hn, self._h0
+        seen = i is not None and self._stamp[i] > -math.inf
+        if seen and (n == 0 or self._stamp[i] > self._hbuf[h0 + n - 1, 0]):
+            # end exactly at the latest pose: it goes in the spare row, not into the history
+            self._hbuf[h0 + n] = (self._stamp[i], self._pos[i, 0], self._pos[i, 1])
+            n += 1
+        h = self._hbuf[h0:h0 + n]
+        ts = h[-1, 0] - self._hoffs
+        out = np.empty((self.history_len, 2))
         # np.interp holds the end values outside the samples: a standing start while young.
-        return np.stack([np.interp(ts, h[:, 0], h[:, 1]), np.interp(ts, h[:, 0], h[:, 2])], axis=-1)
+        out[:, 0] = np.interp(ts, h[:, 0], h[:, 1])
+        out[:, 1] = np.interp(ts, h[:, 0], h[:, 2])
+        return out
 
     def scene(self, now_s: float) -> Scene | None:
         """The controller's Scene (no batch dims), or None until human and drone are seen."""
@@ -243,19 +315,29 @@ class Tracker:
             return None
         n = len(self._names)
         live = (now_s - self._recv[:n]) <= PEOPLE_TIMEOUT_S
-        live[[h, d]] = False
+        live[h] = live[d] = False
         code = self._code[:n]
         is_person = live & (code <= 1)
-        people = self._pos[:n][is_person]
-        obst = np.flatnonzero(live & (code == 3))
-        cyl = [self._cyl_rows[i] for i in obst if self._cyl_rows[i] is not None]
-        box = [self._box_rows[i] for i in obst if self._box_rows[i] is not None]
+        obstacle = live & (code == 3)
+        kind = self._shape_kind[:n]
+        cyl, box = obstacle & (kind == _CYLINDER), obstacle & (kind == _BOX)
+        pos, par = self._pos[:n], self._shape_par[:n]
+        cylinders = np.empty((int(cyl.sum()), 4))
+        cylinders[:, :2] = pos[cyl, :2]
+        cylinders[:, 2:] = par[cyl, :2]
+        # boxes stand on the floor, centred on their position: [min xyz, max xyz]
+        bp, bs = pos[box], par[box]
+        boxes = np.zeros((len(bp), 6))
+        boxes[:, :2] = bp[:, :2] - bs[:, :2] / 2
+        boxes[:, 3:5] = bp[:, :2] + bs[:, :2] / 2
+        boxes[:, 5] = bs[:, 2]
+        people = pos[is_person]
         return Scene(
             drone_pos=self._pos[d].copy(), drone_vel=self._vel[d].copy(),
             human_pos=self._pos[h].copy(), human_vel=self._vel[h].copy(),
             human_history=self.human_history(),
             people_pos=people, people_mask=np.ones(len(people), dtype=bool),
-            cylinders=np.array(cyl, dtype=float).reshape(-1, 4), cylinders_mask=np.ones(len(cyl), dtype=bool),
-            boxes=np.array(box, dtype=float).reshape(-1, 6), boxes_mask=np.ones(len(box), dtype=bool),
+            cylinders=cylinders, cylinders_mask=np.ones(len(cylinders), dtype=bool),
+            boxes=boxes, boxes_mask=np.ones(len(boxes), dtype=bool),
             people_vel=self._vel[:n][is_person],
         )

@@ -147,6 +147,11 @@ async def take_off(sim: SimVehicle, v: Vehicle, height_m: float) -> None:
     # Settled at the height asked for, above the take-off point (PX4 got it as AMSL).
     assert sim.true_state().position[2] == pytest.approx(height_m, abs=0.1)
     assert v.state().position[2] == pytest.approx(height_m, abs=0.1)
+    # the tick's cheap view agrees with the full state
+    st, fl = v.state(), v.flags()
+    assert (fl.connected, fl.guided, fl.armed, fl.landed_state, fl.battery_pct) == (
+        st.connected, st.guided, st.armed, st.landed_state, st.battery_pct)
+    assert fl.armed and fl.landed_state == "in_air"
 
 
 # ----------------------------------------------------------------------------- connection

@@ -5,7 +5,7 @@ import math
 import numpy as np
 
 from asfm.daemon.tracker import Tracker
-from asfm.schemas import Body, Cylinder, MocapFrame
+from asfm.schemas import Body, Box, Cylinder, MocapFrame
 
 
 def frame(seq, t, human=(0.0, 0.0, 1.7), drone=(1.0, 1.0, 1.8), extra=()):
@@ -72,3 +72,46 @@ def test_scene_holds_people_and_obstacles_and_ages():
     assert math.isclose(tr.age_s("human", 10.25), 0.25)
     assert tr.age_s("nobody", 10.0) == math.inf
     assert tr.scene(12.0).people_pos.shape == (0, 3)  # unseen for > 1 s: forgotten
+
+
+def test_obstacle_geometry_follows_the_obstacle_when_it_moves():
+    tr = Tracker()
+    for i, x in enumerate((5.0, 5.5, 6.0)):
+        post = Body(name="post", kind="obstacle", position=(x, 2.0, 0.0), shape=Cylinder(radius_m=0.4))
+        crate = Body(name="crate", kind="obstacle", position=(0.0, x, 0.0), shape=Box(size_m=(1.0, 2.0, 0.5)))
+        tr.ingest(frame(i + 1, 10.0 + i, extra=[post, crate]), 10.0 + i)
+    sc = tr.scene(12.0)
+    assert sc.cylinders.tolist() == [[6.0, 2.0, 0.4, 3.0]]
+    assert sc.boxes.tolist() == [[-0.5, 5.0, 0.0, 0.5, 7.0, 0.5]]
+
+
+def test_bodies_joining_leaving_and_turning_invalid_between_frames():
+    """The slot map is cached per list of bodies; every change of that list must show."""
+    tr = Tracker()
+    ped = [Body(name=f"p{i}", kind="pedestrian", position=(float(i), 3.0, 1.7)) for i in range(3)]
+    tr.ingest(frame(1, 1.0, extra=ped), 1.0)
+    assert tr.scene(1.0).people_pos[:, 0].tolist() == [0.0, 1.0, 2.0]
+    # p1 leaves, p3 joins in front (a new order), p0 is flagged invalid with a wild position
+    moved = [Body(name="p3", kind="pedestrian", position=(7.0, 3.0, 1.7)),
+             Body(name="p0", kind="pedestrian", position=(99.0, 3.0, 1.7), valid=False),
+             Body(name="p2", kind="pedestrian", position=(2.5, 3.0, 1.7))]
+    tr.ingest(frame(2, 1.1, extra=moved), 1.1)
+    assert sorted(tr.scene(1.1).people_pos[:, 0].tolist()) == [0.0, 1.0, 2.5, 7.0]  # p0, p1 still recent
+    assert sorted(tr.scene(2.05).people_pos[:, 0].tolist()) == [2.5, 7.0]  # p0, p1 unseen for > 1 s
+    assert tr.counters.invalid_bodies == 1
+    # p2 kept its own track through the reordering: 0.5 m in 0.1 s, low-passed from rest
+    np.testing.assert_allclose(tr.tracks["p2"].vel, [(1 - math.exp(-0.1 / 0.08)) * 5.0, 0.0, 0.0])
+    np.testing.assert_allclose(tr.tracks["p3"].vel, 0.0)  # new: no velocity yet
+
+
+def test_history_survives_many_buffer_wraps_and_restarts_after_a_gap():
+    tr = Tracker(history_dt_s=0.4, history_len=6)
+    for i in range(6000):  # 60 s at 100 Hz: the history buffer wraps many times
+        t = i / 100.0
+        tr.ingest(frame(i, t, human=(1.5 * t, 0.5 * t, 1.7)), t)
+    h = tr.human_history()
+    t_end = 59.99
+    ts = t_end - 0.4 * np.arange(5, -1, -1)
+    np.testing.assert_allclose(h, np.c_[1.5 * ts, 0.5 * ts], atol=1e-9)
+    tr.ingest(frame(7000, 70.0, human=(0.0, 0.0, 1.7)), 70.0)  # seen again after a 10 s gap
+    np.testing.assert_allclose(tr.human_history(), np.zeros((6, 2)))  # a fresh standing start

@@ -31,7 +31,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 from asfm.schemas.messages import VehicleState
 
@@ -128,6 +128,16 @@ def _finite3(v: Sequence[float], what: str) -> tuple[float, float, float]:
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
         raise ValueError(f"{what} must be finite, got {(x, y, z)}")
     return x, y, z
+
+
+class VehicleFlags(NamedTuple):
+    """What the supervisor needs of the vehicle at every tick (see :meth:`Vehicle.flags`)."""
+
+    connected: bool
+    guided: bool
+    armed: bool
+    landed_state: str
+    battery_pct: float | None
 
 
 class Vehicle:
@@ -292,6 +302,11 @@ class Vehicle:
         out = dict(self._counters)
         out.update(self._link.counters)
         return out
+
+    def flags(self) -> VehicleFlags:
+        """The few facts a control tick decides on, without :meth:`state`'s frame conversions
+        (the tick is on the latency path; :meth:`state` is for telemetry)."""
+        return VehicleFlags(self.connected, self.guided, self._armed, self._landed_state, self._battery_pct)
 
     def set_gcs_healthy(self, healthy: bool) -> None:
         """Send the 1 Hz GCS HEARTBEAT only while ``healthy`` (the vehicle's GCS failsafe sees us go)."""
