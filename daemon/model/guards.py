@@ -32,7 +32,9 @@ def nearest_of(n_hat: np.ndarray, dist: np.ndarray, mask: np.ndarray) -> tuple[n
         return np.full(dist.shape[:-1], np.inf), np.zeros(dist.shape[:-1] + (3,))
     j = dist.argmin(axis=-1)
     d = dist.min(axis=-1)
-    n = np.take_along_axis(n_hat, j[..., None, None], axis=-2)[..., 0, :]
+    # n̂ of the nearest as a one-hot (1, P) @ (P, 3) product: fewer calls than take_along_axis
+    pick = (np.arange(dist.shape[-1]) == j[..., None]).astype(float)
+    n = (pick[..., None, :] @ n_hat)[..., 0, :]
     # Coincident: no direction away; climbing is the safe choice.
     n = np.where((d > 1e-9)[..., None], n, _UP)
     return d, n
@@ -56,7 +58,7 @@ def approach_limit(
     u = -(n_hat * rel).sum(axis=-1)
     excess = np.where(mask, np.maximum(0.0, u - u_max), 0.0)
     active = (excess > 1e-12).any(axis=-1)
-    return vel_cmd + (excess[..., None] * n_hat).sum(axis=-2), active
+    return vel_cmd + (excess[..., None, :] @ n_hat)[..., 0, :], active
 
 
 def separation_floor(
