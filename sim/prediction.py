@@ -29,7 +29,7 @@ import numpy as np
 from asfm.daemon.model.predictor import (
     ConstantVelocity,
     DifferentialRegression,
-    DirectHeadingRegression,
+    DirectHeadingMLP,
 )
 
 SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
@@ -182,14 +182,18 @@ def rmse(pred: np.ndarray, truth: np.ndarray) -> float:
 # --------------------------------------------------------------------------- models
 
 
-def improved_model(obs_len: int, pred_len: int) -> DirectHeadingRegression:
+IMPROVED = "heading regression + residual MLP"  # the improved model's row in the tables
+
+
+def improved_model(obs_len: int, pred_len: int) -> DirectHeadingMLP:
     """The improved predictor for a protocol; settings chosen on the val splits (RESULTS.md)."""
-    return DirectHeadingRegression(n_lags=obs_len - 1, horizon=pred_len, dt_s=DT_S)
+    return DirectHeadingMLP(n_lags=obs_len - 1, horizon=pred_len, dt_s=DT_S)
 
 
 def fit_models(train: Split, obs_len: int, pred_len: int, train_every: int = 1) -> dict:
-    """The four models of the comparison table, fitted on one training split (the improved
-    model on every ``train_every``-th window: > 1 only for quick checks)."""
+    """The five models of the comparison table, fitted on one training split (the improved
+    model on every ``train_every``-th window: > 1 only for quick checks). The linear direct
+    heading regression is the improved model's own linear part (the same fit)."""
     gd = DifferentialRegression(n_lags=5, dt_s=DT_S, solver="rmsprop").fit(train.tracks)
     ls = DifferentialRegression(n_lags=5, dt_s=DT_S, solver="lstsq").fit(train.tracks)
     seq = obs_len + pred_len
@@ -198,7 +202,8 @@ def fit_models(train: Split, obs_len: int, pred_len: int, train_every: int = 1) 
         "constant velocity": ConstantVelocity(dt_s=DT_S),
         "regression (RMSprop)": gd,
         "regression (least squares)": ls,
-        "direct heading regression": im,
+        "direct heading regression": im.linear_part(),
+        IMPROVED: im,
     }
 
 
@@ -319,9 +324,7 @@ def evaluate_file(path, model, obs_len: int = 8, pred_len: int = 12) -> list[dic
     return out
 
 
-def train_default(
-    root, progress: Callable[[str], None] | None = None
-) -> tuple[DirectHeadingRegression, dict]:
+def train_default(root, progress: Callable[[str], None] | None = None) -> tuple[DirectHeadingMLP, dict]:
     """The shipped default: the improved model (standard protocol) on all training splits."""
     files = all_training_files(root)
     seq = STANDARD["obs_len"] + STANDARD["pred_len"]

@@ -150,13 +150,16 @@ def test_real_data_evaluation_on_one_scene(tmp_path):
     cv = cell[("constant velocity", "hotel")]
     gd = cell[("regression (RMSprop)", "hotel")]
     ls = cell[("regression (least squares)", "hotel")]
-    im = cell[("direct heading regression", "hotel")]
-    assert cv["n_windows"] == im["n_windows"] > 500
+    lin = cell[("direct heading regression", "hotel")]
+    im = cell[(pr.IMPROVED, "hotel")]
+    assert cv["n_windows"] == im["n_windows"] == lin["n_windows"] > 500
     # gradient descent lands on the least-squares fit
     assert gd["ade_m"] == pytest.approx(ls["ade_m"], rel=0.02)
     # on the jittery hand-annotated hotel tracks the improved model beats constant velocity clearly
     assert im["ade_m"] < 0.95 * cv["ade_m"] and im["fde_m"] < 0.95 * cv["fde_m"]
+    assert lin["ade_m"] < 0.95 * cv["ade_m"] and lin["fde_m"] < 0.95 * cv["fde_m"]
     pr.plot_cost_history(ev, tmp_path / "cost.png")
     pr.plot_examples(ev, tmp_path / "ex.png")
     assert (tmp_path / "cost.png").stat().st_size > 1000 and (tmp_path / "ex.png").stat().st_size > 1000
     assert "| direct heading regression |" in pr.format_table(ev)
+    assert f"| {pr.IMPROVED} |" in pr.format_table(ev)

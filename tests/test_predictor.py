@@ -10,6 +10,7 @@ import pytest
 from asfm.daemon.model.predictor import (
     ConstantVelocity,
     DifferentialRegression,
+    DirectHeadingMLP,
     DirectHeadingRegression,
     load_predictor,
     save_predictor,
@@ -61,6 +62,9 @@ def fitted():
         "cv": ConstantVelocity(),
         "dr": DifferentialRegression(solver="lstsq").fit(tracks),
         "dhr": DirectHeadingRegression(noise_aug_m=(0.0, 0.02), irls_iter=1).fit(tracks),
+        "mlp": DirectHeadingMLP(
+            noise_aug_m=(0.0, 0.02), irls_iter=1, mlp_hidden=8, mlp_epochs=3, mlp_ensemble=2
+        ).fit(tracks),
     }
 
 
@@ -143,7 +147,7 @@ def test_direct_model_beats_constant_velocity_on_jittery_walkers():
     assert err["dhr"] < 0.9 * err["cv"]
 
 
-@pytest.mark.parametrize("key", ["cv", "dr", "dhr"])
+@pytest.mark.parametrize("key", ["cv", "dr", "dhr", "mlp"])
 def test_batched_equals_loop_and_shapes(fitted, key):
     m = fitted[key]
     rng = np.random.default_rng(4)
@@ -165,13 +169,14 @@ def test_forecasts_are_translation_and_rotation_equivariant(fitted):
     a = 0.7
     R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
     shift = np.array([10.0, -3.0])
-    for key in ("cv", "dhr"):
+    for key in ("cv", "dhr", "mlp"):
         m = fitted[key]
         np.testing.assert_allclose(m.predict(h @ R.T + shift), m.predict(h) @ R.T + shift, atol=1e-9)
 
 
-def test_direct_model_continues_at_constant_velocity_beyond_horizon(fitted):
-    m = fitted["dhr"]
+@pytest.mark.parametrize("key", ["dhr", "mlp"])
+def test_direct_model_continues_at_constant_velocity_beyond_horizon(fitted, key):
+    m = fitted[key]
     h = np.cumsum(np.random.default_rng(6).normal(0, 0.3, (8, 2)), axis=0)
     p = m.predict(h, steps=m.horizon + 5)
     np.testing.assert_allclose(p[: m.horizon], m.predict(h, steps=m.horizon))
@@ -192,7 +197,7 @@ def test_bad_input_names_the_problem(fitted):
         DifferentialRegression().fit([np.zeros((3, 2))])
 
 
-@pytest.mark.parametrize("key", ["cv", "dr", "dhr"])
+@pytest.mark.parametrize("key", ["cv", "dr", "dhr", "mlp"])
 def test_save_load_round_trip(fitted, key, tmp_path):
     m = fitted[key]
     path = save_predictor(m, tmp_path / "p.json", trained_on={"what": "synthetic"})
@@ -201,6 +206,71 @@ def test_save_load_round_trip(fitted, key, tmp_path):
     assert back.trained_on_ == {"what": "synthetic"}
     h = np.cumsum(np.random.default_rng(7).normal(0, 0.3, (8, 2)), axis=0)
     np.testing.assert_allclose(back.predict(h, 10), m.predict(h, 10), atol=1e-12)
+
+
+def circling_tracks(n_tracks, length=40, seed=0):
+    """Walkers on circles: constant speed, a constant turn rate per walker (±0.25 rad/step).
+    Each walker's next step is its last one turned by its own rate, which is linear in the
+    past differences only for one rate at a time: a single linear model has to compromise."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n_tracks):
+        rate, speed, head = rng.uniform(-0.25, 0.25), rng.uniform(0.2, 0.6), rng.uniform(0, 2 * np.pi)
+        ang = head + rate * np.arange(length)
+        d = speed * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        out.append(np.cumsum(d, axis=0) + rng.uniform(-5, 5, 2))
+    return out
+
+
+def test_residual_mlp_learns_what_the_linear_part_cannot():
+    train = circling_tracks(150, seed=1)
+    test = np.concatenate(
+        [np.lib.stride_tricks.sliding_window_view(t, 20, axis=0) for t in circling_tracks(40, seed=2)]
+    ).transpose(0, 2, 1)
+    m = DirectHeadingMLP(noise_aug_m=(0.0,), irls_iter=0, mlp_hidden=32, mlp_epochs=40, mlp_ensemble=1).fit(
+        train
+    )
+    lin = m.linear_part()
+    # the linear part is exactly the model fitted without the MLP
+    alone = DirectHeadingRegression(noise_aug_m=(0.0,), irls_iter=0).fit(train)
+    np.testing.assert_allclose(lin.coef_, alone.coef_)
+    err = {}
+    for name, model in (("lin", lin), ("mlp", m)):
+        err[name] = np.linalg.norm(model.predict(test[:, :8], 12) - test[:, 8:], axis=-1).mean()
+    assert err["mlp"] < 0.8 * err["lin"]  # 0.68-0.72 over seeds 0-2
+    # the training loss fell
+    assert m.mlp_loss_.shape == (40,) and m.mlp_loss_[-1] < 0.7 * m.mlp_loss_[0]
+
+
+def test_mlp_ensemble_is_one_wider_net_averaging_its_members():
+    tracks = wiggly_tracks(n_tracks=10, length=30)
+    kw = {"noise_aug_m": (0.0,), "irls_iter": 0, "mlp_hidden": 4, "mlp_epochs": 2}
+    ens = DirectHeadingMLP(mlp_ensemble=3, **kw).fit(tracks)
+    assert ens.mlp_W1_.shape == (14, 12) and ens.mlp_W2_.shape == (12, 24)
+    h = np.cumsum(np.random.default_rng(8).normal(0, 0.3, (8, 2)), axis=0)
+    lin = ens.linear_part().predict(h, 12)
+    res = []
+    for i in range(3):
+        member = DirectHeadingMLP(mlp_ensemble=1, **kw)
+        member.coef_ = ens.coef_
+        member.mlp_mean_, member.mlp_scale_ = ens.mlp_mean_, ens.mlp_scale_
+        member.mlp_W1_ = ens.mlp_W1_[:, 4 * i : 4 * i + 4]
+        member.mlp_b1_ = ens.mlp_b1_[4 * i : 4 * i + 4]
+        member.mlp_W2_ = 3 * ens.mlp_W2_[4 * i : 4 * i + 4]
+        member.mlp_b2_ = ens.mlp_b2_
+        res.append(member.predict(h, 12) - lin)
+    np.testing.assert_allclose(ens.predict(h, 12) - lin, np.mean(res, axis=0), atol=1e-12)
+    # members differ (different random starts)
+    assert not np.allclose(res[0], res[1])
+
+
+def test_mlp_settings_are_checked():
+    with pytest.raises(ValueError, match="mlp_hidden"):
+        DirectHeadingMLP(mlp_hidden=0)
+    with pytest.raises(ValueError, match="mlp_lr"):
+        DirectHeadingMLP(mlp_lr=-1.0)
+    with pytest.raises(RuntimeError, match="not fitted"):
+        DirectHeadingMLP().predict(np.zeros((8, 2)))
 
 
 def test_bad_predictor_file_names_the_key(fitted, tmp_path):
@@ -215,6 +285,16 @@ def test_bad_predictor_file_names_the_key(fitted, tmp_path):
     (tmp_path / "q.json").write_text(json.dumps(doc))
     with pytest.raises(ValueError, match="weights.coef"):
         load_predictor(tmp_path / "q.json")
+    doc = json.loads(save_predictor(fitted["mlp"], tmp_path / "m.json").read_text())
+    doc["weights"]["mlp_W2"] = doc["weights"]["mlp_W2"][:-1]
+    (tmp_path / "m.json").write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="weights.mlp_W2"):
+        load_predictor(tmp_path / "m.json")
+    doc = json.loads(save_predictor(fitted["mlp"], tmp_path / "m.json").read_text())
+    del doc["weights"]["mlp_scale"]
+    (tmp_path / "m.json").write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="weights.mlp_scale"):
+        load_predictor(tmp_path / "m.json")
     (tmp_path / "r.json").write_text(
         json.dumps({"format": "asfm-predictor", "version": 1, "model": "Kalman"})
     )

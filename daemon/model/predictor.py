@@ -16,9 +16,11 @@ Models:
 - :class:`ConstantVelocity`: the last displacement repeated (the strong baseline).
 - :class:`DifferentialRegression`: the thesis model (seed ch. 5), a recursive linear
   regression on the last ``n_lags`` position differences, fitted by RMSprop or least squares.
-- :class:`DirectHeadingRegression`: the improved model of issue 5, a direct multi-horizon
-  regression in the walker's heading frame whose weights depend on how jittery the track is;
-  see its docstring and ``bench/RESULTS.md`` for what each ingredient gave on ETH/UCY.
+- :class:`DirectHeadingRegression`: the linear improved model of issue 5, a direct
+  multi-horizon regression in the walker's heading frame whose weights depend on how jittery
+  the track is; see its docstring and ``bench/RESULTS.md`` for what each ingredient gave.
+- :class:`DirectHeadingMLP`: the same linear model plus a small residual MLP (one hidden
+  layer, trained by Adam on the L2 error, three nets averaged): the shipped default.
 
 The classes are pure numpy. The only I/O is the explicit :func:`save_predictor` /
 :func:`load_predictor` pair at the bottom (a small JSON file with model type, weights,
@@ -502,6 +504,12 @@ class DirectHeadingRegression:
         for ex, ey in d:
             dr.append(c * ex + s * ey)
             dr.append(c * ey - s * ex)
+        off = self._one_offsets(dr, jit, nrm, steps).reshape(steps, 2)
+        return off @ np.array([[c, s], [-s, c]]) + h[-1]
+
+    def _one_offsets(self, dr: list, jit: float, nrm: float, steps: int) -> np.ndarray:
+        """Heading-frame offsets (2·steps,) of one human from its 2·n_lags heading-frame
+        differences ``dr`` (x, y interleaved), jitter and last-step length (m)."""
         per_bin = self._per_bin()
         nj = len(self.jitter_knots_m)
         W = _hat_mix(per_bin[:nj], self.jitter_knots_m, jit)
@@ -509,8 +517,7 @@ class DirectHeadingRegression:
             knots = self.speed_knots_mps
             # the first speed bin has no block of its own (see the docstring)
             W = W + _hat_mix(per_bin[nj - 1 :], knots, nrm / self.dt_s, skip_first=True)
-        off = (np.array(dr) @ W[:, : 2 * steps]).reshape(steps, 2)
-        return off @ np.array([[c, s], [-s, c]]) + h[-1]
+        return np.array(dr) @ W[:, : 2 * steps]
 
     def _per_bin(self) -> np.ndarray:
         """coef_ as (n_bins, 2·n_lags, 2·horizon), cached for the one-human path."""
@@ -520,18 +527,22 @@ class DirectHeadingRegression:
             self._per_bin_cache = cache
         return cache[1]
 
+    def _batch_offsets(self, hh: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Heading-frame offsets (N, 2·k) of histories (N, n_history, 2), heading cos, sin."""
+        X, c, s = self._features(hh)
+        return X @ self.coef_[:, :k, :].reshape(X.shape[1], -1), c, s
+
     def predict(self, history, steps: int = 10) -> np.ndarray:
         if not hasattr(self, "coef_"):
-            raise RuntimeError("DirectHeadingRegression is not fitted: call fit() or load_predictor()")
+            raise RuntimeError(f"{type(self).__name__} is not fitted: call fit() or load_predictor()")
         h = _check_history(history, self.n_history, steps)
         steps = int(steps)
         if h.ndim == 2 and steps <= self.horizon:
             return self._predict_one(h, steps)
         lead = h.shape[:-2]
         hh = h[..., -self.n_history :, :].reshape(-1, self.n_history, 2)
-        X, c, s = self._features(hh)
         k = min(steps, self.horizon)
-        off = X @ self.coef_[:, :k, :].reshape(X.shape[1], -1)
+        off, c, s = self._batch_offsets(hh, k)
         ox = off[:, 0::2]
         oy = off[:, 1::2]
         wx = c[:, None] * ox - s[:, None] * oy
@@ -545,13 +556,240 @@ class DirectHeadingRegression:
         return out.reshape(lead + (steps, 2))
 
 
+class DirectHeadingMLP(DirectHeadingRegression):
+    """:class:`DirectHeadingRegression` plus a small residual MLP: the shipped improved model.
+
+    The linear model is fitted first, exactly as in the parent class (same settings, same
+    ``coef_``). A one-hidden-layer network then learns what it leaves over, in the same
+    heading frame:
+
+        z = [R Δ_1 … R Δ_last without its (always 0) y, log(j + 0.01 m)]    (2·n_lags inputs)
+        r = W₂ᵀ tanh(W₁ᵀ (z − μ)/σ + b₁) + b₂                             (2·horizon outputs)
+        offset_k = Rᵀ (linear offset_k + r_k)
+
+    with μ, σ the training mean and spread of z. It is trained by Adam (``mlp_lr``, cosine
+    decay to 0 over ``mlp_epochs`` passes, minibatches of ``mlp_batch``, W₂ starting at 0 so
+    training starts from the linear forecast) on the mean L2 error over the horizon (the ADE
+    criterion), on fresh augmented copies of the training windows every pass: each window's
+    observed part gets Gaussian noise of one std drawn from ``noise_aug_m``, and half of
+    them are mirrored (y → −y), so the net sees the jittery regime and left/right symmetry
+    as the linear fit does. Seeded by ``random_state``. ``mlp_ensemble`` nets are trained
+    from different random starts and averaged; their mean is itself one net with
+    ``mlp_ensemble · mlp_hidden`` hidden units (outputs scaled by 1/mlp_ensemble), which is
+    how it is stored and evaluated, so averaging costs no extra call.
+
+    Inputs are rotation and translation invariant (heading frame), so the forecast stays
+    equivariant to both. Settings (``mlp_hidden``, ``mlp_epochs``, ``mlp_lr``,
+    ``mlp_ensemble``) were chosen on the ETH/UCY val splits (mean over files), not on test;
+    see ``bench/RESULTS.md``.
+    The one-human path costs a few µs more than the linear model: two small products.
+
+    Learned state: ``coef_`` (as the parent); with H = mlp_ensemble · mlp_hidden,
+    ``mlp_W1_`` (2·n_lags, H), ``mlp_b1_`` (H,), ``mlp_W2_`` (H, 2·horizon), ``mlp_b2_``
+    (2·horizon,); ``mlp_mean_`` and ``mlp_scale_`` (2·n_lags,); ``mlp_loss_`` (mean L2 error
+    per pass and net, m; not saved).
+    """
+
+    name = "direct_heading_mlp"
+    JITTER_OFFSET_M = 0.01  # inside the log of the jitter input
+
+    def __init__(
+        self,
+        n_lags: int = 7,
+        horizon: int = 12,
+        dt_s: float = 0.4,
+        jitter_knots_m: tuple[float, ...] = (0.0, 0.03, 0.06, 0.12, 0.25),
+        noise_aug_m: tuple[float, ...] = (0.0, 0.03, 0.06),
+        irls_iter: int = 2,
+        ridge: float = 1e-6,
+        random_state: int | None = 0,
+        irls_floor_m: float = 0.05,
+        speed_knots_mps: tuple[float, ...] | None = (0.0, 0.5, 1.0, 1.5, 2.5),
+        mlp_hidden: int = 64,
+        mlp_epochs: int = 60,
+        mlp_lr: float = 3e-3,
+        mlp_batch: int = 256,
+        mlp_ensemble: int = 3,
+    ):
+        super().__init__(
+            n_lags=n_lags,
+            horizon=horizon,
+            dt_s=dt_s,
+            jitter_knots_m=jitter_knots_m,
+            noise_aug_m=noise_aug_m,
+            irls_iter=irls_iter,
+            ridge=ridge,
+            random_state=random_state,
+            irls_floor_m=irls_floor_m,
+            speed_knots_mps=speed_knots_mps,
+        )
+        for key, val in (
+            ("mlp_hidden", mlp_hidden),
+            ("mlp_epochs", mlp_epochs),
+            ("mlp_batch", mlp_batch),
+            ("mlp_ensemble", mlp_ensemble),
+        ):
+            if int(val) != val or val < 1:
+                raise ValueError(f"{key} must be a positive integer, got {val!r}")
+        if not (math.isfinite(float(mlp_lr)) and mlp_lr > 0):
+            raise ValueError(f"mlp_lr must be > 0, got {mlp_lr!r}")
+        self.mlp_hidden = int(mlp_hidden)
+        self.mlp_epochs = int(mlp_epochs)
+        self.mlp_lr = float(mlp_lr)
+        self.mlp_batch = int(mlp_batch)
+        self.mlp_ensemble = int(mlp_ensemble)
+
+    def _mlp_inputs(self, h: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """(N, n_history, 2) positions and their heading -> raw MLP inputs z (N, 2·n_lags)."""
+        d = h[:, 1:, :] - h[:, :-1, :]
+        rx = c[:, None] * d[:, :, 0] + s[:, None] * d[:, :, 1]
+        ry = -s[:, None] * d[:, :, 0] + c[:, None] * d[:, :, 1]
+        dr = np.stack([rx, ry], axis=-1).reshape(len(h), -1)[:, :-1]
+        dd = d[:, 1:, :] - d[:, :-1, :]
+        jit = np.sqrt(dd[..., 0] ** 2 + dd[..., 1] ** 2).mean(axis=1)
+        return np.concatenate([dr, np.log(jit + self.JITTER_OFFSET_M)[:, None]], axis=1)
+
+    def fit_windows(self, windows) -> DirectHeadingMLP:
+        """Fit the linear model, then the residual MLP, on windows (W, n_history + horizon, 2)."""
+        super().fit_windows(windows)
+        w = np.asarray(windows, dtype=float)
+        rng = np.random.default_rng(None if self.random_state is None else self.random_state + 1)
+        n_obs, K = self.n_history, self.horizon
+        sigmas = np.asarray(self.noise_aug_m)
+
+        def augmented():
+            obs = (
+                w[:, :n_obs]
+                + rng.normal(0.0, 1.0, (len(w), n_obs, 2))
+                * sigmas[rng.integers(0, len(sigmas), len(w))][:, None, None]
+            )
+            fut = w[:, n_obs:].copy()
+            flip = rng.random(len(w)) < 0.5
+            obs[flip, :, 1] *= -1.0
+            fut[flip, :, 1] *= -1.0
+            lin, c, s = DirectHeadingRegression._batch_offsets(self, obs, K)
+            rel = fut - obs[:, -1:, :]
+            y = np.stack(
+                [
+                    c[:, None] * rel[..., 0] + s[:, None] * rel[..., 1],
+                    c[:, None] * rel[..., 1] - s[:, None] * rel[..., 0],
+                ],
+                axis=-1,
+            ).reshape(len(w), -1)
+            return self._mlp_inputs(obs, c, s), y - lin
+
+        z, _ = augmented()
+        mean = z.mean(axis=0)
+        scale = z.std(axis=0) + 1e-6
+        nz, H = z.shape[1], self.mlp_hidden
+        members, losses = [], []
+        for _member in range(self.mlp_ensemble):
+            params = [
+                rng.normal(0.0, 1.0 / math.sqrt(nz), (nz, H)),
+                np.zeros(H),
+                np.zeros((H, 2 * K)),
+                np.zeros(2 * K),
+            ]
+            m1 = [np.zeros_like(p) for p in params]
+            m2 = [np.zeros_like(p) for p in params]
+            beta1, beta2, t = 0.9, 0.999, 0
+            for ep in range(self.mlp_epochs):
+                z, r = augmented()
+                z = (z - mean) / scale
+                lr = self.mlp_lr * 0.5 * (1.0 + math.cos(math.pi * ep / self.mlp_epochs))
+                order = rng.permutation(len(z))
+                total = 0.0
+                for i in range(0, len(z), self.mlp_batch):
+                    idx = order[i : i + self.mlp_batch]
+                    zb, rb = z[idx], r[idx]
+                    W1, b1, W2, b2 = params
+                    hid = np.tanh(zb @ W1 + b1)
+                    e = (hid @ W2 + b2 - rb).reshape(len(zb), K, 2)
+                    nrm = np.sqrt(e[..., 0] ** 2 + e[..., 1] ** 2 + 1e-6)
+                    total += float(nrm.sum())
+                    g = (e / nrm[..., None]).reshape(len(zb), -1) / (len(zb) * K)
+                    ga = (g @ W2.T) * (1.0 - hid * hid)
+                    grads = [zb.T @ ga, ga.sum(axis=0), hid.T @ g, g.sum(axis=0)]
+                    t += 1
+                    for j, (p, gj) in enumerate(zip(params, grads, strict=True)):
+                        m1[j] = beta1 * m1[j] + (1.0 - beta1) * gj
+                        m2[j] = beta2 * m2[j] + (1.0 - beta2) * gj * gj
+                        p -= lr * (m1[j] / (1.0 - beta1**t)) / (np.sqrt(m2[j] / (1.0 - beta2**t)) + 1e-8)
+                losses.append(total / (len(z) * K))
+            members.append(params)
+        # the ensemble mean is itself one net: hidden units side by side, outputs averaged
+        n = self.mlp_ensemble
+        params = [
+            np.concatenate([p[0] for p in members], axis=1),
+            np.concatenate([p[1] for p in members]),
+            np.concatenate([p[2] for p in members], axis=0) / n,
+            np.mean([p[3] for p in members], axis=0),
+        ]
+        self.mlp_W1_, self.mlp_b1_, self.mlp_W2_, self.mlp_b2_ = params
+        self.mlp_mean_, self.mlp_scale_ = mean, scale
+        self.mlp_loss_ = np.asarray(losses)
+        return self
+
+    def linear_part(self) -> DirectHeadingRegression:
+        """The fitted linear model alone (shares ``coef_``): the forecast without the MLP."""
+        if not hasattr(self, "coef_"):
+            raise RuntimeError("DirectHeadingMLP is not fitted: call fit() or load_predictor()")
+        lin = DirectHeadingRegression(
+            n_lags=self.n_lags,
+            horizon=self.horizon,
+            dt_s=self.dt_s,
+            jitter_knots_m=self.jitter_knots_m,
+            noise_aug_m=self.noise_aug_m,
+            irls_iter=self.irls_iter,
+            ridge=self.ridge,
+            random_state=self.random_state,
+            irls_floor_m=self.irls_floor_m,
+            speed_knots_mps=self.speed_knots_mps,
+        )
+        lin.coef_ = self.coef_
+        if hasattr(self, "n_samples_"):
+            lin.n_samples_ = self.n_samples_
+        return lin
+
+    def _mlp_folded(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(W₁/σ, b₁ − (μ/σ)·W₁, W₂, b₂): the standardisation folded in, cached."""
+        cache = getattr(self, "_mlp_cache", None)
+        if cache is None or cache[0] is not self.mlp_W1_:
+            W1 = self.mlp_W1_ / self.mlp_scale_[:, None]
+            b1 = self.mlp_b1_ - (self.mlp_mean_ / self.mlp_scale_) @ self.mlp_W1_
+            cache = (self.mlp_W1_, (W1, b1, self.mlp_W2_, self.mlp_b2_))
+            self._mlp_cache = cache
+        return cache[1]
+
+    def _one_offsets(self, dr: list, jit: float, nrm: float, steps: int) -> np.ndarray:
+        W1, b1, W2, b2 = self._mlp_folded()
+        z = dr[:-1]
+        z.append(math.log(jit + self.JITTER_OFFSET_M))
+        hid = np.tanh(np.array(z) @ W1 + b1)
+        res = hid @ W2[:, : 2 * steps] + b2[: 2 * steps]
+        return super()._one_offsets(dr, jit, nrm, steps) + res
+
+    def _batch_offsets(self, hh: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        off, c, s = super()._batch_offsets(hh, k)
+        W1, b1, W2, b2 = self._mlp_folded()
+        hid = np.tanh(self._mlp_inputs(hh, c, s) @ W1 + b1)
+        return off + hid @ W2[:, : 2 * k] + b2[: 2 * k], c, s
+
+    def predict(self, history, steps: int = 10) -> np.ndarray:
+        if not hasattr(self, "mlp_W1_"):
+            raise RuntimeError("DirectHeadingMLP is not fitted: call fit() or load_predictor()")
+        return super().predict(history, steps)
+
+
 # --------------------------------------------------------------------------- save / load
 
 _MODELS = {
     "ConstantVelocity": ConstantVelocity,
     "DifferentialRegression": DifferentialRegression,
     "DirectHeadingRegression": DirectHeadingRegression,
+    "DirectHeadingMLP": DirectHeadingMLP,
 }
+_MLP_WEIGHTS = ("mlp_W1", "mlp_b1", "mlp_W2", "mlp_b2", "mlp_mean", "mlp_scale")
 
 
 def predictor_to_dict(model, trained_on: Any = None) -> dict:
@@ -587,6 +825,22 @@ def predictor_to_dict(model, trained_on: Any = None) -> dict:
         }
         doc["fit"] = {"n_windows": getattr(model, "n_samples_", None)}
         doc["weights"] = {"coef": model.coef_.tolist()}
+        if isinstance(model, DirectHeadingMLP):
+            if not hasattr(model, "mlp_W1_"):
+                raise ValueError("cannot save an unfitted DirectHeadingMLP")
+            doc["params"].update(
+                {
+                    "mlp_hidden": model.mlp_hidden,
+                    "mlp_epochs": model.mlp_epochs,
+                    "mlp_lr": model.mlp_lr,
+                    "mlp_batch": model.mlp_batch,
+                    "mlp_ensemble": model.mlp_ensemble,
+                }
+            )
+            loss = getattr(model, "mlp_loss_", None)
+            doc["fit"]["mlp_final_loss_m"] = float(loss[-1]) if loss is not None and len(loss) else None
+            for key in _MLP_WEIGHTS:
+                doc["weights"][key] = getattr(model, f"{key}_").tolist()
     else:
         doc["params"] = {}
         doc["weights"] = {}
@@ -632,7 +886,17 @@ def predictor_from_dict(doc: dict, source: str = "predictor file"):
             model.cost_history_ = np.asarray([doc.get("fit", {}).get("final_cost_m2", np.nan)])
             model.n_iter_ = int(doc.get("fit", {}).get("n_iter", 0))
         else:
-            model = DirectHeadingRegression(
+            extra = {}
+            if kind == "DirectHeadingMLP":
+                extra = {
+                    "mlp_hidden": need(params, "mlp_hidden", "params."),
+                    "mlp_epochs": params.get("mlp_epochs", 60),
+                    "mlp_lr": params.get("mlp_lr", 3e-3),
+                    "mlp_batch": params.get("mlp_batch", 256),
+                    "mlp_ensemble": params.get("mlp_ensemble", 1),
+                }
+            model = _MODELS[kind](
+                **extra,
                 n_lags=need(params, "n_lags", "params."),
                 horizon=need(params, "horizon", "params."),
                 dt_s=dt_s,
@@ -651,6 +915,24 @@ def predictor_from_dict(doc: dict, source: str = "predictor file"):
                     f"key 'weights.coef' must have shape {(nf, model.horizon, 2)}, got {coef.shape}"
                 )
             model.coef_ = coef
+            if kind == "DirectHeadingMLP":
+                nz, K2 = 2 * model.n_lags, 2 * model.horizon
+                H = model.mlp_hidden * model.mlp_ensemble
+                shapes = {
+                    "mlp_W1": (nz, H),
+                    "mlp_b1": (H,),
+                    "mlp_W2": (H, K2),
+                    "mlp_b2": (K2,),
+                    "mlp_mean": (nz,),
+                    "mlp_scale": (nz,),
+                }
+                for key in _MLP_WEIGHTS:
+                    a = np.asarray(need(weights, key, "weights."), dtype=float)
+                    if a.shape != shapes[key]:
+                        raise ValueError(f"key 'weights.{key}' must have shape {shapes[key]}, got {a.shape}")
+                    if not np.all(np.isfinite(a)) or (key == "mlp_scale" and np.any(a <= 0)):
+                        raise ValueError(f"key 'weights.{key}' holds non-finite or invalid values")
+                    setattr(model, f"{key}_", a)
     except ValueError as exc:
         msg = str(exc)
         raise ValueError(msg if msg.startswith(source) else f"{source}: {msg}") from None
