@@ -17,7 +17,11 @@ threads (publisher, tap, telemetry decoding) waiting for this process's GIL add 
 either figure. The simulated vehicle runs in its own process for the same reason; it shares
 its true pose with the publisher through shared memory.
 
-Run: python bench/latency.py [--seconds 20] [--json out.json]
+With ``--pm-qos`` both measurements are repeated while a PM QoS request for 0 µs of CPU
+wake-up latency is held (what ``control.cpu_latency_us = 0`` in ``deploy/asfm.toml`` makes
+the deployed daemon do; the request is system-wide, so the bare hop gets it too).
+
+Run: python bench/latency.py [--seconds 20] [--json out.json] [--pm-qos]
 """
 
 from __future__ import annotations
@@ -266,7 +270,7 @@ def vehicle_main(url: str, pose, stop) -> None:
             time.sleep(0.002)
 
 
-def measure_daemon(seconds: float) -> dict:
+def measure_daemon(seconds: float, cpu_latency_us: int = -1) -> dict:
     import zenoh
 
     from asfm.drivers.zenoh_io import make_config
@@ -277,7 +281,8 @@ def measure_daemon(seconds: float) -> dict:
     tap = Tap(dport)
     tap.start()
     daemon = subprocess.Popen([sys.executable, "-m", "asfm.cli", "run", "--zenoh-endpoint", ep,
-                               "--mavlink-url", f"udpin:127.0.0.1:{dport}", "--log-level", "WARNING"])
+                               "--mavlink-url", f"udpin:127.0.0.1:{dport}", "--log-level", "WARNING",
+                               "--cpu-latency-us", str(cpu_latency_us)])
     keys = Keys()
     tel: list[Telemetry] = []
     try:
@@ -345,21 +350,34 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--pm-qos", action="store_true", help="repeat both with a 0 µs PM QoS request held")
     ap.add_argument("--hop-echo", nargs=2, metavar=("ENDPOINT", "UDP_PORT"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.hop_echo:
         hop_echo_main(a.hop_echo[0], int(a.hop_echo[1]))
         return
-    hop = measure_hop(min(a.seconds, 10.0))
-    e2e = measure_daemon(a.seconds)
-    res = {"rate_hz": RATE_HZ, "pedestrians": N_PED, "obstacles": N_OBST, "bare_hop": hop, "daemon": e2e,
-           "ratio_p50": e2e["p50_ms"] / hop["p50_ms"], "ratio_p99": e2e["p99_ms"] / hop["p99_ms"],
+    runs = [("", -1)]
+    if a.pm_qos:
+        runs.append((" (PM QoS 0 µs)", 0))
+    res = {"rate_hz": RATE_HZ, "pedestrians": N_PED, "obstacles": N_OBST,
            "target": "end-to-end p99 <= 1 ms and <= 10x the bare hop"}
-    print(f"{'':12}{'n':>7}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}")
-    for name, r in (("bare hop", hop), ("daemon e2e", e2e)):
-        print(f"{name:12}{r['n']:7d}{r['p50_ms']:9.3f}{r['p99_ms']:9.3f}{r['max_ms']:9.3f}")
-    print(f"ratio e2e/hop: p50 {res['ratio_p50']:.1f}x  p99 {res['ratio_p99']:.1f}x; "
-          f"daemon CPU {e2e['daemon_cpu_pct']:.0f}% of one core")
+    print(f"{'':28}{'n':>7}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}")
+    for label, us in runs:
+        from asfm.daemon.cpu_latency import CpuLatencyRequest
+
+        with CpuLatencyRequest(us) as req:
+            if us >= 0 and not req.status.startswith("held"):
+                print(f"PM QoS run skipped: {req.status}")
+                continue
+            hop = measure_hop(min(a.seconds, 10.0))
+            e2e = measure_daemon(a.seconds, us)
+        key = "pm_qos" if us >= 0 else "default"
+        res[key] = {"bare_hop": hop, "daemon": e2e, "ratio_p50": e2e["p50_ms"] / hop["p50_ms"],
+                    "ratio_p99": e2e["p99_ms"] / hop["p99_ms"]}
+        for name, r in (("bare hop" + label, hop), ("daemon e2e" + label, e2e)):
+            print(f"{name:28}{r['n']:7d}{r['p50_ms']:9.3f}{r['p99_ms']:9.3f}{r['max_ms']:9.3f}")
+        print(f"ratio e2e/hop{label}: p50 {res[key]['ratio_p50']:.1f}x  p99 {res[key]['ratio_p99']:.1f}x; "
+              f"daemon CPU {e2e['daemon_cpu_pct']:.0f}% of one core")
     if a.json:
         with open(a.json, "w") as f:
             json.dump(res, f, indent=2)

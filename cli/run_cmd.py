@@ -10,6 +10,8 @@ def register(sub) -> None:
     p.add_argument("--config", default=None, metavar="FILE", help="daemon TOML config (deploy/asfm.toml)")
     p.add_argument("--zenoh-endpoint", default=None, metavar="EP", help="override zenoh.endpoint")
     p.add_argument("--mavlink-url", default=None, metavar="URL", help="override mavlink.url")
+    p.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
+                   help="override control.cpu_latency_us (PM QoS request; -1 none)")
     p.add_argument("--log-level", default="INFO")
     p.set_defaults(func=_run)
 
@@ -27,6 +29,8 @@ def _run(args) -> int:
         over.setdefault("zenoh", {})["endpoint"] = args.zenoh_endpoint
     if args.mavlink_url:
         over.setdefault("mavlink", {})["url"] = args.mavlink_url
+    if args.cpu_latency_us is not None:
+        over.setdefault("control", {})["cpu_latency_us"] = args.cpu_latency_us
     try:
         cfg = load_config(args.config, over)
     except ConfigError as exc:

@@ -54,6 +54,9 @@ class ControlSection:
     takeoff_timeout_s: float = 20.0
     land_timeout_s: float = 30.0
     telemetry: bool = True
+    # ≥ 0: hold a PM QoS request for at most this CPU wake-up latency [µs] while running
+    # (asfm.daemon.cpu_latency; the deployed config asks for 0); -1: leave the CPUs alone.
+    cpu_latency_us: int = -1
 
 
 @dataclass(frozen=True)
@@ -159,6 +162,9 @@ def _check_ranges(obj: Any, prefix: str) -> None:
                 raise ConfigError(f"{key}: must be > 0 (inf disables the limit), got {v}")
             if f.name.endswith(("_s", "_m", "_hz", "_pct")) and v < 0:
                 raise ConfigError(f"{key}: must be ≥ 0, got {v}")
+    if isinstance(obj, ControlSection) and obj.cpu_latency_us < -1:
+        v = obj.cpu_latency_us
+        raise ConfigError(f"{prefix}.cpu_latency_us: must be ≥ 0, or -1 for no request, got {v}")
     if isinstance(obj, DaemonConfig):
         from asfm.schemas.keys import Keys
 

@@ -47,6 +47,7 @@ from asfm.schemas import (
 
 from .config import DaemonConfig
 from .controller import ControllerState, people_with_human, step
+from .cpu_latency import CpuLatencyRequest
 from .model.guards import geofence_clamp, nearest_person, separation_floor
 from .notify import Notifier
 from .supervisor import Facts, Supervisor
@@ -90,6 +91,7 @@ class Daemon:
         self.started_s = time.monotonic()
         self.supervisor = Supervisor(cfg.supervisor, now_s=self.started_s, on_transition=self._on_transition)
         self.notifier = Notifier()
+        self.cpu_latency = CpuLatencyRequest(cfg.control.cpu_latency_us)
         self.counters: dict[str, int] = {
             "ticks": 0, "overruns": 0, "setpoints": 0, "telemetry": 0, "bad_queries": 0,
             "vision_sent": 0, "send_errors": 0,
@@ -114,6 +116,7 @@ class Daemon:
         # The MAVLink reader and Zenoh's Python callbacks share the GIL with the loop; the default
         # 5 ms switch interval would let one of them hold the loop that long when it has a frame.
         sys.setswitchinterval(SWITCH_INTERVAL_S)
+        self.cpu_latency.open()
         loop = asyncio.get_running_loop()
         self._loop = loop
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -163,6 +166,7 @@ class Daemon:
                 log.exception("closing the vehicle link failed")
             await asyncio.to_thread(session.close)
             self.notifier.close()
+            self.cpu_latency.close()
         return 0
 
     def stop(self) -> None:
@@ -508,6 +512,7 @@ class Daemon:
             vehicle_connected=self.vehicle.state().connected,
             human_seen=self.tracker.age_s(self.cfg.bodies.human, now) < self.cfg.supervisor.human_timeout_s,
             drone_seen=self.tracker.age_s(self.cfg.bodies.drone, now) < self.cfg.supervisor.drone_timeout_s,
+            cpu_latency=self.cpu_latency.status,
             counters={**self.counters, **self.tracker.counters.as_dict()},
         )
 

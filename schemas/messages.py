@@ -178,6 +178,7 @@ class DaemonStatus(_Msg, frozen=True, kw_only=True):
     vehicle_connected: bool = False
     human_seen: bool = False
     drone_seen: bool = False
+    cpu_latency: str = ""  # the PM QoS request: "off", "held: ≤ N µs" or "not held: <why>"
     counters: dict[str, int] = {}
 
 

@@ -348,6 +348,7 @@ def test_bad_mocap_and_bad_queries_are_counted_never_crash_and_good_frames_keep_
             assert st.counters["bad_queries"] == 3
             assert st.counters["decode_errors"] - d0 == 5
             assert st.uptime_s > 0
+            assert st.cpu_latency == "off"  # no PM QoS request unless the config asks
             assert rig.bad_messages == 0  # everything the daemon published decodes
             assert not rig.task.done()
 
