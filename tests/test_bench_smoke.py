@@ -1,0 +1,33 @@
+"""The benchmarks still run and measure what they claim (no speed thresholds: those live in
+bench/RESULTS.md). A short run of each, checked for well-formed, matched results."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parents[1] / "bench"
+
+
+def test_latency_bench_matches_setpoints_to_frames(tmp_path):
+    out = tmp_path / "latency.json"
+    subprocess.run([sys.executable, str(BENCH / "latency.py"), "--seconds", "2", "--json", str(out)],
+                   check=True, timeout=120, capture_output=True)
+    r = json.loads(out.read_text())["default"]
+    hop, daemon = r["bare_hop"], r["daemon"]
+    assert hop["n"] > 200  # 240 Hz for 2 s, the first (warm-up) second dropped
+    # every setpoint in the window was matched to the frame it came from (50 Hz for 2 s)
+    assert daemon["matched"] >= 50 and daemon["matched"] <= daemon["setpoints_in_window"]
+    for s in (hop, daemon):
+        assert 0 < s["p50_ms"] <= s["p99_ms"] <= s["max_ms"]
+    assert 0 < daemon["daemon_cpu_pct"] < 200
+
+
+def test_tick_bench_reports_every_piece():
+    res = subprocess.run([sys.executable, str(BENCH / "bench_tick.py"), "--calls", "5"],
+                         check=True, timeout=120, capture_output=True, text=True)
+    lines = res.stdout.splitlines()
+    for piece in ("decode", "tracker ingest", "tracker scene", "controller step", "frame -> step"):
+        row = next(line for line in lines if line.startswith(piece))
+        hot = float(row[26:].split()[0])
+        assert hot > 0
