@@ -1,4 +1,4 @@
-"""Safety guards (daemon/model/guards.py): separation floor and geofence."""
+"""Safety guards (daemon/model/guards.py): separation floor, geofence and approach envelope."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from asfm.daemon.model.guards import geofence_clamp, nearest_person, separation_floor
+from asfm.daemon.model.guards import approach_limit, geofence_clamp, nearest_person, separation_floor
 from asfm.daemon.model.params import GuardParams
 
 H_P = 1.8
@@ -177,3 +177,38 @@ def test_floor_acts_a_reaction_distance_early():
     assert active and np.allclose(v, [0.0, 1.5, 0.0])
     v, active = separation_floor(np.array([0.0, -1.0, 0.0]), np.array(0.85), away, g)
     assert not active and np.allclose(v, [0.0, -1.0, 0.0])
+
+
+# ----------------------------------------------------------------------------- approach envelope
+A = GuardParams(separation_floor_m=0.5, approach_buffer_m=0.2, approach_brake_mps2=1.5)
+
+
+def _approach(cmd, person_xy, person_vel=None, params=A):
+    drone = np.array([0.0, 0.0, 1.8])
+    person = np.array([[person_xy[0], person_xy[1], 0.0]])
+    off = drone[None, :2] - person[:, :2]
+    r = np.hypot(off[:, 0], off[:, 1])
+    n = np.c_[off / r[:, None], np.zeros(1)]
+    pv = None if person_vel is None else np.array([person_vel], float)
+    return approach_limit(np.asarray(cmd, float), n, r, np.ones(1, bool), params, pv)
+
+
+def test_approach_speed_is_cut_to_the_braking_curve_and_only_along_the_line():
+    # person 1.5 m east, drone flying at them at 2 m/s and 0.5 m/s north
+    u_max = math.sqrt(2 * 1.5 * (1.5 - 0.5 - 0.2))
+    v, active = _approach([2.0, 0.5, 0.0], (1.5, 0.0))
+    assert active
+    np.testing.assert_allclose(v, [u_max, 0.5, 0.0])
+    v, active = _approach([0.5, 0.5, 0.0], (1.5, 0.0))  # slow enough: untouched
+    assert not active and np.allclose(v, [0.5, 0.5, 0.0])
+
+
+def test_a_walker_closing_in_makes_the_drone_give_way():
+    # the drone hovers, a walker 1.2 m east walks at it at 1.3 m/s: the closing speed counts
+    # the walker's own, and the drone backs away by the excess over the braking curve
+    u_max = math.sqrt(2 * 1.5 * (1.2 - 0.5 - 0.2))
+    v, active = _approach([0.0, 0.1, 0.0], (1.2, 0.0), (-1.3, 0.0, 0.0))
+    assert active
+    np.testing.assert_allclose(v, [-(1.3 - u_max), 0.1, 0.0], atol=1e-12)
+    v, active = _approach([0.0, 0.1, 0.0], (1.2, 0.0))  # the same walker, velocity unknown
+    assert not active and np.allclose(v, [0.0, 0.1, 0.0])
