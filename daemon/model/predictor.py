@@ -399,6 +399,13 @@ class DirectHeadingRegression:
         self.irls_floor_m = float(irls_floor_m)
         self.speed_knots_mps = speed_knots_mps
 
+    SETTINGS = ("n_lags", "horizon", "dt_s", "jitter_knots_m", "noise_aug_m", "irls_iter", "ridge",
+                "random_state", "irls_floor_m", "speed_knots_mps")
+
+    def linear_settings(self) -> dict[str, Any]:
+        """The constructor settings of the linear model (``SETTINGS``), by name."""
+        return {k: getattr(self, k) for k in DirectHeadingRegression.SETTINGS}
+
     @property
     def n_bins(self) -> int:
         """Blocks of 2·n_lags features: jitter bins, plus speed bins after the first."""
@@ -595,34 +602,16 @@ class DirectHeadingMLP(DirectHeadingRegression):
 
     def __init__(
         self,
-        n_lags: int = 7,
-        horizon: int = 12,
-        dt_s: float = 0.4,
-        jitter_knots_m: tuple[float, ...] = (0.0, 0.03, 0.06, 0.12, 0.25),
-        noise_aug_m: tuple[float, ...] = (0.0, 0.03, 0.06),
-        irls_iter: int = 2,
-        ridge: float = 1e-6,
-        random_state: int | None = 0,
-        irls_floor_m: float = 0.05,
-        speed_knots_mps: tuple[float, ...] | None = (0.0, 0.5, 1.0, 1.5, 2.5),
+        *,
         mlp_hidden: int = 64,
         mlp_epochs: int = 60,
         mlp_lr: float = 3e-3,
         mlp_batch: int = 256,
         mlp_ensemble: int = 3,
+        **linear_settings: Any,
     ):
-        super().__init__(
-            n_lags=n_lags,
-            horizon=horizon,
-            dt_s=dt_s,
-            jitter_knots_m=jitter_knots_m,
-            noise_aug_m=noise_aug_m,
-            irls_iter=irls_iter,
-            ridge=ridge,
-            random_state=random_state,
-            irls_floor_m=irls_floor_m,
-            speed_knots_mps=speed_knots_mps,
-        )
+        # the linear model's settings and defaults are the parent's (DirectHeadingRegression.SETTINGS)
+        super().__init__(**linear_settings)
         for key, val in (
             ("mlp_hidden", mlp_hidden),
             ("mlp_epochs", mlp_epochs),
@@ -734,18 +723,7 @@ class DirectHeadingMLP(DirectHeadingRegression):
         """The fitted linear model alone (shares ``coef_``): the forecast without the MLP."""
         if not hasattr(self, "coef_"):
             raise RuntimeError("DirectHeadingMLP is not fitted: call fit() or load_predictor()")
-        lin = DirectHeadingRegression(
-            n_lags=self.n_lags,
-            horizon=self.horizon,
-            dt_s=self.dt_s,
-            jitter_knots_m=self.jitter_knots_m,
-            noise_aug_m=self.noise_aug_m,
-            irls_iter=self.irls_iter,
-            ridge=self.ridge,
-            random_state=self.random_state,
-            irls_floor_m=self.irls_floor_m,
-            speed_knots_mps=self.speed_knots_mps,
-        )
+        lin = DirectHeadingRegression(**self.linear_settings())
         lin.coef_ = self.coef_
         if hasattr(self, "n_samples_"):
             lin.n_samples_ = self.n_samples_
@@ -812,17 +790,9 @@ def predictor_to_dict(model, trained_on: Any = None) -> dict:
     elif isinstance(model, DirectHeadingRegression):
         if not hasattr(model, "coef_"):
             raise ValueError("cannot save an unfitted DirectHeadingRegression")
-        doc["params"] = {
-            "n_lags": model.n_lags,
-            "horizon": model.horizon,
-            "jitter_knots_m": list(model.jitter_knots_m),
-            "noise_aug_m": list(model.noise_aug_m),
-            "irls_iter": model.irls_iter,
-            "irls_floor_m": model.irls_floor_m,
-            "ridge": model.ridge,
-            "random_state": model.random_state,
-            "speed_knots_mps": list(model.speed_knots_mps) if model.speed_knots_mps else None,
-        }
+        settings = model.linear_settings()
+        del settings["dt_s"]  # stored once, at the top
+        doc["params"] = {k: list(v) if isinstance(v, tuple) else v for k, v in settings.items()}
         doc["fit"] = {"n_windows": getattr(model, "n_samples_", None)}
         doc["weights"] = {"coef": model.coef_.tolist()}
         if isinstance(model, DirectHeadingMLP):
