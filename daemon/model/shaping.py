@@ -101,6 +101,13 @@ def _desired_accel(err: np.ndarray, dt: float, p: ShapingParams) -> np.ndarray:
     return err * (want / np.where(mag > 0, mag, 1.0))[..., None]
 
 
+def _keeps_invariant(v0: np.ndarray, a: np.ndarray, dt: float, p: ShapingParams) -> np.ndarray:
+    """Does the step with acceleration ``a`` from ``v0`` keep the velocity and its rest velocity
+    inside the speed limits?"""
+    v = v0 + a * dt
+    return within_speed(v, p) & within_speed(rest_velocity(v, a, dt, p.max_jerk_mps3), p)
+
+
 def limit_velocity(
     state: ShapingState, target: np.ndarray, dt: float, params: ShapingParams
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -116,13 +123,7 @@ def limit_velocity(
     # convex set is non-expansive, so the result stays inside the jerk ball (a0 is inside both).
     a1 = _clamp_norm(a0 + _clamp_norm(a_des - a0, jerk_step), params.max_accel_mps2)
 
-    def feasible(a: np.ndarray) -> np.ndarray:
-        v = v0 + a * dt
-        return within_speed(v, params) & within_speed(
-            rest_velocity(v, a, dt, params.max_jerk_mps3), params
-        )
-
-    ok = feasible(a1)
+    ok = _keeps_invariant(v0, a1, dt, params)
     if ok.all():
         return v0 + a1 * dt, a1
     # Only the rows whose desired step breaks the invariant are searched.
@@ -141,9 +142,7 @@ def limit_velocity(
         """Per row, the largest i with fractions base + j·scale feasible for every j ≤ i
         (j = 0 is known feasible), as base + i·scale."""
         frac = base[:, None] + steps[None, :] * scale
-        a = a_safe[:, None, :] + frac[..., None] * span[:, None, :]
-        v = v_start + a * dt
-        good = within_speed(v, params) & within_speed(rest_velocity(v, a, dt, params.max_jerk_mps3), params)
+        good = _keeps_invariant(v_start, a_safe[:, None, :] + frac[..., None] * span[:, None, :], dt, params)
         good[:, 0] = True
         first_bad = np.where(good.all(axis=1), _GRID + 1, (~good).argmax(axis=1))
         return base + (first_bad - 1) * scale
