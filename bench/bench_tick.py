@@ -7,10 +7,8 @@ the human, the drone, 30 pedestrians, 10 cylinders) and with the shipped predict
 decode of the frame, tracker ingest, tracker scene, the controller step, and all of them in a
 row. Each is timed back to back ("hot"), and with the thread sleeping 4 ms (one 240 Hz frame
 period) or 20 ms (one 50 Hz tick period) before every call: what the daemon does between
-frames and between ticks; "warmed" runs the daemon's pre-warm (decode, scene, step, results
-discarded) 1.5 ms before each call, as ``control.prewarm_lead_s`` does. The last three columns
-repeat the 4 ms, 20 ms and warmed cases while a PM QoS request for 0 µs of CPU wake-up latency
-is held (``control.cpu_latency_us = 0``), if this user may.
+frames and between ticks. The last two columns repeat the idle cases while a PM QoS request
+for 0 µs of CPU wake-up latency is held (``control.cpu_latency_us = 0``), if this user may.
 Medians of ``--calls`` calls, µs.
 """
 
@@ -29,17 +27,12 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from latency import Scene as Crowd  # noqa: E402
 from latency import make_frame  # noqa: E402
 
-from asfm.daemon.config import load_config  # noqa: E402
 from asfm.daemon.controller import ControllerState, step  # noqa: E402
 from asfm.daemon.cpu_latency import CpuLatencyRequest  # noqa: E402
 from asfm.daemon.model.params import ControllerParams  # noqa: E402
 from asfm.daemon.model.predictor import load_predictor  # noqa: E402
 from asfm.daemon.tracker import Tracker  # noqa: E402
 from asfm.schemas import MocapFrame, decode, encode  # noqa: E402
-
-# the deployed pre-warm lead (deploy/asfm.toml, control.prewarm_lead_s)
-PREWARM_LEAD_S = load_config(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "deploy",
-                                          "asfm.toml")).control.prewarm_lead_s
 
 
 def main() -> None:
@@ -49,7 +42,7 @@ def main() -> None:
     pred, params = load_predictor(), ControllerParams()
     crowd = Crowd()
     frames = []
-    n_frames = 2000 + 16 * a.calls + 10  # every ingest below takes a new frame (2 pieces x 7 columns)
+    n_frames = 2000 + 10 * a.calls + 10  # every ingest below takes a new frame
     for i in range(1, n_frames):
         crowd.step(1 / 240)
         hx, hy = crowd.human()
@@ -81,39 +74,27 @@ def main() -> None:
         ("frame -> step, in a row", whole),
     ]
 
-    def prewarm():  # what the daemon's pre-warm runs (control.prewarm_lead_s): pure, discarded
-        decode(MocapFrame, frames[-1])
-        sc = tr.scene(now)
-        step(sc, state, params, pred)
-
-    def median_us(fn, gap_s: float, warm: bool = False) -> float:
+    def median_us(fn, gap_s: float) -> float:
         ts = []
         for _ in range(a.calls):
-            if warm:  # the pre-warm PREWARM_LEAD_S before the call, as in the daemon
-                time.sleep(gap_s - PREWARM_LEAD_S)
-                t = time.perf_counter()
-                prewarm()
-                time.sleep(max(PREWARM_LEAD_S - (time.perf_counter() - t), 0.0))
-            elif gap_s:
+            if gap_s:
                 time.sleep(gap_s)
             t = time.perf_counter()
             fn()
             ts.append(time.perf_counter() - t)
         return float(np.median(ts) * 1e6)
 
-    cols = [("hot", 0.0, False, False), ("4 ms idle", 0.004, False, False),
-            ("20 ms idle", 0.02, False, False), ("20 ms warmed", 0.02, False, True),
-            ("4 ms QoS", 0.004, True, False),
-            ("20 ms QoS", 0.02, True, False), ("20 ms QoS warm", 0.02, True, True)]
+    cols = [("hot", 0.0, False), ("4 ms idle", 0.004, False), ("20 ms idle", 0.02, False),
+            ("4 ms, PM QoS", 0.004, True), ("20 ms, PM QoS", 0.02, True)]
     qos = CpuLatencyRequest(0)
     print(f"{'µs, median':26}" + "".join(f"{c[0]:>15}" for c in cols))
     for name, fn in pieces:
         row = []
-        for _, gap, with_qos, warm in cols:
+        for _, gap, with_qos in cols:
             if with_qos and not qos.open():
                 row.append(float("nan"))
                 continue
-            row.append(median_us(fn, gap, warm))
+            row.append(median_us(fn, gap))
             qos.close()
         print(f"{name:26}" + "".join(f"{v:15.0f}" for v in row))
     if qos.status.startswith("not held"):

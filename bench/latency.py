@@ -19,12 +19,9 @@ its true pose with the publisher through shared memory.
 
 With ``--pm-qos`` both measurements are repeated while a PM QoS request for 0 µs of CPU
 wake-up latency is held (what ``control.cpu_latency_us = 0`` in ``deploy/asfm.toml`` makes
-the deployed daemon do; the request is system-wide, so the bare hop gets it too); the daemon
-then also runs with the deployed pre-warm (``control.prewarm_lead_s``), unless
-``--prewarm-lead-s`` says otherwise.
+the deployed daemon do; the request is system-wide, so the bare hop gets it too).
 
-Run: python bench/latency.py [--seconds 20] [--json out.json] [--pm-qos] [--prewarm-lead-s S]
-     python bench/latency.py --compare-prewarm 4 [--seconds 10] [--pm-qos]   (pre-warm on/off, alternating)
+Run: python bench/latency.py [--seconds 20] [--json out.json] [--pm-qos]
 """
 
 from __future__ import annotations
@@ -273,11 +270,11 @@ def vehicle_main(url: str, pose, stop) -> None:
             time.sleep(0.002)
 
 
-def measure_daemon(seconds: float, cpu_latency_us: int = -1, prewarm_lead_s: float | None = None) -> dict:
+def measure_daemon(seconds: float, cpu_latency_us: int = -1) -> dict:
     import zenoh
 
     from asfm.drivers.zenoh_io import make_config
-    from asfm.schemas import ControlRequest, DaemonStatus, Keys, Telemetry, decode, encode
+    from asfm.schemas import ControlRequest, Keys, Telemetry, decode, encode
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     dport = free_port(socket.SOCK_DGRAM)
@@ -285,8 +282,7 @@ def measure_daemon(seconds: float, cpu_latency_us: int = -1, prewarm_lead_s: flo
     tap.start()
     daemon = subprocess.Popen([sys.executable, "-m", "asfm.cli", "run", "--zenoh-endpoint", ep,
                                "--mavlink-url", f"udpin:127.0.0.1:{dport}", "--log-level", "WARNING",
-                               "--cpu-latency-us", str(cpu_latency_us)]
-                              + ([] if prewarm_lead_s is None else ["--prewarm-lead-s", str(prewarm_lead_s)]))
+                               "--cpu-latency-us", str(cpu_latency_us)])
     keys = Keys()
     tel: list[Telemetry] = []
     try:
@@ -320,10 +316,6 @@ def measure_daemon(seconds: float, cpu_latency_us: int = -1, prewarm_lead_s: flo
                 time.sleep(seconds)
                 c1, w1 = cpu_seconds(daemon.pid), time.monotonic()
                 window_tel, window_sp = tel[n0:], tap.setpoints[sp0:]
-                counters = {}
-                for r in s.get(keys.status, timeout=3.0):
-                    if r.ok:
-                        counters = decode(DaemonStatus, r.ok.payload.to_bytes()).counters
                 pub.stop.set()
                 pub.join()
         finally:
@@ -350,51 +342,8 @@ def measure_daemon(seconds: float, cpu_latency_us: int = -1, prewarm_lead_s: flo
     out["matched"] = len(lat)
     out["setpoints_in_window"] = len(window_sp)
     out["daemon_cpu_pct"] = 100.0 * (c1 - c0) / (w1 - w0)
-    out["prewarms"] = counters.get("prewarms")  # the daemon's own count, from its status
     out["daemon_reported_p50_ms"] = float(np.percentile(inside, 50)) if inside else None
     return out
-
-
-def deployed_control():
-    """The [control] section of deploy/asfm.toml (PM QoS request, pre-warm lead)."""
-    from asfm.daemon.config import load_config
-
-    here = os.path.dirname(os.path.abspath(__file__))
-    return load_config(os.path.join(here, "..", "deploy", "asfm.toml")).control
-
-
-def compare_prewarm(rounds: int, seconds: float, json_path: str | None, pm_qos: bool) -> None:
-    """Pre-warm on (the shipped ``control.prewarm_lead_s``) vs off, alternating so that both arms
-    see the same (shared, drifting) machine: each round runs the bare hop, then the daemon in both
-    arms, the order flipped every round. Reports each run and the per-arm medians."""
-    from asfm.daemon.cpu_latency import CpuLatencyRequest
-
-    lead = deployed_control().prewarm_lead_s
-    with CpuLatencyRequest(0 if pm_qos else -1) as req:
-        us = 0 if req.status.startswith("held") else -1
-        print(f"PM QoS: {req.status}; pre-warm lead {lead * 1e3:.1f} ms vs off; "
-              f"{rounds} rounds of {seconds:g} s")
-        runs: list[dict] = []
-        for i in range(rounds):
-            hop = measure_hop(min(seconds, 10.0))
-            arms = [("on", lead), ("off", 0.0)]
-            for arm, s in arms if i % 2 == 0 else arms[::-1]:
-                e2e = measure_daemon(seconds, us, s)
-                runs.append({"round": i, "arm": arm, "hop": hop, "daemon": e2e})
-                print(f"round {i} pre-warm {arm:3}: hop p50 {hop['p50_ms']:.3f} p99 {hop['p99_ms']:.3f} | "
-                      f"daemon p50 {e2e['p50_ms']:.3f} p99 {e2e['p99_ms']:.3f} max {e2e['max_ms']:.3f} ms, "
-                      f"CPU {e2e['daemon_cpu_pct']:.0f}%")
-    summary = {}
-    for arm in ("on", "off"):
-        rs = [r["daemon"] for r in runs if r["arm"] == arm]
-        summary[arm] = {k: float(np.median([r[k] for r in rs]))
-                        for k in ("p50_ms", "p99_ms", "daemon_cpu_pct")}
-        print(f"pre-warm {arm:3}, median of {len(rs)} runs: p50 {summary[arm]['p50_ms']:.3f} ms, "
-              f"p99 {summary[arm]['p99_ms']:.3f} ms, CPU {summary[arm]['daemon_cpu_pct']:.0f}%")
-    if json_path:
-        with open(json_path, "w") as f:
-            json.dump({"pm_qos": us == 0, "prewarm_lead_s": lead, "runs": runs, "summary": summary},
-                      f, indent=2)
 
 
 def main() -> None:
@@ -402,23 +351,15 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--json", default=None)
     ap.add_argument("--pm-qos", action="store_true", help="repeat both with a 0 µs PM QoS request held")
-    ap.add_argument("--prewarm-lead-s", type=float, default=None,
-                    help="override the daemon's control.prewarm_lead_s (0: no pre-warm)")
-    ap.add_argument("--compare-prewarm", type=int, default=0, metavar="ROUNDS",
-                    help="A/B instead: ROUNDS alternating daemon runs with the shipped pre-warm and "
-                         "without (each --seconds long); with --pm-qos, all while the request is held")
     ap.add_argument("--hop-echo", nargs=2, metavar=("ENDPOINT", "UDP_PORT"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.hop_echo:
         hop_echo_main(a.hop_echo[0], int(a.hop_echo[1]))
         return
-    if a.compare_prewarm:
-        compare_prewarm(a.compare_prewarm, a.seconds, a.json, a.pm_qos)
-        return
     runs = [("", -1)]
     if a.pm_qos:
         runs.append((" (PM QoS 0 µs)", 0))
-    res = {"rate_hz": RATE_HZ, "pedestrians": N_PED, "obstacles": N_OBST, "prewarm_lead_s": a.prewarm_lead_s,
+    res = {"rate_hz": RATE_HZ, "pedestrians": N_PED, "obstacles": N_OBST,
            "target": "end-to-end p99 <= 1 ms and <= 10x the bare hop"}
     print(f"{'':28}{'n':>7}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}")
     for label, us in runs:
@@ -429,11 +370,7 @@ def main() -> None:
                 print(f"PM QoS run skipped: {req.status}")
                 continue
             hop = measure_hop(min(a.seconds, 10.0))
-            # the PM QoS run flies the deployed [control] settings: the request and the pre-warm
-            lead = a.prewarm_lead_s
-            if us >= 0 and lead is None:
-                lead = deployed_control().prewarm_lead_s
-            e2e = measure_daemon(a.seconds, us, lead)
+            e2e = measure_daemon(a.seconds, us)
         key = "pm_qos" if us >= 0 else "default"
         res[key] = {"bare_hop": hop, "daemon": e2e, "ratio_p50": e2e["p50_ms"] / hop["p50_ms"],
                     "ratio_p99": e2e["p99_ms"] / hop["p99_ms"]}

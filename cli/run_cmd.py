@@ -12,8 +12,6 @@ def register(sub) -> None:
     p.add_argument("--mavlink-url", default=None, metavar="URL", help="override mavlink.url")
     p.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
                    help="override control.cpu_latency_us (PM QoS request; -1 none)")
-    p.add_argument("--prewarm-lead-s", type=float, default=None, metavar="S",
-                   help="override control.prewarm_lead_s (0 turns the pre-warm off)")
     p.add_argument("--log-level", default="INFO")
     p.set_defaults(func=_run)
 
@@ -33,8 +31,6 @@ def _run(args) -> int:
         over.setdefault("mavlink", {})["url"] = args.mavlink_url
     if args.cpu_latency_us is not None:
         over.setdefault("control", {})["cpu_latency_us"] = args.cpu_latency_us
-    if args.prewarm_lead_s is not None:
-        over.setdefault("control", {})["prewarm_lead_s"] = args.prewarm_lead_s
     try:
         cfg = load_config(args.config, over)
     except ConfigError as exc:

@@ -57,11 +57,6 @@ class ControlSection:
     # ≥ 0: hold a PM QoS request for at most this CPU wake-up latency [µs] while running
     # (asfm.daemon.cpu_latency; the deployed config asks for 0); -1: leave the CPUs alone.
     cpu_latency_us: int = -1
-    # > 0: this long before the frame that will fire the next tick is due, run the frame →
-    # setpoint path once on the latest data and discard the result, so the real tick finds its
-    # code and data in the CPU's caches; 0: off. It pays only while the CPUs are kept from
-    # halting (cpu_latency_us = 0), so the deployed config turns both on (bench/RESULTS.md).
-    prewarm_lead_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -170,9 +165,6 @@ def _check_ranges(obj: Any, prefix: str) -> None:
     if isinstance(obj, ControlSection) and obj.cpu_latency_us < -1:
         v = obj.cpu_latency_us
         raise ConfigError(f"{prefix}.cpu_latency_us: must be ≥ 0, or -1 for no request, got {v}")
-    if isinstance(obj, ControlSection) and obj.prewarm_lead_s >= 1.0 / obj.rate_hz:
-        raise ConfigError(f"{prefix}.prewarm_lead_s: must be shorter than one tick "
-                          f"(1/rate_hz = {1.0 / obj.rate_hz:g} s), got {obj.prewarm_lead_s}")
     if isinstance(obj, DaemonConfig):
         from asfm.schemas.keys import Keys
 

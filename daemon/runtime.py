@@ -14,20 +14,12 @@ one it used and runs the moment that frame is ingested, so a setpoint is compute
 that is fresh by construction (frame → setpoint latency is processing time, not up to one
 tick); with no fresh frame it runs at the end of the grace period on the latest data, so the
 setpoint stream never stalls.
-
-Pre-warm (``control.prewarm_lead_s``): mocap frames arrive on a steady grid, so the daemon knows
-when the frame that will fire the next tick is due. That long before it, the loop runs the
-tick's path once on the latest data — decode, facts, scene, controller step, MAVLink packing —
-and discards every result (no state is touched, nothing is sent). A machine that idles between
-ticks otherwise meets that frame with the path's code and data gone from its caches, and runs
-it up to twice as slowly (bench/RESULTS.md).
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
-import math
 import signal
 import sys
 import time
@@ -102,7 +94,7 @@ class Daemon:
         self.cpu_latency = CpuLatencyRequest(cfg.control.cpu_latency_us)
         self.counters: dict[str, int] = {
             "ticks": 0, "overruns": 0, "setpoints": 0, "telemetry": 0, "bad_queries": 0,
-            "vision_sent": 0, "send_errors": 0, "prewarms": 0, "prewarms_skipped": 0,
+            "vision_sent": 0, "send_errors": 0,
         }
         self._ctrl: ControllerState | None = None
         self._period_s = 1.0 / cfg.control.rate_hz
@@ -110,12 +102,6 @@ class Daemon:
         self._armed = False
         self._fallback: asyncio.TimerHandle | None = None
         self._last_tick_seq = -1
-        self._frame_last_s: float | None = None  # monotonic arrival of the newest frame
-        self._frame_period_s: float | None = None  # mean frame inter-arrival time
-        self._frame_grid_s: float | None = None  # the earliest arrival time of the newest frame
-        self._handoff: BatchHandoff | None = None
-        self._last_frame_bytes: bytes | None = None
-        self._prewarm_handle: asyncio.TimerHandle | None = None
         self._tick_times: deque[float] = deque(maxlen=64)
         self._sent_times: deque[float] = deque(maxlen=256)
         self._stream_in_takeoff = False
@@ -148,7 +134,7 @@ class Daemon:
             self._pub_tel = session.declare_publisher(self.keys.telemetry)
             self._pub_veh = session.declare_publisher(self.keys.vehicle)
             self._pub_evt = session.declare_publisher(self.keys.events)
-            handoff = self._handoff = BatchHandoff(loop, self._on_frames)
+            handoff = BatchHandoff(loop, self._on_frames)
             self._sub = session.declare_subscriber(
                 self.keys.mocap, lambda s: handoff.push((time.monotonic(), s.payload.to_bytes()))
             )
@@ -202,7 +188,6 @@ class Daemon:
         newest = None
         newest_recv_s = items[-1][0]
         for recv_s, data in items:
-            self._note_arrival(recv_s)
             try:
                 frame = decode(MocapFrame, data)
             except SchemaError as exc:
@@ -215,24 +200,7 @@ class Daemon:
         if self._armed and self.tracker.last_seq != self._last_tick_seq:
             self._fire()  # the tick first: it is what the frame's latency is measured to
         if newest is not None:
-            self._last_frame_bytes = items[-1][1]
             self._forward_vision(newest, newest_recv_s)
-
-    def _note_arrival(self, recv_s: float) -> None:
-        last, self._frame_last_s = self._frame_last_s, recv_s
-        p = self._frame_period_s
-        if last is not None and 1e-4 < recv_s - last < 0.1:  # not one burst, not an outage
-            gap = recv_s - last
-            p = self._frame_period_s = gap if p is None else p + 0.05 * (gap - p)
-        # Transport delay only ever adds to a frame's arrival: track the grid of the earliest
-        # arrivals (an early frame moves it at once, a late one only slowly), so that a pre-warm
-        # timed from it is rarely still running when the frame comes.
-        grid = self._frame_grid_s
-        if p is None or grid is None or not 0.0 <= recv_s - grid < 3.0 * p:
-            self._frame_grid_s = recv_s
-            return
-        expected = grid + max(round((recv_s - grid) / p), 1) * p
-        self._frame_grid_s = recv_s if recv_s < expected else expected + 0.02 * (recv_s - expected)
 
     def _forward_vision(self, frame: MocapFrame, now_s: float) -> None:
         """The drone's mocap pose to the autopilot's estimator (the driver limits the rate)."""
@@ -280,9 +248,6 @@ class Daemon:
         if self._fallback is not None:
             self._fallback.cancel()
             self._fallback = None
-        if self._prewarm_handle is not None:
-            self._prewarm_handle.cancel()
-            self._prewarm_handle = None
         try:
             self._tick()
         except Exception:  # a tick must never take the daemon down
@@ -296,45 +261,6 @@ class Daemon:
             self.counters["overruns"] += missed
             self._next_deadline += missed * self._period_s
         self._loop.call_at(self._next_deadline, self._arm)
-        self._schedule_prewarm()
-
-    # ================================================================ pre-warm
-    # On a machine that idles between ticks the frame → setpoint path runs 2-3x slower than back
-    # to back: its code and data have left the CPU's caches (bench/RESULTS.md). Running it once,
-    # results discarded, just before the frame that fires the tick is due brings them back.
-    def _schedule_prewarm(self) -> None:
-        lead = self.cfg.control.prewarm_lead_s
-        grid, period = self._frame_grid_s, self._frame_period_s
-        if lead <= 0 or grid is None or period is None or self._ctrl is None:
-            return
-        # Frames arrive on a steady grid: the first one due after the deadline fires the tick.
-        due = grid + max(math.ceil((self._next_deadline - grid) / period), 1) * period
-        if due - lead > self._loop.time():
-            self._prewarm_handle = self._loop.call_at(due - lead, self._prewarm)
-
-    def _prewarm(self) -> None:
-        """The tick's path on the latest data (decode, facts, scene, step, MAVLink packing) with
-        every result discarded and no state touched."""
-        self._prewarm_handle = None
-        ctrl, handoff = self._ctrl, self._handoff
-        if ctrl is None or self.supervisor.state != "FOLLOW":
-            return
-        try:
-            # a frame already waiting must not wait longer for a warm-up
-            if handoff is not None and handoff.pending:
-                self.counters["prewarms_skipped"] += 1
-                return
-            now = time.monotonic()
-            if self._last_frame_bytes is not None:
-                decode(MocapFrame, self._last_frame_bytes)
-            self._facts(now)
-            scene = self.tracker.scene(now)
-            if scene is not None and not (handoff is not None and handoff.pending):
-                step(scene, ctrl, self.cfg.model, self.predictor)
-                self.vehicle.prewarm_setpoint()
-            self.counters["prewarms"] += 1
-        except Exception:  # only ever a warm-up: the tick will meet (and report) any real error
-            log.debug("pre-warm failed", exc_info=True)
 
     def _facts(self, now: float, vs=None) -> Facts:
         vs = vs or self.vehicle.flags()

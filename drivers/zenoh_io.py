@@ -98,11 +98,6 @@ class BatchHandoff:
         except RuntimeError:  # loop closed during shutdown
             pass
 
-    @property
-    def pending(self) -> bool:
-        """Items are waiting for the loop (a hint for the loop's own thread: no lock taken)."""
-        return bool(self._items)
-
     def _run(self) -> None:
         with self._lock:
             items, self._items = self._items, []

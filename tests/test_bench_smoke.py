@@ -31,16 +31,3 @@ def test_tick_bench_reports_every_piece():
         row = next(line for line in lines if line.startswith(piece))
         hot = float(row[26:].split()[0])
         assert hot > 0
-
-
-def test_latency_bench_prewarm_comparison_runs_both_arms(tmp_path):
-    out = tmp_path / "ab.json"
-    subprocess.run([sys.executable, str(BENCH / "latency.py"), "--compare-prewarm", "1", "--seconds", "2",
-                    "--json", str(out)], check=True, timeout=180, capture_output=True)
-    r = json.loads(out.read_text())
-    assert sorted(run["arm"] for run in r["runs"]) == ["off", "on"] and r["prewarm_lead_s"] > 0
-    for run in r["runs"]:
-        assert run["daemon"]["matched"] >= 50
-    prewarms = {run["arm"]: run["daemon"]["prewarms"] for run in r["runs"]}
-    assert prewarms["on"] >= 50 and prewarms["off"] == 0, prewarms  # the arms are what they say
-    assert set(r["summary"]) == {"on", "off"}

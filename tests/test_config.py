@@ -26,8 +26,6 @@ def test_shipped_example_config_loads_and_sets_the_tick():
         ({"supervisor": {"auto_takeoff": "yes"}}, "supervisor.auto_takeoff: expected true or false"),
         ({"site": "my site"}, "site 'my site' must be one key chunk"),
         ({"mavlink": {"command_retries": 1.5}}, "mavlink.command_retries: expected an integer"),
-        ({"control": {"prewarm_lead_s": -0.001}}, "control.prewarm_lead_s: must be ≥ 0"),
-        ({"control": {"prewarm_lead_s": 0.03}}, "control.prewarm_lead_s: must be shorter than one tick"),
     ],
 )
 def test_bad_values_name_the_key(override, message):

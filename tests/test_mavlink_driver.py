@@ -337,29 +337,6 @@ def test_send_velocity_rejects_two_yaw_channels_and_bad_numbers():
     run(body())
 
 
-def test_prewarm_setpoint_packs_but_sends_nothing():
-    async def body():
-        async with pair("px4") as (sim, v):
-            link = v._link
-            with link._send_lock:  # the GCS heartbeat thread cannot send meanwhile
-                seq, tx = link.mav.seq, link.counters["tx_messages"]
-                assert v.prewarm_setpoint() is True
-                assert (link.mav.seq, link.counters["tx_messages"]) == (seq, tx)
-            await asyncio.sleep(0.2)
-            assert sim.counters["setpoints"] == 0 and v.counters["setpoints_sent"] == 0
-            # the real thing still goes out, with the sequence number the prewarm left alone
-            assert v.send_velocity((0.5, 0.0, 0.0), yaw_rad=0.0) is not None
-            await wait_until(lambda: sim.counters["setpoints"] == 1, "the setpoint at the vehicle")
-
-    run(body())
-
-
-def test_prewarm_setpoint_before_connecting_is_a_no_op():
-    v = Vehicle("udpin:127.0.0.1:0")
-    assert v.prewarm_setpoint() is False
-    assert v.counters["setpoints_sent"] == 0
-
-
 @pytest.mark.parametrize("autopilot", AUTOPILOTS)
 def test_takeoff_refused_while_disarmed_reports_result(autopilot):
     async def body():

@@ -496,7 +496,7 @@ def test_systemd_notify_tick_rate_and_a_stalled_loop(monkeypatch):
 
 def test_operator_flight_and_losing_the_human():
     async def scenario():
-        async with Rig(control={"prewarm_lead_s": 0.0015}) as rig:  # as deploy/asfm.toml
+        async with Rig() as rig:
             sim = rig.sim
             r = await rig.control("takeoff")
             assert r.ok and r.state == "TAKEOFF", r.message
@@ -513,17 +513,6 @@ def test_operator_flight_and_losing_the_human():
             following = [t for t in rig.since(time.monotonic() - 0.8) if t.state == "FOLLOW"]
             assert following and all(t.setpoint is not None and t.forces is not None for t in following)
             assert following[-1].setpoint_rate_hz >= 20
-            # The path is pre-warmed before most ticks, and a pre-warm changes nothing.
-            st0 = await rig.status()
-            await rig.settle(1.0)
-            st1 = await rig.status()
-            assert st1.counters["prewarms"] - st0.counters["prewarms"] >= 20, (st0.counters, st1.counters)
-            d = rig.daemon
-            seen = (d._ctrl, d.supervisor.state, d.tracker.last_seq, d.tracker.counters.as_dict(),
-                    d.vehicle.counters["setpoints_sent"], d.counters["setpoints"])
-            d._prewarm()
-            assert (d._ctrl, d.supervisor.state, d.tracker.last_seq, d.tracker.counters.as_dict(),
-                    d.vehicle.counters["setpoints_sent"], d.counters["setpoints"]) == seen
 
             # The human disappears: HOLD with zero velocity, then LANDING.
             rig.feed.human = None
@@ -588,7 +577,6 @@ def test_link_loss_pilot_takeover_and_low_battery():
             assert sim.counters["setpoints"] == received0, "setpoints sent while in FAILSAFE"
             st = await rig.status()
             assert st.state == "FAILSAFE" and st.vehicle_connected
-            assert st.counters["prewarms"] == 0  # off unless configured
             r = await rig.control("resume")
             assert r.ok and r.state == "HOLD", r.message
             await rig.wait_state("FOLLOW", 8.0)

@@ -379,18 +379,8 @@ class Vehicle:
         if self._link.target_system is None or self._link._conn is None:
             self._counters["setpoints_dropped_not_connected"] += 1
             return None
-        msg = self._setpoint_msg(e, n, u, mask, yaw, yaw_rate)
-        t = self._link.send(msg)
-        if t is None:
-            self._counters["setpoint_send_errors"] += 1
-            return None
-        self._counters["setpoints_sent"] += 1
-        self.last_setpoint_handoff_s = t
-        return t
-
-    def _setpoint_msg(self, e: float, n: float, u: float, mask: int, yaw: float, yaw_rate: float):
         vn, ve, vd = (float(c) for c in frames.enu_to_ned((e, n, u)))
-        return self._link.mav.set_position_target_local_ned_encode(
+        msg = self._link.mav.set_position_target_local_ned_encode(
             self._time_boot_ms(),
             self._link.target_system,
             self._link.target_component,
@@ -401,22 +391,13 @@ class Vehicle:
             0.0, 0.0, 0.0,
             yaw, yaw_rate,
         )  # fmt: skip
-
-    def prewarm_setpoint(self) -> bool:
-        """Build and pack a zero velocity setpoint without sending it (True if packed).
-
-        Runs the code of :meth:`send_velocity` up to the socket so that the next real setpoint
-        finds it in the CPU's caches (``control.prewarm_lead_s``). Nothing is written and the
-        link's sequence number does not move; skipped when the link signs its packets (packing
-        would advance the signing timestamp).
-        """
-        link = self._link
-        if link.target_system is None or link._conn is None or link.mav.signing.sign_outgoing:
-            return False
-        _finite3((0.0, 0.0, 0.0), "velocity_enu")
-        yaw = float(frames.yaw_enu_to_ned(0.0))
-        self._setpoint_msg(0.0, 0.0, 0.0, TYPE_MASK_VELOCITY_YAW, yaw, 0.0).pack(link.mav)
-        return True
+        t = self._link.send(msg)
+        if t is None:
+            self._counters["setpoint_send_errors"] += 1
+            return None
+        self._counters["setpoints_sent"] += 1
+        self.last_setpoint_handoff_s = t
+        return t
 
     def send_vision_pose(
         self,
