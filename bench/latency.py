@@ -270,7 +270,9 @@ def vehicle_main(url: str, pose, stop) -> None:
             time.sleep(0.002)
 
 
-def measure_daemon(seconds: float, cpu_latency_us: int = -1) -> dict:
+def measure_daemon(seconds: float, cpu_latency_us: int = -1, daemon_cmd: list[str] | None = None) -> dict:
+    """The daemon's end-to-end latency; ``daemon_cmd`` replaces ``python -m asfm.cli`` (the
+    instrumented daemon of bench/latency_breakdown.py)."""
     import zenoh
 
     from asfm.drivers.zenoh_io import make_config
@@ -280,9 +282,9 @@ def measure_daemon(seconds: float, cpu_latency_us: int = -1) -> dict:
     dport = free_port(socket.SOCK_DGRAM)
     tap = Tap(dport)
     tap.start()
-    daemon = subprocess.Popen([sys.executable, "-m", "asfm.cli", "run", "--zenoh-endpoint", ep,
-                               "--mavlink-url", f"udpin:127.0.0.1:{dport}", "--log-level", "WARNING",
-                               "--cpu-latency-us", str(cpu_latency_us)])
+    daemon = subprocess.Popen((daemon_cmd or [sys.executable, "-m", "asfm.cli"])
+                              + ["run", "--zenoh-endpoint", ep, "--mavlink-url", f"udpin:127.0.0.1:{dport}",
+                                 "--log-level", "WARNING", "--cpu-latency-us", str(cpu_latency_us)])
     keys = Keys()
     tel: list[Telemetry] = []
     try:

@@ -31,3 +31,21 @@ def test_tick_bench_reports_every_piece():
         row = next(line for line in lines if line.startswith(piece))
         hot = float(row[26:].split()[0])
         assert hot > 0
+
+
+def test_latency_breakdown_times_every_piece_of_the_live_daemon():
+    res = subprocess.run([sys.executable, str(BENCH / "latency_breakdown.py"), "--seconds", "2"],
+                         check=True, timeout=120, capture_output=True, text=True)
+    lines = res.stdout.splitlines()
+    assert int(lines[0].split(";")[1].split()[0]) >= 50  # ticks recorded (50 Hz, 2 s + settling)
+    pieces = {}
+    for line in lines[2:]:
+        label, nums = line[:28].strip(), [float(x) for x in line[28:].split()]
+        pieces[label] = nums
+    assert set(pieces) == {"Zenoh callback -> loop", "decode + tracker ingest", "facts, supervisor, scene",
+                           "controller step", "step -> send", "send_velocity", "callback -> sent, in all"}
+    step_wall, step_cpu = pieces["controller step"][0], pieces["controller step"][3]
+    assert 0 < step_cpu <= step_wall * 1.05  # CPU time cannot exceed wall time (timer granularity aside)
+    # the pieces are consecutive segments of the whole: their medians add up to about its median
+    parts = sum(pieces[k][0] for k in pieces if k != "callback -> sent, in all")
+    assert 0.6 * parts <= pieces["callback -> sent, in all"][0] <= 1.4 * parts
