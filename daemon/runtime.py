@@ -100,6 +100,7 @@ class Daemon:
         self._period_s = 1.0 / cfg.control.rate_hz
         self._next_deadline = 0.0
         self._armed = False
+        self._stopped = False
         self._fallback: asyncio.TimerHandle | None = None
         self._last_tick_seq = -1
         self._tick_times: deque[float] = deque(maxlen=64)
@@ -233,7 +234,7 @@ class Daemon:
 
     # ================================================================ ticks
     def _arm(self) -> None:
-        if getattr(self, "_stopped", False):
+        if self._stopped:
             return
         self._armed = True
         # Wait for a frame newer than the deadline (it fires the tick the moment it is ingested);
@@ -242,7 +243,7 @@ class Daemon:
         self._fallback = self._loop.call_later(self.cfg.control.frame_grace_s, self._fire)
 
     def _fire(self) -> None:
-        if not self._armed:
+        if not self._armed or self._stopped:  # stopping: the session and the link are closing
             return
         self._armed = False
         if self._fallback is not None:

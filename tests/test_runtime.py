@@ -12,6 +12,7 @@ The simulated vehicle gets its position estimate from the vision poses the daemo
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import os
 import socket
@@ -607,3 +608,27 @@ def test_link_loss_pilot_takeover_and_low_battery():
 
     run(scenario())
 
+
+
+def test_stopping_in_flight_with_frames_still_coming_is_clean(caplog):
+    """SIGTERM while following, the mocap feed still running: the daemon exits 0 and logs no
+    error (no tick may run against a closing session or vehicle link)."""
+    async def scenario():
+        async with Rig() as rig:
+            await rig.take_off()
+            await rig.settle(0.5)
+            # stop while a tick is armed, waiting for its frame: the frame still comes
+            await rig.wait(lambda: rig.daemon._armed, 1.0, "a tick armed")
+            with caplog.at_level(logging.WARNING, logger="asfm"):
+                caplog.clear()
+                t_stop = time.monotonic()
+                rig.daemon.stop()
+                assert await asyncio.wait_for(rig.task, 10.0) == 0
+            errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+            assert not errors, [r.getMessage() for r in errors]
+            # the armed tick did not run once stopping began (the daemon's clock is this one)
+            with rig.lock:
+                late = [t.stamp_s - t_stop for _, t in rig.telemetry if t.stamp_s > t_stop + 0.001]
+            assert not late, f"ticks {late} s after the stop"
+
+    run(scenario())
