@@ -3,13 +3,14 @@
     python bench/latency_breakdown.py [--seconds 15] [--pm-qos]
 
 Runs the end-to-end measurement of ``bench/latency.py`` (same payload, same simulated PX4, same
-UDP tap) with the daemon started through this file, which wraps four of its methods with
-timers before handing over to ``asfm run``: the Zenoh callback's stamp of a frame batch, the
-loop's hand-off (``Daemon._on_frames``), the tick (``Daemon._tick``), the controller step and
-``Vehicle.send_velocity``. Each wrapper reads ``time.perf_counter()`` (wall) and
-``time.thread_time()`` (this thread's CPU): a piece whose wall time exceeds its CPU time waited
-(for the GIL, or for the kernel to run it). At exit the daemon writes one record per tick; the
-first third (settling) is dropped. Prints p50/p90/p99 per piece.
+UDP tap) with the daemon started through this file, which wraps four of its functions with
+timers before handing over to ``asfm run``: the loop's hand-off of a frame batch
+(``Daemon._on_frames``, which also brings the Zenoh callback's arrival stamp), the tick
+(``Daemon._tick``), the controller step and ``Vehicle.send_velocity``. Each wrapper reads
+``time.perf_counter()`` (wall) and ``time.thread_time()`` (this thread's CPU): a piece whose
+wall time exceeds its CPU time waited (for the GIL, or for the kernel to run it). At exit the
+daemon writes one record per tick; the first third (settling) is dropped. Prints p50/p90/p99
+per piece.
 
 The wrappers add a few µs per tick; the end-to-end figures printed first are therefore not the
 benchmark's (that is ``bench/latency.py``), only the pieces are the point.

@@ -609,7 +609,6 @@ def test_link_loss_pilot_takeover_and_low_battery():
     run(scenario())
 
 
-
 def test_stopping_in_flight_with_frames_still_coming_is_clean(caplog):
     """SIGTERM while following, the mocap feed still running: the daemon exits 0 and logs no
     error (no tick may run against a closing session or vehicle link)."""
