@@ -6,7 +6,8 @@ batch dimensions ``...`` (none for the daemon, ``(E,)`` for the sweep).
 
 One tick, in order (shared/DESIGN.md):
   predictor → companion point now and predicted → ASFM forces + height force
-  → low-pass → approach envelope near people → velocity limits (speed, accel, jerk)
+  → low-pass → approach envelope near people (giving way sideways) → velocity limits
+  (speed, accel, jerk)
   → separation floor → geofence clamp.
 
 The velocity v in the force laws is the step's own last command (the model's velocity, as in
@@ -24,7 +25,7 @@ import numpy as np
 
 from .model import forces as fm
 from .model.companion import companion_point, update_heading
-from .model.guards import approach_limit, geofence_clamp, nearest_of, separation_floor
+from .model.guards import approach_limit, geofence_clamp, give_way_sides, nearest_of, separation_floor
 from .model.params import ControllerParams
 from .model.shaping import ShapingState, limit_velocity, lowpass
 
@@ -183,7 +184,14 @@ def step(
     people_vel = None
     if scene.people_vel is not None:
         people_vel = np.concatenate([scene.human_vel[..., None, :], scene.people_vel], axis=-2)
-    target, braking = approach_limit(raw, n_people, d_people, people_mask, params.guards, people_vel)
+    g = params.guards
+    aside = None
+    if g.give_way_gain > 0.0:
+        rel = raw[..., None, :] if people_vel is None else raw[..., None, :] - people_vel
+        aside = give_way_sides(n_people, rel, r[..., :2] - scene.human_pos[..., :2],
+                               g.give_way_min_tangential_mps)
+        aside[..., 0, :] = 0.0  # the accompanied human: the companion goal places the drone
+    target, braking = approach_limit(raw, n_people, d_people, people_mask, g, people_vel, aside)
     v_shaped, a_shaped = limit_velocity(state.shaping, target, dt, sp)
 
     # Guards: safety beats smoothness.

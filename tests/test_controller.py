@@ -383,3 +383,50 @@ def test_batched_step_equals_single_steps():
         scene = batch_scene(drones, dvs, t)
     # the comparison went through the guards' branches too
     assert seen == {"floor_active", "fence_clamped", "fence_outside"}
+
+
+# ----------------------------------------------------------------------------------- give way
+def _head_on(give_way_gain: float, seconds: float = 10.0):
+    """The human walks north at 1.1 m/s with the drone 1.2 m to their left (west); a pedestrian
+    who does not swerve walks south at 1.2 m/s straight down the drone's line. Closed loop with
+    a first-order vehicle (τ 0.1 s). Returns companion errors, the drone's distance to the
+    pedestrian and where the drone was (x) when it passed them."""
+    base = ControllerParams()
+    p = dataclasses.replace(base, guards=dataclasses.replace(base.guards, give_way_gain=give_way_gain))
+    dt = p.dt_s
+    at, vel = _walker(1.1, heading=math.pi / 2)
+    ped0, ped_v = np.array([-1.2, 8.0, 0.0]), np.array([0.0, -1.2, 0.0])
+    drone, dv, t = np.array([-1.2, 0.0, 1.8]), np.zeros(3), 0.0
+
+    def scene():
+        s = _scene(drone, dv, at, vel(t), t, people=[ped0 + ped_v * t])
+        return dataclasses.replace(s, people_vel=ped_v[None, :].copy())
+
+    sc = scene()
+    state = ControllerState.initial(sc, p)
+    errs, seps, passed_x = [], [], None
+    for _ in range(int(round(seconds / dt))):
+        out, state = step(sc, state, p, ConstantVelocity())
+        dv = dv + (1 - math.exp(-dt / 0.1)) * (out.velocity - dv)
+        drone, t = drone + dv * dt, t + dt
+        sc = scene()
+        ped = ped0 + ped_v * t
+        errs.append(float(np.linalg.norm(drone - out.companion)))
+        seps.append(float(np.hypot(*(drone[:2] - ped[:2]))))
+        if passed_x is None and drone[1] > ped[1]:
+            passed_x = float(drone[0])
+    return np.array(errs), np.array(seps), passed_x
+
+
+def test_a_walker_heading_straight_at_the_drone_is_passed_not_followed_backwards():
+    errs, seps, passed_x = _head_on(1.0)
+    assert passed_x is not None and passed_x < -1.2 - 0.3  # round them, on the side away from the human
+    assert errs.max() < 1.5 and (errs > 1.0).sum() * 0.02 < 1.5
+    assert seps.min() >= 0.5 + 0.2  # clear of the floor
+    assert errs[-50:].max() < 0.3  # and back beside the human
+
+
+def test_without_giving_way_the_same_walker_herds_the_drone_back():
+    errs, seps, passed_x = _head_on(0.0)
+    assert errs.max() > 3.0 and (errs > 1.0).sum() * 0.02 > 3.0
+    assert seps.min() >= 0.5  # the envelope and the floor still keep it safe, only far behind

@@ -9,7 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from asfm.daemon.model.guards import approach_limit, geofence_clamp, nearest_person, separation_floor
+from asfm.daemon.model.guards import (
+    approach_limit, geofence_clamp, give_way_sides, nearest_person, separation_floor,
+)
 from asfm.daemon.model.params import GuardParams
 
 H_P = 1.8
@@ -212,3 +214,50 @@ def test_a_walker_closing_in_makes_the_drone_give_way():
     np.testing.assert_allclose(v, [-(1.3 - u_max), 0.1, 0.0], atol=1e-12)
     v, active = _approach([0.0, 0.1, 0.0], (1.2, 0.0))  # the same walker, velocity unknown
     assert not active and np.allclose(v, [0.0, 0.1, 0.0])
+
+
+# ----------------------------------------------------------------------------------- give way
+def test_give_way_side_follows_the_drones_motion_round_the_person():
+    n = np.array([[0.0, -1.0, 0.0]])  # the person is north of the drone
+    away = np.array([-1.2, 0.0])  # the accompanied human is 1.2 m east of the drone
+    # already drifting east (relative to the person) faster than the threshold: keep going east
+    t = give_way_sides(n, np.array([[0.3, 1.0, 0.0]]), away, 0.1)
+    np.testing.assert_allclose(t, [[1.0, 0.0, 0.0]])
+    t = give_way_sides(n, np.array([[-0.3, 1.0, 0.0]]), away, 0.1)
+    np.testing.assert_allclose(t, [[-1.0, 0.0, 0.0]])
+
+
+def test_give_way_head_on_steps_away_from_the_accompanied_human():
+    n = np.array([[0.0, -1.0, 0.0]])
+    rel = np.array([[0.05, 2.0, 0.0]])  # head-on: the tangential drift is mere noise
+    np.testing.assert_allclose(give_way_sides(n, rel, np.array([-1.2, 0.0]), 0.1), [[-1.0, 0.0, 0.0]])
+    np.testing.assert_allclose(give_way_sides(n, rel, np.array([1.2, 0.0]), 0.1), [[1.0, 0.0, 0.0]])
+
+
+def test_give_way_sides_are_horizontal_unit_vectors_across_the_line():
+    rng = np.random.default_rng(3)
+    n = rng.normal(size=(5, 7, 3))
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    t = give_way_sides(n, rng.normal(size=(5, 7, 3)), rng.normal(size=(5, 2)), 0.1)
+    np.testing.assert_allclose(np.linalg.norm(t, axis=-1), 1.0)
+    np.testing.assert_allclose(t[..., 2], 0.0)
+    np.testing.assert_allclose((t * n).sum(axis=-1), 0.0, atol=1e-12)
+
+
+def test_giving_way_turns_the_cut_closing_speed_sideways_and_keeps_the_braking_curve():
+    g = GuardParams(separation_floor_m=0.5, approach_buffer_m=0.2, approach_brake_mps2=1.5,
+                    give_way_gain=1.0)
+    u_max = math.sqrt(2 * 1.5 * (1.2 - 0.5 - 0.2))
+    aside = np.array([[0.0, -1.0, 0.0]])  # step south
+    drone, person = np.array([0.0, 0.0, 1.8]), np.array([[1.2, 0.0, 0.0]])
+    n = np.c_[(drone[None, :2] - person[:, :2]) / 1.2, np.zeros(1)]
+    walker = np.array([[-1.3, 0.0, 0.0]])
+    v, active = approach_limit(np.array([0.0, 0.0, 0.0]), n, np.array([1.2]), np.ones(1, bool), g,
+                               walker, aside)
+    excess = 1.3 - u_max
+    assert active
+    np.testing.assert_allclose(v, [-excess, -excess, 0.0], atol=1e-12)
+    assert -((v - walker[0]) @ n[0]) <= u_max + 1e-12  # still no faster at them than the curve
+    off = approach_limit(np.zeros(3), n, np.array([1.2]), np.ones(1, bool),
+                         GuardParams(give_way_gain=0.0), walker, aside)[0]
+    np.testing.assert_allclose(off, [-excess, 0.0, 0.0], atol=1e-12)

@@ -40,9 +40,32 @@ def nearest_of(n_hat: np.ndarray, dist: np.ndarray, mask: np.ndarray) -> tuple[n
     return d, n
 
 
+def give_way_sides(
+    n_hat: np.ndarray, rel_vel: np.ndarray, away_xy: np.ndarray, min_tangential_mps: float
+) -> np.ndarray:
+    """The side t̂_j on which the drone passes person j: the horizontal unit vector ⟂ n̂_j,
+    t̂_j = ±[−n̂_y, n̂_x, 0]/|n̂_xy|, signed
+
+    - by the drone's tangential motion relative to j, (v − v_j)·t̂, where that is at least
+      ``min_tangential_mps`` (it is already going round j on that side), else
+    - away from the accompanied human, t̂·(r − p_h) ≥ 0: met head-on, the drone does not
+      squeeze between a pedestrian and the person it accompanies.
+
+    The second rule settles the head-on case, where the braking envelope itself makes the
+    relative motion radial and its tangential sign mere noise. n̂ (..., P, 3), v − v_j
+    (..., P, 3), r − p_h (..., 2) → (..., P, 3)."""
+    t = np.zeros_like(n_hat)
+    t[..., 0], t[..., 1] = -n_hat[..., 1], n_hat[..., 0]
+    t /= np.maximum(np.hypot(t[..., 0], t[..., 1]), 1e-9)[..., None]
+    going = (t * rel_vel).sum(axis=-1)
+    side = (t[..., :2] * away_xy[..., None, :]).sum(axis=-1)
+    sign = np.where(np.abs(going) >= min_tangential_mps, np.sign(going), np.where(side >= 0.0, 1.0, -1.0))
+    return t * sign[..., None]
+
+
 def approach_limit(
     vel_cmd: np.ndarray, n_hat: np.ndarray, dist: np.ndarray, mask: np.ndarray, params: GuardParams,
-    people_vel: np.ndarray | None = None,
+    people_vel: np.ndarray | None = None, aside: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Limit the closing speed towards each person j to the braking curve
     u_j ≤ √(2·a_b·max(0, r_j − r_floor − buffer)) [m/s], u_j = −(v − v_j)·n̂_j, a_b
@@ -50,15 +73,22 @@ def approach_limit(
     the drone, the drone gives way before the hard floor has to act.
 
     Only the excess closing speed is removed (Σ_j max(0, u_j − u_max,j)·n̂_j is added back), so
-    motion round a person is untouched. vel (..., 3), n̂ (..., P, 3), r (..., P), mask (..., P),
-    people_vel (..., P, 3) or None → (command (..., 3), active (...))."""
+    motion round a person is untouched.
+
+    Give way: with ``aside`` (..., P, 3) (:func:`give_way_sides`, zero rows for people not to
+    step round), ``give_way_gain`` · the excess is also added along t̂_j. Braking alone, a drone
+    meeting a walker head-on backs away along the walker's line for as long as the walker keeps
+    coming; stepping aside clears the line.
+    vel (..., 3), n̂ (..., P, 3), r (..., P), mask (..., P), people_vel (..., P, 3) or None
+    → (command (..., 3), active (...))."""
     room = np.maximum(0.0, dist - params.separation_floor_m - params.approach_buffer_m)
     u_max = np.sqrt(2.0 * params.approach_brake_mps2 * room)
     rel = vel_cmd[..., None, :] if people_vel is None else vel_cmd[..., None, :] - people_vel
     u = -(n_hat * rel).sum(axis=-1)
     excess = np.where(mask, np.maximum(0.0, u - u_max), 0.0)
     active = (excess > 1e-12).any(axis=-1)
-    return vel_cmd + (excess[..., None, :] @ n_hat)[..., 0, :], active
+    push = n_hat if aside is None else n_hat + params.give_way_gain * aside
+    return vel_cmd + (excess[..., None, :] @ push)[..., 0, :], active
 
 
 def separation_floor(
