@@ -25,7 +25,7 @@ import numpy as np
 
 from .model import forces as fm
 from .model.companion import companion_point, update_heading
-from .model.guards import approach_limit, geofence_clamp, give_way_sides, nearest_of, separation_floor
+from .model.guards import approach_limit, geofence_clamp, nearest_of, separation_floor
 from .model.params import ControllerParams
 from .model.shaping import ShapingState, limit_velocity, lowpass
 
@@ -119,6 +119,13 @@ def people_with_human(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     return pos, mask
 
 
+def _others(people_mask: np.ndarray) -> np.ndarray:
+    """True for every person but the accompanied human (index 0 of :func:`people_with_human`)."""
+    m = np.ones(people_mask.shape, dtype=bool)
+    m[..., 0] = False
+    return m
+
+
 def companion_targets(
     scene: Scene, held_heading: np.ndarray, params: ControllerParams, predictor: Predictor
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -184,14 +191,9 @@ def step(
     people_vel = None
     if scene.people_vel is not None:
         people_vel = np.concatenate([scene.human_vel[..., None, :], scene.people_vel], axis=-2)
-    g = params.guards
-    aside = None
-    if g.give_way_gain > 0.0:
-        rel = raw[..., None, :] if people_vel is None else raw[..., None, :] - people_vel
-        aside = give_way_sides(n_people, rel, r[..., :2] - scene.human_pos[..., :2],
-                               g.give_way_min_tangential_mps)
-        aside[..., 0, :] = 0.0  # the accompanied human: the companion goal places the drone
-    target, braking = approach_limit(raw, n_people, d_people, people_mask, g, people_vel, aside)
+    # No stepping round the accompanied human (person 0): the companion goal places the drone.
+    target, braking = approach_limit(raw, n_people, d_people, people_mask, params.guards, people_vel,
+                                     r[..., :2] - scene.human_pos[..., :2], _others(people_mask))
     v_shaped, a_shaped = limit_velocity(state.shaping, target, dt, sp)
 
     # Guards: safety beats smoothness.

@@ -248,16 +248,19 @@ def test_giving_way_turns_the_cut_closing_speed_sideways_and_keeps_the_braking_c
     g = GuardParams(separation_floor_m=0.5, approach_buffer_m=0.2, approach_brake_mps2=1.5,
                     give_way_gain=1.0)
     u_max = math.sqrt(2 * 1.5 * (1.2 - 0.5 - 0.2))
-    aside = np.array([[0.0, -1.0, 0.0]])  # step south
+    away = np.array([0.0, 1.2])  # the accompanied human is 1.2 m south: step north, away
     drone, person = np.array([0.0, 0.0, 1.8]), np.array([[1.2, 0.0, 0.0]])
     n = np.c_[(drone[None, :2] - person[:, :2]) / 1.2, np.zeros(1)]
-    walker = np.array([[-1.3, 0.0, 0.0]])
+    walker = np.array([[-1.3, 0.0, 0.0]])  # head-on, 1.3 m/s
     v, active = approach_limit(np.array([0.0, 0.0, 0.0]), n, np.array([1.2]), np.ones(1, bool), g,
-                               walker, aside)
+                               walker, away)
     excess = 1.3 - u_max
     assert active
-    np.testing.assert_allclose(v, [-excess, -excess, 0.0], atol=1e-12)
+    np.testing.assert_allclose(v, [-excess, excess, 0.0], atol=1e-12)
     assert -((v - walker[0]) @ n[0]) <= u_max + 1e-12  # still no faster at them than the curve
-    off = approach_limit(np.zeros(3), n, np.array([1.2]), np.ones(1, bool),
-                         GuardParams(give_way_gain=0.0), walker, aside)[0]
-    np.testing.assert_allclose(off, [-excess, 0.0, 0.0], atol=1e-12)
+    for kwargs in ({"params": GuardParams(give_way_gain=0.0)},
+                   {"params": g, "give_way_mask": np.zeros(1, bool)}):
+        kwargs.setdefault("give_way_mask", None)
+        off = approach_limit(np.zeros(3), n, np.array([1.2]), np.ones(1, bool), kwargs["params"],
+                             walker, away, kwargs["give_way_mask"])[0]
+        np.testing.assert_allclose(off, [-excess, 0.0, 0.0], atol=1e-12)

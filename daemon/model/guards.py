@@ -65,7 +65,8 @@ def give_way_sides(
 
 def approach_limit(
     vel_cmd: np.ndarray, n_hat: np.ndarray, dist: np.ndarray, mask: np.ndarray, params: GuardParams,
-    people_vel: np.ndarray | None = None, aside: np.ndarray | None = None,
+    people_vel: np.ndarray | None = None, away_xy: np.ndarray | None = None,
+    give_way_mask: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Limit the closing speed towards each person j to the braking curve
     u_j ≤ √(2·a_b·max(0, r_j − r_floor − buffer)) [m/s], u_j = −(v − v_j)·n̂_j, a_b
@@ -75,10 +76,11 @@ def approach_limit(
     Only the excess closing speed is removed (Σ_j max(0, u_j − u_max,j)·n̂_j is added back), so
     motion round a person is untouched.
 
-    Give way: with ``aside`` (..., P, 3) (:func:`give_way_sides`, zero rows for people not to
-    step round), ``give_way_gain`` · the excess is also added along t̂_j. Braking alone, a drone
-    meeting a walker head-on backs away along the walker's line for as long as the walker keeps
-    coming; stepping aside clears the line.
+    Give way: given ``away_xy`` = r − p_h (..., 2), the drone's floor offset from the accompanied
+    human, ``give_way_gain`` · the excess is also added along t̂_j (:func:`give_way_sides`) for
+    every person j where ``give_way_mask`` (..., P) is True (default: all). Braking alone, a
+    drone meeting a walker head-on backs away along the walker's line for as long as the walker
+    keeps coming; stepping aside clears the line. t̂_j ⟂ n̂_j, so the closing-speed limit holds.
     vel (..., 3), n̂ (..., P, 3), r (..., P), mask (..., P), people_vel (..., P, 3) or None
     → (command (..., 3), active (...))."""
     room = np.maximum(0.0, dist - params.separation_floor_m - params.approach_buffer_m)
@@ -87,7 +89,13 @@ def approach_limit(
     u = -(n_hat * rel).sum(axis=-1)
     excess = np.where(mask, np.maximum(0.0, u - u_max), 0.0)
     active = (excess > 1e-12).any(axis=-1)
-    push = n_hat if aside is None else n_hat + params.give_way_gain * aside
+    push = n_hat
+    # Only where the envelope acts (a few ticks in a hundred): the sides cost ~15 array ops.
+    if away_xy is not None and params.give_way_gain > 0.0 and active.any():
+        aside = give_way_sides(n_hat, rel, away_xy, params.give_way_min_tangential_mps)
+        if give_way_mask is not None:
+            aside *= give_way_mask[..., None]
+        push = n_hat + params.give_way_gain * aside
     return vel_cmd + (excess[..., None, :] @ push)[..., 0, :], active
 
 
