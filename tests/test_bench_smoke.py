@@ -49,3 +49,16 @@ def test_latency_breakdown_times_every_piece_of_the_live_daemon():
     # the pieces are consecutive segments of the whole: their medians add up to about its median
     parts = sum(pieces[k][0] for k in pieces if k != "callback -> sent, in all")
     assert 0.6 * parts <= pieces["callback -> sent, in all"][0] <= 1.4 * parts
+
+
+def test_companion_bench_flies_both_variants_on_the_same_seeds(tmp_path):
+    out = tmp_path / "companion.json"
+    subprocess.run([sys.executable, str(BENCH / "bench_companion.py"), "--experiments", "2",
+                    "--seconds", "12", "--settle", "6", "--json", str(out)],
+                   check=True, timeout=120, capture_output=True)
+    r = json.loads(out.read_text())
+    assert r["seeds"] == [0, 1] and len(r["results"]) == 2
+    for v in r["results"].values():
+        assert 0 < v["median_error_m"] <= v["worst_median_error_m"]
+        assert 0 <= v["share_over_1m"] <= 1 and v["seconds_over_2m_mean"] <= v["seconds_over_2m_worst"]
+        assert v["min_separation_m"] > 0

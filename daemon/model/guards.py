@@ -88,15 +88,25 @@ def approach_limit(
     rel = vel_cmd[..., None, :] if people_vel is None else vel_cmd[..., None, :] - people_vel
     u = -(n_hat * rel).sum(axis=-1)
     excess = np.where(mask, np.maximum(0.0, u - u_max), 0.0)
-    active = (excess > 1e-12).any(axis=-1)
-    push = n_hat
-    # Only where the envelope acts (a few ticks in a hundred): the sides cost ~15 array ops.
-    if away_xy is not None and params.give_way_gain > 0.0 and active.any():
-        aside = give_way_sides(n_hat, rel, away_xy, params.give_way_min_tangential_mps)
-        if give_way_mask is not None:
-            aside *= give_way_mask[..., None]
-        push = n_hat + params.give_way_gain * aside
-    return vel_cmd + (excess[..., None, :] @ push)[..., 0, :], active
+    hit = excess > 1e-12
+    active = hit.any(axis=-1)
+    out = vel_cmd + (excess[..., None, :] @ n_hat)[..., 0, :]
+    if away_xy is None or params.give_way_gain <= 0.0 or not active.any():
+        return out, active
+    # Only the (experiment, person) pairs the envelope cuts: a few in a hundred, so gathering
+    # them is cheaper than the sides of every pair in a batch.
+    if give_way_mask is not None:
+        hit &= give_way_mask
+    idx = np.nonzero(hit)
+    rel_k = np.broadcast_to(rel, n_hat.shape)[idx]
+    aside = give_way_sides(n_hat[idx][:, None, :], rel_k[:, None, :], away_xy[idx[:-1]],
+                           params.give_way_min_tangential_mps)[:, 0, :]
+    push = (params.give_way_gain * excess[idx])[:, None] * aside
+    if out.ndim == 1:
+        out = out + push.sum(axis=0)
+    else:
+        np.add.at(out, idx[:-1], push)
+    return out, active
 
 
 def separation_floor(
