@@ -76,8 +76,10 @@ def main() -> None:
         f"give way (default, gain {base.guards.give_way_gain:g})": base,
     }
     results = {}
-    print(f"{a.scenario}: {a.experiments} seeds from {a.seed}, {a.seconds:g} s each, scored after {a.settle:g} s")
-    print(f"{'variant':34s} {'median':>7s} {'worst':>7s} {'>1 m':>6s} {'>2 m s':>7s} {'worst':>6s} {'min sep':>8s}")
+    print(f"{a.scenario}: {a.experiments} seeds from {a.seed}, {a.seconds:g} s each, "
+          f"scored after {a.settle:g} s")
+    print(f"{'variant':34s} {'median':>7s} {'worst':>7s} {'>1 m':>6s} {'>2 m s':>7s} {'worst':>6s} "
+          f"{'min sep':>8s}")
     for name, params in variants.items():
         t0 = time.perf_counter()
         r = fly(params, a.scenario, seeds, a.seconds, a.settle)

@@ -10,7 +10,11 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from asfm.daemon.model.guards import (
-    approach_limit, geofence_clamp, give_way_sides, nearest_person, separation_floor,
+    approach_limit,
+    geofence_clamp,
+    give_way_sides,
+    nearest_person,
+    separation_floor,
 )
 from asfm.daemon.model.params import GuardParams
 
