@@ -151,6 +151,10 @@ _POSITIVE = {"rate_hz", "dt_s", "heartbeat_timeout_s", "command_timeout_s", "tak
              "velocity_tau_s", "max_speed_mps", "human_timeout_s", "drone_timeout_s"}
 
 
+_NONNEG_SUFFIXES = ("_s", "_m", "_hz", "_pct", "_mps", "_mps2", "_mps3", "_radps", "_gain")
+_NONNEG = {"alpha", "beta", "gamma", "delta", "k", "A", "B", "lam", "k_h", "c_h"}
+
+
 def _check_ranges(obj: Any, prefix: str) -> None:
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)
@@ -160,7 +164,9 @@ def _check_ranges(obj: Any, prefix: str) -> None:
                 raise ConfigError(f"{key}: must be > 0, got {v}")
             if f.name.startswith("max_") and not v > 0:
                 raise ConfigError(f"{key}: must be > 0 (inf disables the limit), got {v}")
-            if f.name.endswith(("_s", "_m", "_hz", "_pct")) and v < 0:
+            # Speeds, rates, gains and the force weights are magnitudes: a negative one turns
+            # a repulsion into an attraction or the floor's escape towards the person.
+            if (f.name.endswith(_NONNEG_SUFFIXES) or f.name in _NONNEG) and v < 0:
                 raise ConfigError(f"{key}: must be ≥ 0, got {v}")
     if isinstance(obj, ControlSection) and obj.cpu_latency_us < -1:
         v = obj.cpu_latency_us

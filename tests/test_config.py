@@ -26,6 +26,11 @@ def test_shipped_example_config_loads_and_sets_the_tick():
         ({"supervisor": {"auto_takeoff": "yes"}}, "supervisor.auto_takeoff: expected true or false"),
         ({"site": "my site"}, "site 'my site' must be one key chunk"),
         ({"mavlink": {"command_retries": 1.5}}, "mavlink.command_retries: expected an integer"),
+        ({"model": {"guards": {"escape_speed_mps": -1.5}}}, "model.guards.escape_speed_mps: must be ≥ 0"),
+        ({"model": {"guards": {"give_way_gain": -1}}}, "model.guards.give_way_gain: must be ≥ 0"),
+        ({"model": {"beta": -0.6}}, "model.beta: must be ≥ 0"),
+        ({"model": {"companion": {"heading_rate_max_radps": -1}}},
+         "model.companion.heading_rate_max_radps: must be ≥ 0"),
     ],
 )
 def test_bad_values_name_the_key(override, message):
