@@ -25,7 +25,7 @@ import numpy as np
 
 from .model import forces as fm
 from .model.companion import companion_point, update_heading
-from .model.guards import approach_limit, geofence_clamp, nearest_of, separation_floor
+from .model.guards import approach_limit, escape_direction, geofence_clamp, nearest_of, separation_floor
 from .model.params import ControllerParams
 from .model.shaping import ShapingState, limit_velocity, lowpass
 
@@ -198,6 +198,7 @@ def step(
 
     # Guards: safety beats smoothness.
     dist, away = nearest_of(n_people, d_people, people_mask)
+    away = escape_direction(n_people, d_people, people_mask, dist, away, params.guards)
     v_cmd, floor_on = separation_floor(v_shaped, dist, away, params.guards)
     v_cmd, fenced, outside = geofence_clamp(r, v_cmd, params.guards)
     overridden = floor_on | fenced | outside

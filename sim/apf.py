@@ -24,7 +24,13 @@ import numpy as np
 
 from asfm.daemon.controller import ControllerState, Scene, StepOutput, companion_targets, people_with_human
 from asfm.daemon.model import forces as fm
-from asfm.daemon.model.guards import approach_limit, geofence_clamp, nearest_of, separation_floor
+from asfm.daemon.model.guards import (
+    approach_limit,
+    escape_direction,
+    geofence_clamp,
+    nearest_of,
+    separation_floor,
+)
 from asfm.daemon.model.params import ControllerParams
 from asfm.daemon.model.shaping import ShapingState, limit_velocity, lowpass
 
@@ -109,6 +115,7 @@ def step(
     v_cmd = v_shaped
     floor_on, fenced = no, no
     if apf.guards:
+        away = escape_direction(n_p, rho_p, people_mask, dist, away, params.guards)
         v_cmd, floor_on = separation_floor(v_cmd, dist, away, params.guards)
         v_cmd, fenced, outside = geofence_clamp(r, v_cmd, params.guards)
     else:

@@ -11,6 +11,7 @@ from hypothesis.extra.numpy import arrays
 
 from asfm.daemon.model.guards import (
     approach_limit,
+    escape_direction,
     geofence_clamp,
     give_way_sides,
     nearest_person,
@@ -268,3 +269,37 @@ def test_giving_way_turns_the_cut_closing_speed_sideways_and_keeps_the_braking_c
         off = approach_limit(np.zeros(3), n, np.array([1.2]), np.ones(1, bool), kwargs["params"],
                              walker, away, kwargs["give_way_mask"])[0]
         np.testing.assert_allclose(off, [-excess, 0.0, 0.0], atol=1e-12)
+
+
+# ------------------------------------------------------------------------------ floor escape
+def _geometry(drone_xy, people_xy):
+    off = np.asarray(drone_xy, float)[None, :] - np.asarray(people_xy, float)
+    r = np.hypot(off[:, 0], off[:, 1])
+    return np.c_[off / r[:, None], np.zeros(len(r))], r
+
+
+def test_escape_is_straight_away_from_a_lone_intruder():
+    g = GuardParams(separation_floor_m=0.5, floor_reaction_m=0.3)
+    n, r = _geometry((0.0, 0.0), [(0.6, 0.0), (0.0, 2.0)])  # the second is outside the reach
+    e = escape_direction(n, r, np.ones(2, bool), r.min(), n[0], g)
+    np.testing.assert_allclose(e, [-1.0, 0.0, 0.0])
+
+
+def test_escape_leaves_everyone_inside_the_reach_weighted_by_depth():
+    g = GuardParams(separation_floor_m=0.5, floor_reaction_m=0.3)
+    n, r = _geometry((0.0, 0.0), [(0.6, 0.0), (0.0, 0.7)])  # 0.2 m and 0.1 m inside R = 0.8 m
+    e = escape_direction(n, r, np.ones(2, bool), r.min(), n[0], g)
+    np.testing.assert_allclose(e, np.array([-0.2, -0.1, 0.0]) / math.hypot(0.2, 0.1))
+    # masked out: as if alone
+    e = escape_direction(n, r, np.array([True, False]), r[0], n[0], g)
+    np.testing.assert_allclose(e, [-1.0, 0.0, 0.0])
+    # the old rule, straight away from the nearest whoever else is close
+    e = escape_direction(n, r, np.ones(2, bool), r.min(), n[0], GuardParams(escape_from_all=False))
+    np.testing.assert_allclose(e, [-1.0, 0.0, 0.0])
+
+
+def test_escape_between_two_equally_close_people_falls_back_to_the_nearest():
+    g = GuardParams(separation_floor_m=0.5, floor_reaction_m=0.3)
+    n, r = _geometry((0.0, 0.0), [(0.6, 0.0), (-0.6, 0.0)])
+    e = escape_direction(n, r, np.ones(2, bool), r.min(), n[0], g)
+    np.testing.assert_allclose(e, n[0])

@@ -98,3 +98,23 @@ def test_cli_sweep_rejects_bad_input(tmp_path, capsys):
     assert main(["sweep", "--experiments", "6", "--out", str(tmp_path), "--methods", "asfm,magic"]) == 2
     assert "magic" in capsys.readouterr().err
     assert main(["sweep", "--out", str(tmp_path), "--scenario", "nowhere"]) == 2
+
+
+def test_escaping_from_everyone_close_cuts_the_floor_breaches_in_a_crowd():
+    """The same 32 seeded experiments at 0.28 pedestrians/m², 20 s: the floor's escape away from
+    everyone inside its reach against straight away from the nearest alone."""
+    import dataclasses
+
+    from asfm.sim.scenario import load_scenario
+    from asfm.sim.sweep import TUNED_ASFM, BatchSpec, asfm_params, run_batch
+
+    def fly(escape_from_all: bool) -> tuple[int, float]:
+        c = asfm_params(**TUNED_ASFM)
+        c = dataclasses.replace(c, guards=dataclasses.replace(c.guards, escape_from_all=escape_from_all))
+        spec = BatchSpec("asfm_pred", 0.28, tuple(range(32)), load_scenario("sweep"), 20.0, 0.05, c)
+        rows = run_batch(spec)
+        return sum(r["floor_breaches"] for r in rows), sum(r["min_separation_m"] for r in rows) / len(rows)
+
+    (old_breaches, old_sep), (new_breaches, new_sep) = fly(False), fly(True)
+    assert new_breaches <= 0.7 * old_breaches, (old_breaches, new_breaches)
+    assert new_sep > old_sep + 0.03, (old_sep, new_sep)

@@ -104,6 +104,9 @@ class GuardParams:
     approach towards each person is limited to the braking curve
     √(2·approach_brake_mps2·max(0, r − floor − approach_buffer_m)), so the drone can stop (the
     buffer covers the vehicle's lag) and goes round people instead of through them.
+    With escape_from_all the escape leaves everyone inside the floor's reach, each weighted by
+    how deep they are in (straight away from the nearest when they are alone there); without it,
+    straight away from the nearest whoever else is close.
     Give way: the closing speed the envelope removes near a pedestrian is added back sideways,
     times give_way_gain, on the side the drone already passes them (its tangential speed
     relative to them at least give_way_min_tangential_mps), else on the side away from the
@@ -120,6 +123,7 @@ class GuardParams:
     escape_speed_mps: float = 1.5
     approach_brake_mps2: float = 1.5
     approach_buffer_m: float = 0.2
+    escape_from_all: bool = True
     give_way_gain: float = 1.0
     give_way_min_tangential_mps: float = 0.1
     fence_min: tuple[float, float, float] = (-50.0, -50.0, 0.3)
