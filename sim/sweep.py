@@ -50,7 +50,7 @@ RESULT_FIELDS = (
 # for both methods (24 candidates x 48 experiments x 30 s, the shipped predictor).
 # The daemon's defaults (ControllerParams) are alpha=0.4 beta=0.6 gamma=2 delta=1 k_h=2 c_h=1
 # (chosen for closed-loop stability with a lagging vehicle; see bench/RESULTS.md).
-TUNED_ASFM = dict(alpha=0.7729, beta=0.4315, gamma=0.475, delta=0.869, k_h=1.692, c_h=1.349)
+TUNED_ASFM = dict(alpha=0.1994, beta=0.5923, gamma=0.333, delta=0.4745, k_h=2.017, c_h=1.594)
 TUNED_APF = dict(xi=0.454, eta=0.8235, rho0_m=2.763)
 # The starting points of the search (candidate 0).
 DEFAULT_ASFM = dict(alpha=0.4, beta=0.6, gamma=1.0, delta=1.0, k_h=2.0, c_h=1.0)
