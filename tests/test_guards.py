@@ -243,7 +243,7 @@ def test_give_way_sides_are_horizontal_unit_vectors_across_the_line():
     rng = np.random.default_rng(3)
     n = rng.normal(size=(5, 7, 3))
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
-    t = give_way_sides(n, rng.normal(size=(5, 7, 3)), rng.normal(size=(5, 2)), 0.1)
+    t = give_way_sides(n, rng.normal(size=(5, 7, 3)), rng.normal(size=(5, 1, 2)), 0.1)
     np.testing.assert_allclose(np.linalg.norm(t, axis=-1), 1.0)
     np.testing.assert_allclose(t[..., 2], 0.0)
     np.testing.assert_allclose((t * n).sum(axis=-1), 0.0, atol=1e-12)

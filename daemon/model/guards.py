@@ -52,13 +52,13 @@ def give_way_sides(
       squeeze between a pedestrian and the person it accompanies.
 
     The second rule settles the head-on case, where the braking envelope itself makes the
-    relative motion radial and its tangential sign mere noise. n̂ (..., P, 3), v − v_j
-    (..., P, 3), r − p_h (..., 2) → (..., P, 3)."""
+    relative motion radial and its tangential sign mere noise. One row per (drone, person)
+    pair: n̂ (..., 3), v − v_j (..., 3), r − p_h (..., 2) → (..., 3)."""
     t = np.zeros_like(n_hat)
     t[..., 0], t[..., 1] = -n_hat[..., 1], n_hat[..., 0]
     t /= np.maximum(np.hypot(t[..., 0], t[..., 1]), 1e-9)[..., None]
     going = (t * rel_vel).sum(axis=-1)
-    side = (t[..., :2] * away_xy[..., None, :]).sum(axis=-1)
+    side = (t[..., :2] * away_xy).sum(axis=-1)
     sign = np.where(np.abs(going) >= min_tangential_mps, np.sign(going), np.where(side >= 0.0, 1.0, -1.0))
     return t * sign[..., None]
 
@@ -99,8 +99,7 @@ def approach_limit(
         hit &= give_way_mask
     idx = np.nonzero(hit)
     rel_k = np.broadcast_to(rel, n_hat.shape)[idx]
-    aside = give_way_sides(n_hat[idx][:, None, :], rel_k[:, None, :], away_xy[idx[:-1]],
-                           params.give_way_min_tangential_mps)[:, 0, :]
+    aside = give_way_sides(n_hat[idx], rel_k, away_xy[idx[:-1]], params.give_way_min_tangential_mps)
     push = (params.give_way_gain * excess[idx])[:, None] * aside
     if out.ndim == 1:
         out = out + push.sum(axis=0)
