@@ -241,16 +241,6 @@ class Rig:
         await self.wait(there, timeout_s, f"state {state}")
         return self.latest()
 
-    async def wait_transition(self, state: str, timeout_s: float = 10.0) -> Transition:
-        """The transition into `state`, once it is the latest one received.
-
-        Telemetry and transitions are separate Zenoh keys with no ordering between them, so
-        the telemetry may already say LANDING while the LANDING event is still in flight.
-        """
-        await self.wait(lambda: (e := self.transitions()) and e[-1].to_state == state,
-                        timeout_s, f"a transition to {state}")
-        return self.transitions()[-1]
-
     async def settle(self, seconds: float) -> None:
         await asyncio.sleep(seconds)
         if self.task.done():
@@ -543,7 +533,6 @@ def test_operator_flight_and_losing_the_human():
             assert sp.velocity_ned == (0.0, 0.0, 0.0) and sp.type_mask == TYPE_MASK_VELOCITY_YAW_RATE
             await rig.wait_state("LANDING", 5.0)
             await rig.wait_state("LANDED", 10.0)
-            await rig.wait_transition("LANDED", 1.0)
             ev = {e.to_state: e for e in rig.transitions()}
             assert "human not seen" in ev["HOLD"].reason and "human not seen" in ev["LANDING"].reason
             assert ev["HOLD"].stamp_s - hidden >= HUMAN_TIMEOUT_S - 0.05
@@ -558,7 +547,6 @@ def test_operator_flight_and_losing_the_human():
             assert r.ok, r.message
             await rig.wait_state("LANDING", 2.0)
             await rig.wait_state("LANDED", 10.0)
-            await rig.wait_transition("LANDED", 1.0)
             assert [e.to_state for e in rig.transitions()] == [
                 "TAKEOFF", "FOLLOW", "HOLD", "LANDING", "LANDED", "TAKEOFF", "FOLLOW", "LANDING", "LANDED"]
             assert rig.transitions()[-2].reason == "operator: land"
@@ -578,7 +566,7 @@ def test_link_loss_pilot_takeover_and_low_battery():
             # Link lost: FAILSAFE, reported with its reason; nothing more is streamed.
             sim.pause_link()
             await rig.wait_state("FAILSAFE", 5.0)
-            failsafe = await rig.wait_transition("FAILSAFE", 1.0)
+            failsafe = rig.transitions()[-1]
             assert failsafe.to_state == "FAILSAFE" and failsafe.reason == "vehicle link lost"
             sent0 = rig.latest().counters["setpoints"]
             await rig.settle(0.3)
@@ -603,7 +591,7 @@ def test_link_loss_pilot_takeover_and_low_battery():
             # The pilot takes over: IDLE, and the daemon stops commanding.
             sim.pilot_set_mode("POSCTL")
             await rig.wait_state("IDLE", 3.0)
-            assert "POSCTL" in (await rig.wait_transition("IDLE", 1.0)).reason
+            assert "POSCTL" in rig.transitions()[-1].reason
             await rig.settle(0.2)
             received1 = sim.counters["setpoints"]
             await rig.settle(0.5)
@@ -616,7 +604,7 @@ def test_link_loss_pilot_takeover_and_low_battery():
             await rig.wait_state("FOLLOW", 8.0)
             sim.set_battery_pct(10)
             await rig.wait_state("LANDING", 3.0)
-            assert (await rig.wait_transition("LANDING", 1.0)).reason.startswith("battery low")
+            assert rig.transitions()[-1].reason.startswith("battery low")
             await rig.wait_state("LANDED", 10.0)
             assert sim.true_state().on_ground
             assert [e.to_state for e in rig.transitions()] == [
