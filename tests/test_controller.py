@@ -71,21 +71,30 @@ def _walker(u, start=(0.0, 0.0), heading=0.0, stop_at=math.inf):
     return at, vel
 
 
-def _fly(params, drone, human_at, human_vel, seconds, predictor=None, people_at=None):
-    """Closed loop with an ideal vehicle; returns the list of step outputs and drone positions."""
+def _fly(params, drone, human_at, human_vel, seconds, predictor=None, people_at=None, people_vel=None,
+         vehicle_tau_s=0.0):
+    """Closed loop with an ideal vehicle (or, with ``vehicle_tau_s``, a first-order one
+    v ← v + (1 − e^(−dt/τ))(v_cmd − v)); ``people_vel`` (P, 3) the people's velocities as the
+    scene gives them. Returns the list of step outputs and drone positions."""
     predictor = predictor or ConstantVelocity()
     dt = params.dt_s
+    lag = 1.0 - math.exp(-dt / vehicle_tau_s) if vehicle_tau_s > 0 else 1.0
+
+    def scene_at(drone, dv, t):
+        sc = _scene(drone, dv, human_at, human_vel(t), t, people=None if people_at is None else people_at(t))
+        return sc if people_vel is None else dataclasses.replace(sc, people_vel=np.asarray(people_vel, float))
+
     drone, dv, t = np.asarray(drone, float), np.zeros(3), 0.0
-    scene = _scene(drone, dv, human_at, human_vel(t), t, people=None if people_at is None else people_at(t))
+    scene = scene_at(drone, dv, t)
     state = ControllerState.initial(scene, params)
     outs, track = [], []
     for _ in range(int(round(seconds / dt))):
         out, state = step(scene, state, params, predictor)
-        drone, dv, t = drone + out.velocity * dt, out.velocity, t + dt
+        dv = out.velocity if lag == 1.0 else dv + lag * (out.velocity - dv)
+        drone, t = drone + dv * dt, t + dt
         outs.append(out)
         track.append(drone)
-        ppl = None if people_at is None else people_at(t)
-        scene = _scene(drone, dv, human_at, human_vel(t), t, people=ppl)
+        scene = scene_at(drone, dv, t)
     return outs, np.array(track)
 
 
@@ -393,29 +402,15 @@ def _head_on(give_way_gain: float, seconds: float = 10.0):
     pedestrian and where the drone was (x) when it passed them."""
     base = ControllerParams()
     p = dataclasses.replace(base, guards=dataclasses.replace(base.guards, give_way_gain=give_way_gain))
-    dt = p.dt_s
     at, vel = _walker(1.1, heading=math.pi / 2)
     ped0, ped_v = np.array([-1.2, 8.0, 0.0]), np.array([0.0, -1.2, 0.0])
-    drone, dv, t = np.array([-1.2, 0.0, 1.8]), np.zeros(3), 0.0
-
-    def scene():
-        s = _scene(drone, dv, at, vel(t), t, people=[ped0 + ped_v * t])
-        return dataclasses.replace(s, people_vel=ped_v[None, :].copy())
-
-    sc = scene()
-    state = ControllerState.initial(sc, p)
-    errs, seps, passed_x = [], [], None
-    for _ in range(int(round(seconds / dt))):
-        out, state = step(sc, state, p, ConstantVelocity())
-        dv = dv + (1 - math.exp(-dt / 0.1)) * (out.velocity - dv)
-        drone, t = drone + dv * dt, t + dt
-        sc = scene()
-        ped = ped0 + ped_v * t
-        errs.append(float(np.linalg.norm(drone - out.companion)))
-        seps.append(float(np.hypot(*(drone[:2] - ped[:2]))))
-        if passed_x is None and drone[1] > ped[1]:
-            passed_x = float(drone[0])
-    return np.array(errs), np.array(seps), passed_x
+    outs, track = _fly(p, [-1.2, 0.0, 1.8], at, vel, seconds, people_at=lambda t: [ped0 + ped_v * t],
+                       people_vel=ped_v[None, :], vehicle_tau_s=0.1)
+    errs = np.linalg.norm(track - np.array([o.companion for o in outs]), axis=1)
+    peds = ped0 + p.dt_s * np.arange(1, len(track) + 1)[:, None] * ped_v
+    seps = np.hypot(*(track[:, :2] - peds[:, :2]).T)
+    passed = np.flatnonzero(track[:, 1] > peds[:, 1])
+    return errs, seps, (float(track[passed[0], 0]) if passed.size else None)
 
 
 def test_a_walker_heading_straight_at_the_drone_is_passed_not_followed_backwards():
