@@ -71,13 +71,58 @@ class SupervisorSection:
 
 @dataclass(frozen=True)
 class TrackerSection:
+    """Mocap input: velocity filter and the per-source trust rules (asfm.daemon.tracker)."""
+
     velocity_tau_s: float = 0.08  # low-pass time constant of the finite-difference velocity
     max_speed_mps: float = 15.0  # jumps faster than this are mocap glitches: dropped
+    # "shared": stamps are this host's time.monotonic() (sources on this machine, the wire
+    # convention); "per_source": a source on another host, its clock offset learned.
+    clock: str = "shared"
+    max_stamp_offset_s: float = 0.5  # |receive − stamp| (minus the learned offset) beyond: dropped
+    max_seq_jump: int = 10_000  # a sequence this far ahead of its source's is suspect (1–10⁹)
+    resync_frames: int = 3  # consistent suspect frames in a row that re-lock a source (1–100)
+    max_position_m: float = 1000.0  # a coordinate beyond this is implausible: body left out
+    # A drone in the air whose mocap pose stays bit-identical this long is a frozen feed:
+    # its pose counts as stale from then on (real mocap always has noise). 0 disables.
+    frozen_after_s: float = 0.5
 
 
 @dataclass(frozen=True)
 class PredictorSection:
     path: str = ""  # "" = the shipped default weights
+
+
+@dataclass(frozen=True)
+class FoxgloveSection:
+    """The daemon serving its own Foxglove live view (asfm.drivers.foxglove_view, daemon/sinks.py)."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"  # loopback: open it up (e.g. "0.0.0.0") only on a trusted network
+    port: int = 8765  # 0–65535; 0 = any free port (logged)
+    scene_rate_hz: float = 20.0  # 3D scene updates per second, 1–100 (plot channels get every tick)
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.port <= 65535:
+            raise ConfigError(f"foxglove.port: must be within 0–65535, got {self.port}")
+        if not 1.0 <= self.scene_rate_hz <= 100.0:
+            raise ConfigError(f"foxglove.scene_rate_hz: must be within 1–100 Hz, got {self.scene_rate_hz:g}")
+
+
+@dataclass(frozen=True)
+class RecordSection:
+    """The daemon recording its telemetry, events and vehicle state into rotated MCAP files."""
+
+    dir: str = ""  # "" = off; files <dir>/asfm-<site>-<drone>-<UTC time>.mcap
+    rotate_s: float = 600.0  # a new file after this long [s], > 0
+    keep_files: int = 0  # keep at most this many files, the oldest removed first (0 = keep all)
+    flush_s: float = 1.0  # chunks reach the disk at least this often [s], > 0 (what a crash loses)
+
+    def __post_init__(self) -> None:
+        for name in ("rotate_s", "flush_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"record.{name}: must be > 0, got {getattr(self, name)}")
+        if self.keep_files < 0:
+            raise ConfigError(f"record.keep_files: must be ≥ 0, got {self.keep_files}")
 
 
 @dataclass(frozen=True)
@@ -92,6 +137,8 @@ class DaemonConfig:
     tracker: TrackerSection = field(default_factory=TrackerSection)
     predictor: PredictorSection = field(default_factory=PredictorSection)
     model: ControllerParams = field(default_factory=ControllerParams)
+    foxglove: FoxgloveSection = field(default_factory=FoxgloveSection)
+    record: RecordSection = field(default_factory=RecordSection)
 
 
 def _convert(tp: Any, value: Any, key: str) -> Any:
@@ -117,6 +164,8 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        if abs(value) > 2**53:
+            raise ConfigError(f"{key}: {value} is out of range")
         return value
     if tp is str:
         if not isinstance(value, str):
@@ -142,6 +191,13 @@ def build(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
         if k not in names:
             raise ConfigError(f"{key}: unknown key (expected one of: {', '.join(sorted(names))})")
         kwargs[k] = _convert(hints[k], v, key)
+    required = [f.name for f in dataclasses.fields(cls)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    missing = [n for n in required if n not in kwargs]
+    if missing:
+        where = prefix or "config"
+        raise ConfigError(f"{where}: missing {', '.join(missing)} (a table here needs all of: "
+                          f"{', '.join(required)})")
     obj = cls(**kwargs)
     _check_ranges(obj, prefix)
     return obj
@@ -155,11 +211,23 @@ _NONNEG_SUFFIXES = ("_s", "_m", "_hz", "_pct", "_mps", "_mps2", "_mps3", "_radps
 _NONNEG = {"alpha", "beta", "gamma", "delta", "k", "A", "B", "lam", "k_h", "c_h"}
 
 
+# Keys where inf is a value: it disables a limit.
+_INF_OK_PREFIXES = ("max_",)
+_INF_OK = {"heading_rate_max_radps"}
+# Bounded rates [Hz]: the control tick and the streams it drives must stay schedulable.
+_RATE_MAX_HZ = {"rate_hz": 500.0, "vision_rate_hz": 500.0}
+_INT_RANGES = {"command_retries": (0, 100), "max_seq_jump": (1, 10**9), "resync_frames": (1, 100),
+               "prediction_steps": (1, 1000)}
+_MAVLINK_SCHEMES = ("udpin:", "udpout:", "udp:", "udpbcast:", "tcp:", "tcpin:")
+
+
 def _check_ranges(obj: Any, prefix: str) -> None:
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)
         key = f"{prefix}.{f.name}" if prefix else f.name
         if isinstance(v, float) and not isinstance(v, bool):
+            if math.isinf(v) and not (f.name.startswith(_INF_OK_PREFIXES) or f.name in _INF_OK):
+                raise ConfigError(f"{key}: must be finite, got {v}")
             if (f.name in _POSITIVE or f.name.endswith(("_timeout_s",))) and not v > 0:
                 raise ConfigError(f"{key}: must be > 0, got {v}")
             if f.name.startswith("max_") and not v > 0:
@@ -168,9 +236,34 @@ def _check_ranges(obj: Any, prefix: str) -> None:
             # a repulsion into an attraction or the floor's escape towards the person.
             if (f.name.endswith(_NONNEG_SUFFIXES) or f.name in _NONNEG) and v < 0:
                 raise ConfigError(f"{key}: must be ≥ 0, got {v}")
-    if isinstance(obj, ControlSection) and obj.cpu_latency_us < -1:
-        v = obj.cpu_latency_us
-        raise ConfigError(f"{prefix}.cpu_latency_us: must be ≥ 0, or -1 for no request, got {v}")
+            if f.name in _RATE_MAX_HZ and v > _RATE_MAX_HZ[f.name]:
+                raise ConfigError(f"{key}: must be ≤ {_RATE_MAX_HZ[f.name]:g} Hz, got {v:g}")
+            if f.name.endswith("_pct") and not 0 <= v <= 100:
+                raise ConfigError(f"{key}: a percentage must be within 0–100, got {v:g}")
+        elif isinstance(v, int) and not isinstance(v, bool) and f.name in _INT_RANGES:
+            lo, hi = _INT_RANGES[f.name]
+            if not lo <= v <= hi:
+                raise ConfigError(f"{key}: must be within {lo}–{hi}, got {v}")
+        elif isinstance(v, tuple):
+            for i, x in enumerate(v):
+                if isinstance(x, float) and not math.isfinite(x):
+                    raise ConfigError(f"{key}[{i}]: must be finite, got {x}")
+    if isinstance(obj, ControlSection):
+        if obj.cpu_latency_us < -1:
+            v = obj.cpu_latency_us
+            raise ConfigError(f"{prefix}.cpu_latency_us: must be ≥ 0, or -1 for no request, got {v}")
+        if not obj.frame_grace_s < 1.0 / obj.rate_hz:
+            raise ConfigError(f"{prefix}.frame_grace_s: must be below one control period "
+                              f"(1/rate_hz = {1000.0 / obj.rate_hz:.1f} ms), got {obj.frame_grace_s:g} s")
+    if isinstance(obj, TrackerSection):
+        from .tracker import CLOCKS
+
+        if obj.clock not in CLOCKS:
+            raise ConfigError(f"{prefix}.clock: must be one of {', '.join(CLOCKS)}, got {obj.clock!r}")
+    if isinstance(obj, MavlinkSection):
+        err = mavlink_url_error(obj.url)
+        if err:
+            raise ConfigError(f"{prefix}.url: {err}")
     if isinstance(obj, DaemonConfig):
         from asfm.schemas.keys import Keys
 
@@ -180,6 +273,63 @@ def _check_ranges(obj: Any, prefix: str) -> None:
             raise ConfigError(str(exc)) from None
         if obj.supervisor.human_land_timeout_s < obj.supervisor.human_timeout_s:
             raise ConfigError("supervisor.human_land_timeout_s: must be ≥ supervisor.human_timeout_s")
+        if obj.supervisor.drone_land_timeout_s < obj.supervisor.drone_timeout_s:
+            raise ConfigError("supervisor.drone_land_timeout_s: must be ≥ supervisor.drone_timeout_s")
+        if not obj.bodies.human or not obj.bodies.drone:
+            raise ConfigError("bodies: the human and the drone both need a rigid-body name")
+        if obj.bodies.human == obj.bodies.drone:
+            raise ConfigError(f"bodies.drone: must differ from bodies.human (both {obj.bodies.human!r})")
+        _check_fence(obj)
+
+
+def _check_fence(cfg: DaemonConfig) -> None:
+    """The geofence must be a box the companion geometry and the take-off fit inside."""
+    g, m = cfg.model.guards, cfg.model
+    lo, hi, margin = g.fence_min, g.fence_max, g.fence_margin_m
+    for axis, name in enumerate("xyz"):
+        if not lo[axis] < hi[axis]:
+            raise ConfigError(f"model.guards.fence_min[{axis}]: must be below fence_max[{axis}] "
+                              f"({name}: {lo[axis]:g} ≥ {hi[axis]:g})")
+    need = 2.0 * (m.companion.distance_m + margin)
+    for axis, name in enumerate("xy"):
+        if hi[axis] - lo[axis] < need:
+            raise ConfigError(f"model.guards.fence_max[{axis}]: the fence is {hi[axis] - lo[axis]:g} m wide "
+                              f"in {name}; the companion point needs ≥ {need:g} m "
+                              f"(2 × (companion.distance_m + fence_margin_m))")
+    z_lo, z_hi = lo[2] + margin, hi[2] - margin
+    h = cfg.control.takeoff_height_m
+    if not z_lo <= h <= z_hi:
+        raise ConfigError(f"control.takeoff_height_m: {h:g} m is outside the fence's usable heights "
+                          f"{z_lo:g}–{z_hi:g} m (fence_min/max z with fence_margin_m)")
+    hc = m.companion.height_m
+    if not z_lo <= hc <= z_hi:
+        raise ConfigError(f"model.companion.height_m: {hc:g} m is outside the fence's usable heights "
+                          f"{z_lo:g}–{z_hi:g} m")
+
+
+def mavlink_url_error(url: str) -> str:
+    """'' for a MAVLink connection string pymavlink can open, else what is wrong with it.
+
+    Forms: udpin:HOST:PORT, udpout:HOST:PORT, udp:…, udpbcast:…, tcp:HOST:PORT, tcpin:HOST:PORT,
+    or a serial device with an optional baud rate (/dev/ttyUSB0,921600; COM3,57600).
+    """
+    if not url:
+        return "empty"
+    if url.startswith(_MAVLINK_SCHEMES):
+        rest = url.split(":", 1)[1]
+        host, sep, port = rest.rpartition(":")
+        if not sep or not host or host.startswith("/"):
+            return f"{url!r}: expected {url.split(':', 1)[0]}:HOST:PORT"
+        if not port.isdigit() or not 1 <= int(port) <= 65535:
+            return f"{url!r}: port {port!r} must be a number within 1–65535"
+        return ""
+    dev, _, baud = url.partition(",")
+    if dev.startswith("/") or dev.upper().startswith("COM"):
+        if baud and (not baud.isdigit() or int(baud) <= 0):
+            return f"{url!r}: baud rate {baud!r} must be a positive whole number"
+        return ""
+    return (f"{url!r} is not a MAVLink connection string (udpin:HOST:PORT, udpout:HOST:PORT, "
+            f"tcp:HOST:PORT, tcpin:HOST:PORT, or a serial device such as /dev/ttyUSB0,921600)")
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> DaemonConfig:
@@ -188,9 +338,15 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     if path is not None:
         p = Path(path)
         try:
-            data = tomllib.loads(p.read_text())
+            data = tomllib.loads(p.read_bytes().decode("utf-8"))
         except FileNotFoundError:
             raise ConfigError(f"config file {p} does not exist") from None
+        except IsADirectoryError:
+            raise ConfigError(f"config file {p} is a directory") from None
+        except PermissionError:
+            raise ConfigError(f"config file {p}: permission denied") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}: {exc.reason})") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{p}: not valid TOML: {exc}") from None
     if overrides:

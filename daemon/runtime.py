@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import signal
 import sys
 import time
@@ -48,6 +49,7 @@ from asfm.schemas import (
 from .config import DaemonConfig
 from .controller import ControllerState, people_with_human, step
 from .cpu_latency import CpuLatencyRequest
+from .sinks import TelemetrySinks
 from .model.guards import geofence_clamp, nearest_person, separation_floor
 from .notify import Notifier
 from .supervisor import Facts, Supervisor
@@ -87,11 +89,15 @@ class Daemon:
             human_name=cfg.bodies.human, drone_name=cfg.bodies.drone,
             history_dt_s=predictor.dt_s, history_len=max(predictor.n_history, 2),
             velocity_tau_s=cfg.tracker.velocity_tau_s, max_speed_mps=cfg.tracker.max_speed_mps,
+            clock=cfg.tracker.clock, max_stamp_offset_s=cfg.tracker.max_stamp_offset_s,
+            max_seq_jump=cfg.tracker.max_seq_jump, resync_frames=cfg.tracker.resync_frames,
+            max_position_m=cfg.tracker.max_position_m,
         )
         self.started_s = time.monotonic()
         self.supervisor = Supervisor(cfg.supervisor, now_s=self.started_s, on_transition=self._on_transition)
         self.notifier = Notifier()
         self.cpu_latency = CpuLatencyRequest(cfg.control.cpu_latency_us)
+        self.sinks = TelemetrySinks.from_config(cfg)  # Foxglove view, own MCAP recording (or None)
         self.counters: dict[str, int] = {
             "ticks": 0, "overruns": 0, "setpoints": 0, "telemetry": 0, "bad_queries": 0,
             "vision_sent": 0, "send_errors": 0,
@@ -102,7 +108,8 @@ class Daemon:
         self._armed = False
         self._stopped = False
         self._fallback: asyncio.TimerHandle | None = None
-        self._last_tick_seq = -1
+        self._last_tick_frames = -1  # tracker.counters.accepted when the tick was armed
+        self._airborne_reported = False
         self._tick_times: deque[float] = deque(maxlen=64)
         self._sent_times: deque[float] = deque(maxlen=256)
         self._stream_in_takeoff = False
@@ -145,6 +152,8 @@ class Daemon:
             self._q_control = session.declare_queryable(
                 self.keys.control, lambda q: loop.call_soon_threadsafe(self._answer_control, q)
             )
+            if self.sinks is not None:
+                await asyncio.to_thread(self.sinks.start)
             self.vehicle.on_event(self._on_vehicle_event)
             await self.vehicle.start()
             self.vehicle.set_gcs_healthy(True)
@@ -166,6 +175,8 @@ class Daemon:
             except Exception:  # shutting down: report, never mask the original error
                 log.exception("closing the vehicle link failed")
             await asyncio.to_thread(session.close)
+            if self.sinks is not None:
+                await asyncio.to_thread(self.sinks.close)
             self.notifier.close()
             self.cpu_latency.close()
         return 0
@@ -198,10 +209,12 @@ class Daemon:
                 continue
             if self.tracker.ingest(frame, recv_s):
                 newest = frame
-        if self._armed and self.tracker.last_seq != self._last_tick_seq:
+        if self._armed and self.tracker.counters.accepted != self._last_tick_frames:
             self._fire()  # the tick first: it is what the frame's latency is measured to
         if newest is not None:
             self._forward_vision(newest, newest_recv_s)
+            if self.sinks is not None:
+                self.sinks.frame(newest)
 
     def _forward_vision(self, frame: MocapFrame, now_s: float) -> None:
         """The drone's mocap pose to the autopilot's estimator (the driver limits the rate)."""
@@ -239,7 +252,7 @@ class Daemon:
         self._armed = True
         # Wait for a frame newer than the deadline (it fires the tick the moment it is ingested);
         # the fallback runs the tick on the latest data if none comes within the grace period.
-        self._last_tick_seq = self.tracker.last_seq
+        self._last_tick_frames = self.tracker.counters.accepted
         self._fallback = self._loop.call_later(self.cfg.control.frame_grace_s, self._fire)
 
     def _fire(self) -> None:
@@ -251,37 +264,72 @@ class Daemon:
             self._fallback = None
         try:
             self._tick()
-        except Exception:  # a tick must never take the daemon down
-            self.counters["tick_errors"] = self.counters.get("tick_errors", 0) + 1
-            log.exception("control tick failed")
-        # Next deadline: fixed grid, skipping (and counting) any that already passed.
-        now = self._loop.time()
-        self._next_deadline += self._period_s
-        if now > self._next_deadline:
-            missed = int((now - self._next_deadline) / self._period_s) + 1
-            self.counters["overruns"] += missed
-            self._next_deadline += missed * self._period_s
-        self._loop.call_at(self._next_deadline, self._arm)
+        except Exception as exc:  # a tick must never take the daemon down, nor stop the tick loop
+            self._tick_failed(exc)
+        finally:
+            # Next deadline: fixed grid, skipping (and counting) any that already passed.
+            now = self._loop.time()
+            self._next_deadline += self._period_s
+            if now > self._next_deadline:
+                missed = int((now - self._next_deadline) / self._period_s) + 1
+                self.counters["overruns"] += missed
+                self._next_deadline += missed * self._period_s
+            self._loop.call_at(self._next_deadline, self._arm)
+
+    def _tick_failed(self, exc: Exception) -> None:
+        """Count, log (the first few with the traceback, then a summary), and answer with HOLD —
+        FAILSAFE when it keeps failing (the supervisor's rule) — commanding zero velocity now."""
+        n = self.counters["tick_errors"] = self.counters.get("tick_errors", 0) + 1
+        if n <= 3:
+            log.exception("control tick failed (%d so far)", n)
+        elif n % 100 == 0:
+            log.error("control tick failed (%d so far): %r", n, exc)
+        try:
+            self.supervisor.tick_failed(f"{type(exc).__name__}: {exc}", time.monotonic())
+            if self.supervisor.streaming and self.vehicle.flags().armed:
+                self.vehicle.send_velocity((0.0, 0.0, 0.0), yaw_rate_radps=0.0)
+        except Exception:
+            log.exception("answering a failed tick failed too")
 
     def _facts(self, now: float, vs=None) -> Facts:
         vs = vs or self.vehicle.flags()
-        drone = self.tracker.position_of(self.cfg.bodies.drone)
+        tr, bodies, sc = self.tracker, self.cfg.bodies, self.cfg.supervisor
+        drone = tr.position_of(bodies.drone)
         in_air = vs.landed_state in ("in_air", "takeoff", "landing") or (
             vs.landed_state == "unknown" and vs.armed and drone is not None and drone[2] > 0.3
         )
+        human_age, drone_age = tr.age_s(bodies.human, now), tr.age_s(bodies.drone, now)
+        drone_cause = human_cause = ""
+        frozen_after = self.cfg.tracker.frozen_after_s
+        if in_air and frozen_after > 0 and (frozen := tr.frozen_s(bodies.drone)) >= frozen_after:
+            # A flying drone's pose cannot stay bit-identical: the feed is frozen.
+            drone_age = max(drone_age, frozen)
+            drone_cause = f"mocap pose frozen: identical for {frozen:.1f} s"
+        elif drone_age >= sc.drone_timeout_s:
+            drone_cause = tr.stale_cause(bodies.drone, now)
+        if human_age >= sc.human_timeout_s:
+            human_cause = tr.stale_cause(bodies.human, now)
+        if not self._airborne_reported and vs.connected and in_air and self.supervisor.state == "IDLE":
+            self._airborne_reported = True
+            log.warning("the vehicle is already in the air (%s, %s) and not under this daemon's command: "
+                        "nothing is sent to it until an operator says follow (take it over) or land",
+                        "armed" if vs.armed else "disarmed", vs.landed_state)
         return Facts(
-            now_s=now,
-            human_age_s=self.tracker.age_s(self.cfg.bodies.human, now),
-            drone_age_s=self.tracker.age_s(self.cfg.bodies.drone, now),
+            now_s=now, human_age_s=human_age, drone_age_s=drone_age,
             vehicle_connected=vs.connected, guided=vs.guided, armed=vs.armed, in_air=in_air,
-            battery_pct=vs.battery_pct, fence_outside=self._fence_outside(drone),
+            battery_pct=vs.battery_pct,
+            fence_outside=self._fence_outside(drone, floor=self.supervisor.state != "TAKEOFF"),
+            human_cause=human_cause, drone_cause=drone_cause,
         )
 
-    def _fence_outside(self, drone: np.ndarray | None) -> bool:
+    def _fence_outside(self, drone: np.ndarray | None, floor: bool = True) -> bool:
+        """Outside the geofence box; without ``floor`` its bottom does not count (a drone still
+        climbing through it during take-off)."""
         if drone is None:
             return False
         g = self.cfg.model.guards
-        return bool((drone < g.fence_min_array).any() or (drone > g.fence_max_array).any())
+        below = (drone < g.fence_min_array)[: 3 if floor else 2].any()
+        return bool(below or (drone > g.fence_max_array).any())
 
     def _tick(self) -> None:
         now = time.monotonic()
@@ -295,7 +343,9 @@ class Daemon:
         out = None
         setpoint = None
         guards: list[str] = []
-        stream = sup.streaming and facts.vehicle_connected and (state != "TAKEOFF" or self._stream_in_takeoff)
+        # Nothing commands a disarmed vehicle (the supervisor leaves FOLLOW/HOLD for it too).
+        stream = (sup.streaming and facts.vehicle_connected and vs.armed
+                  and (state != "TAKEOFF" or self._stream_in_takeoff))
         if stream:
             if self._streaming_since is None:
                 self._streaming_since = now
@@ -352,7 +402,7 @@ class Daemon:
     def _maybe_enter_guided(self, state: str, vs, now: float) -> None:
         """Re-enter OFFBOARD/GUIDED when following or holding in the air without it (after an
         operator follow/resume), once setpoints have streamed long enough for PX4's rule."""
-        if state not in ("FOLLOW", "HOLD") or vs.guided:
+        if state not in ("FOLLOW", "HOLD") or vs.guided or not vs.armed:
             return
         if self._guided_task is not None and not self._guided_task.done():
             return
@@ -425,6 +475,8 @@ class Daemon:
         self._seq += 1
         self._pub_tel.put(encode(tel))
         self.counters["telemetry"] += 1
+        if self.sinks is not None:
+            self.sinks.telemetry(tel)
 
     # ================================================================ supervisor actions
     def _on_transition(self, t: Transition) -> None:
@@ -433,6 +485,8 @@ class Daemon:
         pub = getattr(self, "_pub_evt", None)
         if pub is not None:
             pub.put(encode(t))
+        if getattr(self, "sinks", None) is not None:
+            self.sinks.event(t)
         if t.to_state == "TAKEOFF":
             self._stream_in_takeoff = False
             self._spawn(self._takeoff_sequence())
@@ -501,7 +555,10 @@ class Daemon:
         while True:
             await asyncio.sleep(0.1)
             vs = self.vehicle.state()
-            self._pub_veh.put(encode(msgspec.structs.replace(vs, stamp_s=time.monotonic())))
+            vs = msgspec.structs.replace(vs, stamp_s=time.monotonic())
+            self._pub_veh.put(encode(vs))
+            if self.sinks is not None:
+                self.sinks.vehicle(vs)
 
     # ================================================================ queries
     def _status(self) -> DaemonStatus:
@@ -515,6 +572,7 @@ class Daemon:
             drone_seen=self.tracker.age_s(self.cfg.bodies.drone, now) < self.cfg.supervisor.drone_timeout_s,
             cpu_latency=self.cpu_latency.status,
             counters={**self.counters, **self.tracker.counters.as_dict()},
+            instance=os.environ.get("ASFM_INSTANCE", ""),
         )
 
     def _answer_status(self, query) -> None:
@@ -533,7 +591,7 @@ class Daemon:
             reply = ControlReply(stamp_s=now, ok=False, state=self.supervisor.state, message=str(exc))
         else:
             ok, msg = self.supervisor.request(req.command, self._facts(now))
-            log.info("operator %s %s: %s", req.operator or "?", req.command, msg)
+            log.info("operator %s %s: %s%s", req.operator or "?", req.command, "" if ok else "refused: ", msg)
             reply = ControlReply(stamp_s=now, seq=req.seq, ok=ok, state=self.supervisor.state, message=msg)
         try:
             query.reply(self.keys.control, encode(reply))

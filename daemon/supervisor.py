@@ -14,7 +14,16 @@ Triggers (thresholds from ``[supervisor]`` in the config):
 - vehicle link lost → FAILSAFE: stop streaming, report; only an operator ``resume`` leaves it;
 - battery below battery_land_pct → LANDING;
 - the vehicle left OFFBOARD/GUIDED not at our request (pilot takeover) → IDLE: stop
-  commanding until the operator asks again (``follow``).
+  commanding until the operator asks again (``follow``);
+- the vehicle disarmed while following or holding (pilot, crash detection, a reboot) → LANDED:
+  nothing commands a disarmed vehicle;
+- a control tick that raised → HOLD for at least ``TICK_FAIL_HOLD_S``; ``TICK_FAILS_MAX``
+  failures within ``TICK_FAIL_WINDOW_S`` → FAILSAFE (stop commanding: the autopilot's own
+  offboard-loss failsafe takes over).
+
+Operator replies say what will really happen: a refusal gives the reason; ``land`` during
+FAILSAFE is queued and carried out when the link returns; ``resume`` looks at the vehicle's
+real state (on the ground and disarmed → LANDED; armed on the ground → LANDING; in the air → HOLD).
 """
 
 from __future__ import annotations
@@ -28,6 +37,9 @@ from asfm.schemas import Transition
 from .config import SupervisorSection
 
 STREAMING = frozenset({"TAKEOFF", "FOLLOW", "HOLD"})
+TICK_FAIL_HOLD_S = 1.0  # after a failed tick, HOLD at least this long before following again
+TICK_FAILS_MAX = 5  # this many failed ticks …
+TICK_FAIL_WINDOW_S = 2.0  # … within this window → FAILSAFE
 
 
 @dataclass(frozen=True)
@@ -43,6 +55,8 @@ class Facts:
     in_air: bool = False
     battery_pct: float | None = None
     fence_outside: bool = False
+    human_cause: str = ""  # why the human's pose is not fresh, when it is not
+    drone_cause: str = ""  # why the drone's pose is not fresh, when it is not
 
 
 class Supervisor:
@@ -60,12 +74,17 @@ class Supervisor:
         self.on_transition = on_transition
         self.history: list[Transition] = []
         self._hold_by_operator = False
+        self._hold_until_s = -math.inf
+        self._tick_fails: list[float] = []
+        self.pending: str = ""  # an operator command queued until it can be carried out
         self._seq = 0
 
     # ------------------------------------------------------------------ transitions
     def _go(self, to: str, reason: str, now_s: float) -> None:
         if to == self.state and reason == self.reason:
             return
+        if to != "FAILSAFE":
+            self.pending = ""
         t = Transition(seq=self._seq, stamp_s=now_s, from_state=self.state, to_state=to, reason=reason)
         self._seq += 1
         self.state, self.reason, self.since_s = to, reason, now_s
@@ -95,6 +114,19 @@ class Supervisor:
         if self.state not in ("IDLE", "LANDED", "FAILSAFE"):
             self._go("FAILSAFE", "vehicle link lost", now_s)
 
+    def tick_failed(self, why: str, now_s: float) -> None:
+        """A control tick raised: hold (the runtime's HOLD path is the simplest that commands);
+        failing again and again, stop commanding altogether."""
+        self._tick_fails = [t for t in self._tick_fails if now_s - t < TICK_FAIL_WINDOW_S] + [now_s]
+        if self.state not in STREAMING:
+            return
+        if len(self._tick_fails) >= TICK_FAILS_MAX:
+            self._go("FAILSAFE", f"control tick failing repeatedly ({len(self._tick_fails)} in "
+                                 f"{TICK_FAIL_WINDOW_S:g} s): {why}", now_s)
+        elif self.state != "TAKEOFF":
+            self._hold_until_s = now_s + TICK_FAIL_HOLD_S
+            self._go("HOLD", f"control tick failed: {why}", now_s)
+
     def pilot_takeover(self, mode: str, now_s: float) -> None:
         if self.state in ("FOLLOW", "HOLD"):
             self._go("IDLE", f"vehicle left guided mode (now {mode}): pilot or autopilot failsafe", now_s)
@@ -115,10 +147,14 @@ class Supervisor:
             if f.in_air:
                 return False, "vehicle already in the air: use follow"
             self._go("TAKEOFF", "operator: takeoff", now)
-            return True, "taking off"
+            return True, "taking off: arming and climbing (the outcome follows as a state change)"
         if command == "land":
             if s in ("LANDING", "LANDED"):
                 return True, f"already {s}"
+            if s == "FAILSAFE" and not f.vehicle_connected:
+                self.pending = "land"
+                return True, ("queued: the vehicle link is down; the land command goes out as soon as "
+                              "it is back (until then the autopilot's own link-loss failsafe applies)")
             if not f.in_air and not f.armed:
                 self._go("LANDED", "operator: land (on the ground)", now)
                 return True, "on the ground"
@@ -135,6 +171,12 @@ class Supervisor:
                 return False, "resume leaves FAILSAFE only"
             if not f.vehicle_connected:
                 return False, "vehicle not connected"
+            if s == "FAILSAFE" and not f.in_air:
+                if f.armed:
+                    self._go("LANDING", f"operator: {command} (vehicle armed on the ground)", now)
+                    return True, "the vehicle is on the ground and armed: landing (it disarms), not flying"
+                self._go("LANDED", f"operator: {command} (vehicle on the ground, disarmed)", now)
+                return True, "the vehicle is on the ground and disarmed: now LANDED (use takeoff to fly)"
             if s == "FAILSAFE" or (s in ("IDLE", "HOLD") and f.in_air):
                 self._hold_by_operator = False
                 self._go("HOLD", f"operator: {command}", now)
@@ -148,21 +190,33 @@ class Supervisor:
         if s in ("FOLLOW", "HOLD", "TAKEOFF", "LANDING") and not f.vehicle_connected:
             self.link_lost(now)
             return self.state
+        if s == "FAILSAFE" and self.pending == "land" and f.vehicle_connected:
+            if f.in_air or f.armed:
+                self._go("LANDING", "operator: land (queued during FAILSAFE; link back)", now)
+            else:
+                self._go("LANDED", "operator: land (queued during FAILSAFE; on the ground)", now)
+            return self.state
+        hc = f" ({f.human_cause})" if f.human_cause else ""
+        dc = f" ({f.drone_cause})" if f.drone_cause else ""
         if s in ("FOLLOW", "HOLD"):
-            if f.battery_pct is not None and f.battery_pct < c.battery_land_pct:
+            if not f.armed and not f.in_air:
+                self._go("LANDED", "vehicle disarmed on the ground: no longer commanding it", now)
+            elif f.battery_pct is not None and f.battery_pct < c.battery_land_pct:
                 self._go("LANDING", f"battery low ({f.battery_pct:.0f}% < {c.battery_land_pct:.0f}%)", now)
             elif f.human_age_s >= c.human_land_timeout_s:
-                self._go("LANDING", f"human not seen for {c.human_land_timeout_s:g} s", now)
+                self._go("LANDING", f"human not seen for {c.human_land_timeout_s:g} s{hc}", now)
             elif f.drone_age_s >= c.drone_land_timeout_s:
-                self._go("LANDING", f"drone pose stale for {c.drone_land_timeout_s:g} s", now)
+                self._go("LANDING", f"drone pose stale for {c.drone_land_timeout_s:g} s{dc}", now)
             elif f.human_age_s >= c.human_timeout_s:
-                self._go("HOLD", f"human not seen for {c.human_timeout_s:g} s", now)
+                self._go("HOLD", f"human not seen for {c.human_timeout_s:g} s{hc}", now)
             elif f.drone_age_s >= c.drone_timeout_s:
-                self._go("HOLD", f"drone pose stale for {c.drone_timeout_s:g} s", now)
+                self._go("HOLD", f"drone pose stale for {c.drone_timeout_s:g} s{dc}", now)
             elif f.fence_outside:
                 self._go("HOLD", "outside the geofence: returning", now)
-            elif s == "HOLD" and not self._hold_by_operator and f.guided:
+            elif (s == "HOLD" and not self._hold_by_operator and f.guided and now >= self._hold_until_s):
                 self._go("FOLLOW", "tracking restored", now)
+        elif s == "TAKEOFF" and f.fence_outside and f.in_air:
+            self._go("HOLD", "left the geofence during take-off: returning", now)
         elif s in ("IDLE", "LANDED") and c.auto_takeoff and f.vehicle_connected and not f.in_air:
             if f.human_age_s < c.human_timeout_s and f.drone_age_s < c.drone_timeout_s:
                 self._go("TAKEOFF", "auto take-off: human and drone tracked", now)

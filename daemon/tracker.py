@@ -1,9 +1,29 @@
 """Tracker: validated latest poses, robust velocities and the human's resampled history.
 
 Everything the daemon knows of the world passes through :meth:`Tracker.ingest`, which never
-raises on bad data: a frame with an older or repeated sequence number, or with any non-finite
-number, is dropped whole and counted; a single body jumping faster than ``max_speed_mps``
-(a mocap glitch: marker swap, reflection) is ignored for that frame and counted.
+raises on bad data and never accepts a frame that updates nothing:
+
+- Trust per source (the frame's ``source`` field). A source is locked on its last accepted
+  (sequence, stamp). A frame is consistent with it when its sequence is newer by at most
+  ``max_seq_jump`` and its stamp is newer too. Anything else (a repeat, a reordering, a forged
+  or corrupted jump, a stamp going back) is dropped and counted by reason; ``resync_frames``
+  dropped frames in a row that are consistent among themselves re-lock the source onto them
+  (a restarted source whose sequence starts again at 1, a counter that really jumped), so one
+  bad frame can blind the daemon for no more than that many frames.
+- Clock: with ``clock = "shared"`` a stamp is this host's ``time.monotonic()`` (the wire
+  convention), and a frame stamped more than ``max_stamp_offset_s`` from its receive time
+  is dropped (``dropped_stamp``). With ``"per_source"`` (a bridge on another host) the offset
+  receive − stamp is learned per source and a frame whose offset is that far from it is
+  dropped, and it re-locks like the sequence.
+- Bodies: a body with a non-finite or implausible value (|coordinate| > ``max_position_m``, a
+  quaternion whose norm is not within 0.9–1.1) is left out of that frame and counted
+  (``bad_bodies``); the rest of the frame is used. A body whose pose is not newer than its
+  track (another source saw it later) is counted (``stale_bodies``).
+- A single body jumping faster than ``max_speed_mps`` (a mocap glitch: marker swap,
+  reflection) is ignored for that frame and counted.
+
+Every drop reason has a counter (in telemetry and the status reply) and a log line at most
+every ``LOG_EVERY_S`` per reason. :meth:`Tracker.stale_cause` says why a body is not fresh.
 
 Velocity: first-order low-pass of finite differences over *source* timestamps,
 v ← v + (1 − e^(−Δt/τ)) (Δp/Δt − v), τ = ``velocity_tau_s`` (mocap noise of a few mm at
@@ -21,6 +41,7 @@ position every tick (a moved obstacle is where the mocap last saw it).
 from __future__ import annotations
 
 import itertools
+import logging
 import math
 from dataclasses import dataclass, field
 
@@ -30,8 +51,12 @@ from asfm.schemas import Box, Cylinder, MocapFrame
 
 from .controller import Scene
 
+log = logging.getLogger("asfm.daemon.tracker")
+
 RESET_GAP_S = 0.5  # a body unseen this long starts a fresh track (no velocity across the gap)
 PEOPLE_TIMEOUT_S = 1.0  # other bodies unseen this long are forgotten
+LOG_EVERY_S = 5.0  # at most one log line per drop reason this often (every drop is counted)
+CLOCKS = ("shared", "per_source")
 
 
 @dataclass
@@ -50,14 +75,46 @@ class Track:
 class Counters:
     frames: int = 0
     accepted: int = 0
-    dropped_old: int = 0
-    dropped_nonfinite: int = 0
+    dropped_old: int = 0  # sequence not newer than the source's (repeat, reordering)
+    dropped_seq_jump: int = 0  # sequence more than max_seq_jump ahead
+    dropped_stamp: int = 0  # stamp too far from the receive clock
+    dropped_stamp_order: int = 0  # newer sequence but a stamp not after the source's last
+    dropped_nonfinite: int = 0  # non-finite stamp
+    dropped_empty: int = 0  # no usable body at all
+    resyncs: int = 0  # a source re-locked onto a new sequence / clock
+    sources: int = 0
     glitches: int = 0
-    invalid_bodies: int = 0
+    invalid_bodies: int = 0  # flagged untracked by the mocap system (valid = false)
+    bad_bodies: int = 0  # non-finite or implausible values: left out of the frame
+    stale_bodies: int = 0  # a pose not newer than the body's track (from another source)
     decode_errors: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
+
+
+# what each drop counter means, for log lines and stale causes
+DROP_REASONS = {
+    "old": "sequence not newer than the source's last (repeat or reordering)",
+    "seq_jump": "sequence jumped ahead of the source's",
+    "stamp": "stamp far from the receive clock",
+    "stamp_order": "stamp not after the source's last",
+    "nonfinite": "non-finite stamp",
+    "empty": "no usable body",
+}
+
+
+@dataclass
+class _Source:
+    """Trust state of one mocap source: what it is locked on, and the run that may re-lock it."""
+
+    seq: int
+    stamp_s: float
+    offset_s: float  # receive − stamp (0 with a shared clock)
+    run: list[tuple[int, float, float]] = field(default_factory=list)  # (seq, stamp, offset)
+    last_drop: str = ""
+    last_drop_recv_s: float = -math.inf
+    last_accept_recv_s: float = -math.inf
 
 
 _KIND_CODE = {"human": 0, "pedestrian": 1, "drone": 2, "obstacle": 3}
@@ -100,6 +157,11 @@ class Tracker:
     history_len: int = 6
     velocity_tau_s: float = 0.08
     max_speed_mps: float = 15.0
+    clock: str = "shared"
+    max_stamp_offset_s: float = 0.5
+    max_seq_jump: int = 10_000
+    resync_frames: int = 3
+    max_position_m: float = 1000.0
     counters: Counters = field(default_factory=Counters)
     last_seq: int = -1
     last_frame_stamp_s: float | None = None
@@ -107,6 +169,11 @@ class Tracker:
     drone_orientation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
 
     def __post_init__(self) -> None:
+        if self.clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, not {self.clock!r}")
+        self._sources: dict[str, _Source] = {}
+        self._last_log_s: dict[str, float] = {}
+        self._logged: dict[str, int] = {}
         self._hist_keep_s = (self.history_len + 2) * self.history_dt_s
         # Human floor history (t, x, y), oldest first, in rows [_h0, _h0 + _hn) of a buffer with
         # one spare row after the end for the current pose (see human_history).
@@ -133,6 +200,9 @@ class Tracker:
         self._vel = grow(getattr(self, "_vel", None), 0.0, (3,))
         self._stamp = grow(getattr(self, "_stamp", None), -math.inf)
         self._recv = grow(getattr(self, "_recv", None), -math.inf)
+        self._moved = grow(getattr(self, "_moved", None), -math.inf)  # stamp of the last change
+        self._seen = grow(getattr(self, "_seen", None), -math.inf)  # recv of the last frame with it
+        self._invalid = grow(getattr(self, "_invalid", None), -math.inf)  # … flagged invalid
         self._glitch = grow(getattr(self, "_glitch", None), 0.0)
         self._code = grow(getattr(self, "_code", None), -1.0)
         self._shape_kind = grow(getattr(self, "_shape_kind", None), float(_NO_SHAPE))
@@ -157,7 +227,7 @@ class Tracker:
         return i
 
     def _layout_of(self, bodies: list, key: tuple) -> _Layout:
-        keep = [k for k, b in enumerate(bodies) if b.valid]
+        keep = [k for k, (_, _, ok) in enumerate(key) if ok]
         slots = np.array([self._slot_of(bodies[k].name, bodies[k].kind) for k in keep], dtype=np.intp)
         n = len(slots)
         consecutive = n > 0 and bool(np.all(slots == np.arange(slots[0], slots[0] + n)))
@@ -171,28 +241,116 @@ class Tracker:
         )
 
     # ------------------------------------------------------------------ ingest
+    def _drop(self, reason: str, frame: MocapFrame, recv_s: float, src: _Source | None) -> bool:
+        name = f"dropped_{reason}"
+        setattr(self.counters, name, getattr(self.counters, name) + 1)
+        if src is not None:
+            src.last_drop, src.last_drop_recv_s = reason, recv_s
+        self._log(reason, recv_s, f"mocap frame dropped: {DROP_REASONS[reason]} (source {frame.source!r}, "
+                                  f"seq {frame.seq}, stamp {frame.stamp_s:.3f} s, received {recv_s:.3f} s)")
+        return False
+
+    def _log(self, what: str, now_s: float, line: str) -> None:
+        """One warning per ``what`` at most every LOG_EVERY_S, saying how many were not logged."""
+        n = self._logged[what] = self._logged.get(what, 0) + 1
+        if now_s - self._last_log_s.get(what, -math.inf) >= LOG_EVERY_S:
+            self._last_log_s[what] = now_s
+            more = f" [{n - 1} more since the last report]" if n > 1 else ""
+            log.warning("%s%s", line, more)
+            self._logged[what] = 0
+
+    def _consistent(self, seq: int, stamp: float, offset: float, ref_seq: int, ref_stamp: float,
+                    ref_offset: float) -> str:
+        """'' when (seq, stamp, offset) can follow the reference, else the drop reason."""
+        if seq <= ref_seq:
+            return "old"
+        if seq - ref_seq > self.max_seq_jump:
+            return "seq_jump"
+        if not stamp > ref_stamp:
+            return "stamp_order"
+        if self.clock == "per_source" and abs(offset - ref_offset) > self.max_stamp_offset_s:
+            return "stamp"
+        return ""
+
+    def _trust(self, frame: MocapFrame, recv_s: float) -> bool:
+        """The per-source sequence and clock rules; True when the frame may be used."""
+        stamp, seq = frame.stamp_s, frame.seq
+        src = self._sources.get(frame.source)
+        if not math.isfinite(stamp):
+            return self._drop("nonfinite", frame, recv_s, src)
+        offset = recv_s - stamp
+        if self.clock == "shared":
+            if abs(offset) > self.max_stamp_offset_s:  # never re-locked: the clock is this host's
+                return self._drop("stamp", frame, recv_s, src)
+            offset = 0.0
+        if src is None:
+            self._sources[frame.source] = _Source(seq, stamp, offset, last_accept_recv_s=recv_s)
+            self.counters.sources = len(self._sources)
+            return True
+        why = self._consistent(seq, stamp, offset, src.seq, src.stamp_s, src.offset_s)
+        if not why:
+            src.seq, src.stamp_s, src.last_accept_recv_s = seq, stamp, recv_s
+            if self.clock == "per_source":  # follow slow drift between the two clocks
+                src.offset_s += 0.01 * (offset - src.offset_s)
+            src.run.clear()
+            return True
+        run = src.run
+        if run and self._consistent(seq, stamp, offset, *run[-1]):
+            run.clear()
+        run.append((seq, stamp, offset))
+        if len(run) < self.resync_frames:
+            return self._drop(why, frame, recv_s, src)
+        # A consistent run of rejected frames: the source restarted or really jumped.
+        self.counters.resyncs += 1
+        offsets = sorted(r[2] for r in run)
+        log.warning("mocap source %r re-synchronised after %d consistent frames: sequence %d → %d (%s)",
+                    frame.source, len(run), src.seq, seq, DROP_REASONS[why])
+        src.seq, src.stamp_s, src.offset_s = seq, stamp, offsets[len(offsets) // 2]
+        src.last_accept_recv_s = recv_s
+        run.clear()
+        return True
+
     def ingest(self, frame: MocapFrame, recv_s: float) -> bool:
         """Take one frame; return False (and count why) when it is dropped."""
         self.counters.frames += 1
-        if frame.seq <= self.last_seq:
-            self.counters.dropped_old += 1
+        if not self._trust(frame, recv_s):
             return False
         bodies = frame.bodies
         nb = len(bodies)
         # position and orientation of every body in one array call
         rows = np.fromiter(_ch([b.position + b.orientation for b in bodies]), float, 7 * nb).reshape(nb, 7)
-        if not (math.isfinite(frame.stamp_s) and np.isfinite(rows).all()):
-            self.counters.dropped_nonfinite += 1
-            return False
+        ok = np.isfinite(rows).all(axis=1)
+        if ok.all():
+            ok = (np.abs(rows[:, :3]) <= self.max_position_m).all(axis=1)
+            q2 = (rows[:, 3:] * rows[:, 3:]).sum(axis=1)
+            ok &= (q2 >= 0.81) & (q2 <= 1.21)
+        else:
+            with np.errstate(invalid="ignore"):
+                q2 = (rows[:, 3:] * rows[:, 3:]).sum(axis=1)
+                ok &= (np.abs(rows[:, :3]) <= self.max_position_m).all(axis=1) & (q2 >= 0.81) & (q2 <= 1.21)
+        n_bad = nb - int(ok.sum())
+        if n_bad:
+            self.counters.bad_bodies += n_bad
+            bad = [bodies[k].name for k in np.flatnonzero(~ok)[:3]]
+            self._log("bad_body", recv_s, f"mocap bodies left out of a frame: {', '.join(bad)}"
+                                          f"{' …' if n_bad > 3 else ''} (non-finite or implausible"
+                                          f" position or orientation; source {frame.source!r})")
+            if n_bad == nb and nb:
+                return self._drop("empty", frame, recv_s, self._sources.get(frame.source))
         self.last_seq = frame.seq
         self.last_frame_stamp_s = frame.stamp_s
         self.last_frame_recv_s = recv_s
         self.counters.accepted += 1
-        key = tuple([(b.name, b.kind, b.valid) for b in bodies])
+        key = tuple([(b.name, b.kind, b.valid and bool(ok[k])) for k, b in enumerate(bodies)])
         lay = self._layout
         if lay is None or lay.key != key:
             lay = self._layout = self._layout_of(bodies, key)
-        self.counters.invalid_bodies += lay.n_invalid
+        if lay.n_invalid:
+            self.counters.invalid_bodies += lay.n_invalid - n_bad
+            for k, (name, kind, good) in enumerate(key):
+                if not good and ok[k]:
+                    i = self._slot_of(name, kind)
+                    self._invalid[i] = self._seen[i] = recv_s
         if not len(lay.slots):
             return True
         pos = rows[:, :3] if lay.keep is None else rows[lay.keep, :3]
@@ -227,6 +385,12 @@ class Tracker:
         a = 1.0 - np.exp(-safe_dt / self.velocity_tau_s)
         new_vel = np.where(smooth[:, None], vel + a[:, None] * (raw_v - vel), 0.0)
         take_c = take[:, None]
+        self._seen[idx] = recv_s
+        stale = ~fresh & ~(dt > 0)
+        if stale.any():  # another source already gave a newer pose of these bodies
+            self.counters.stale_bodies += int(stale.sum())
+        changed = take & (fresh | (p != old_pos).any(axis=1))
+        self._moved[idx] = np.where(changed, stamp_s, self._moved[idx])
         self._vel[idx] = np.where(take_c, new_vel, vel)
         self._pos[idx] = np.where(take_c, p, old_pos)
         self._stamp[idx] = np.where(take, stamp_s, self._stamp[idx])
@@ -266,6 +430,36 @@ class Tracker:
     def age_s(self, name: str, now_s: float) -> float:
         i = self._slot.get(name)
         return math.inf if i is None else now_s - float(self._recv[i])
+
+    def frozen_s(self, name: str) -> float:
+        """How long (source time) the body's accepted pose has stayed bit-identical: real
+        mocap always has noise, so a moving body (a drone in flight) frozen for long is a
+        frozen source, not a still body."""
+        i = self._slot.get(name)
+        if i is None or self._stamp[i] == -math.inf:
+            return 0.0
+        return float(self._stamp[i] - self._moved[i])
+
+    def stale_cause(self, name: str, now_s: float) -> str:
+        """Why a body's pose is not fresh, in words (for the supervisor's reason)."""
+        i = self._slot.get(name)
+        frames_age = math.inf if self.last_frame_recv_s is None else now_s - self.last_frame_recv_s
+        drops = [s for s in self._sources.values() if s.last_drop_recv_s > s.last_accept_recv_s]
+        if drops:
+            s = max(drops, key=lambda s: s.last_drop_recv_s)
+            total = sum(getattr(self.counters, f"dropped_{r}") for r in DROP_REASONS)
+            return f"mocap frames rejected: {DROP_REASONS[s.last_drop]} ({total} dropped so far)"
+        if i is None:
+            if frames_age == math.inf:
+                return "no mocap frame received yet"
+            return f"body {name!r} is in no mocap frame"
+        if self._seen[i] < (self.last_frame_recv_s or -math.inf):
+            return f"body {name!r} missing from the mocap frames"
+        if self._invalid[i] > self._recv[i]:
+            return f"body {name!r} flagged untracked by the mocap system"
+        if frames_age > 0.5:
+            return f"no mocap frame for {frames_age:.1f} s"
+        return f"body {name!r} not updated for {now_s - float(self._recv[i]):.1f} s"
 
     @property
     def human(self) -> Track | None:

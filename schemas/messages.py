@@ -180,13 +180,18 @@ class DaemonStatus(_Msg, frozen=True, kw_only=True):
     drone_seen: bool = False
     cpu_latency: str = ""  # the PM QoS request: "off", "held: ≤ N µs" or "not held: <why>"
     counters: dict[str, int] = {}
+    instance: str = ""  # the daemon's ASFM_INSTANCE (the demo's nonce: it talks only to its own daemon)
 
 
 ControlCommand = Literal["takeoff", "follow", "hold", "land", "resume", "status"]
 
 
 class ControlRequest(_Msg, frozen=True, kw_only=True):
-    """Operator command, sent as the payload of a query on the control key."""
+    """Operator command, sent as the payload of a query on ``control/<operator>``.
+
+    ``operator`` is what the sender says of itself: informational only. The daemon records
+    the operator named by the key, which a hardened site's access control binds to the
+    session's certificate (``schemas/keys.py``, ``deploy/zenoh/README.md``)."""
 
     command: ControlCommand
     operator: str = ""
@@ -196,6 +201,7 @@ class ControlReply(_Msg, frozen=True, kw_only=True):
     ok: bool
     state: SupervisorState
     message: str = ""
+    operator: str = ""  # the operator the daemon recorded the command under ("" = none named)
 
 
 MESSAGES: tuple[type[Struct], ...] = (

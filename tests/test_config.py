@@ -63,3 +63,53 @@ def test_demo_names_a_bad_scenario_before_starting_anything(capsys):
     assert main(["demo", "--scenario", "no-such-scene", "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "scenario 'no-such-scene'" in err and "promenade" in err
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        # each of these was accepted, and each flew into danger or stopped the tick loop
+        ({"model": {"guards": {"fence_min": [10, -50, 0.3], "fence_max": [-10, 50, 4.0]}}},
+         "model.guards.fence_min[0]: must be below fence_max[0]"),
+        ({"model": {"guards": {"fence_min": [0, 0, 0.3], "fence_max": [2, 50, 4.0]}}},
+         "model.guards.fence_max[0]: the fence is 2 m wide in x"),
+        ({"control": {"takeoff_height_m": 10}}, "control.takeoff_height_m: 10 m is outside the fence"),
+        ({"model": {"companion": {"height_m": 5.0}}}, "model.companion.height_m: 5 m is outside the fence"),
+        ({"control": {"rate_hz": float("inf")}}, "control.rate_hz: must be finite"),
+        ({"control": {"rate_hz": 1e9}}, "control.rate_hz: must be ≤ 500 Hz"),
+        ({"control": {"frame_grace_s": 10}}, "control.frame_grace_s: must be below one control period"),
+        ({"supervisor": {"battery_land_pct": 150}},
+         "supervisor.battery_land_pct: a percentage must be within"),
+        ({"bodies": {"human": "drone1"}}, "bodies.drone: must differ from bodies.human"),
+        ({"mavlink": {"command_retries": -1}}, "mavlink.command_retries: must be within 0–100"),
+        ({"mavlink": {"url": "udp://127.0.0.1:14540"}}, "mavlink.url: 'udp://127.0.0.1:14540'"),
+        ({"mavlink": {"url": "tcp:127.0.0.1:99999"}}, "mavlink.url: 'tcp:127.0.0.1:99999': port"),
+        ({"mavlink": {"url": "pixhawk"}}, "mavlink.url: 'pixhawk' is not a MAVLink connection string"),
+        ({"mavlink": {"url": "/dev/ttyUSB0,fast"}}, "mavlink.url: '/dev/ttyUSB0,fast': baud rate"),
+        ({"model": {"drone_person": {"k": 5.0, "A": 2.0}}}, "model.drone_person: missing B, d, lam"),
+        ({"tracker": {"clock": "gps"}}, "tracker.clock: must be one of shared, per_source"),
+        ({"tracker": {"resync_frames": 0}}, "tracker.resync_frames: must be within 1–100"),
+        ({"model": {"guards": {"fence_max": [50, 50, float("inf")]}}},
+         "model.guards.fence_max[2]: must be finite"),
+        ({"supervisor": {"drone_land_timeout_s": 0.1}}, "supervisor.drone_land_timeout_s: must be ≥"),
+    ],
+)
+def test_semantically_dangerous_values_name_the_key(override, message):
+    with pytest.raises(ConfigError) as exc:
+        load_config(overrides=override)
+    assert str(exc.value).startswith(message), str(exc.value)
+
+
+def test_good_mavlink_urls_and_infinite_limits_are_accepted():
+    for url in ("udpin:0.0.0.0:14550", "udpout:10.0.0.2:14555", "tcp:127.0.0.1:5760", "tcpin:0.0.0.0:5760",
+                "/dev/ttyUSB0,921600", "/dev/serial/by-id/usb-ArduPilot", "COM3,57600"):
+        assert load_config(overrides={"mavlink": {"url": url}}).mavlink.url == url
+    cfg = load_config(overrides={"model": {"shaping": {"max_jerk_mps3": float("inf")}}})
+    assert cfg.model.shaping.max_jerk_mps3 == float("inf")
+
+
+def test_a_file_that_is_not_utf8_is_one_line(tmp_path):
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes('site = "caf\xe9"\n'.encode("latin-1"))
+    with pytest.raises(ConfigError, match=r"latin1.toml: not UTF-8 text \(byte 11"):
+        load_config(bad)

@@ -276,8 +276,8 @@ def run(coro) -> None:
 
 
 def _drop_counts(t: Telemetry) -> tuple[int, int, int]:
-    c = t.counters
-    return c["decode_errors"], c["dropped_nonfinite"], c["dropped_old"]
+    c = t.counters  # a non-finite body is left out of its frame; a non-finite stamp drops the frame
+    return c["decode_errors"], c["dropped_nonfinite"] + c["bad_bodies"], c["dropped_old"]
 
 
 # ====================================================================== bad input and queries

@@ -124,3 +124,73 @@ def test_unknown_command_refused(cmd):
     s = Supervisor(CFG)
     accepted, msg = s.request(cmd, ok())
     assert not accepted and "unknown command" in msg
+
+
+# ---------------------------------------------------------------- replies say what will happen
+
+
+def failsafe() -> Supervisor:
+    s = following()
+    s.update(ok(2.0, vehicle_connected=False))
+    assert s.state == "FAILSAFE"
+    return s
+
+
+def test_land_during_failsafe_is_queued_and_carried_out_when_the_link_returns():
+    s = failsafe()
+    accepted, msg = s.request("land", ok(2.1, vehicle_connected=False))
+    assert accepted and msg.startswith("queued")
+    s.update(ok(2.2, vehicle_connected=False))
+    assert s.state == "FAILSAFE"  # still nothing to send it on; not a LANDING that bounces back
+    s.update(ok(3.0))  # link back, still flying
+    assert (s.state, s.reason) == ("LANDING", "operator: land (queued during FAILSAFE; link back)")
+
+
+def test_queued_land_with_the_vehicle_down_already_ends_landed():
+    s = failsafe()
+    s.request("land", ok(2.1, vehicle_connected=False))
+    s.update(ok(3.0, armed=False, in_air=False))
+    assert s.state == "LANDED"
+
+
+def test_resume_looks_at_the_real_vehicle():
+    s = failsafe()  # the autopilot rebooted: on the ground, disarmed
+    accepted, msg = s.request("resume", ok(3.0, armed=False, in_air=False, guided=False))
+    assert accepted and "disarmed" in msg and s.state == "LANDED"
+    s = failsafe()
+    accepted, msg = s.request("resume", ok(3.0, armed=True, in_air=False))
+    assert accepted and s.state == "LANDING"
+    s = failsafe()
+    assert s.request("resume", ok(3.0))[0] and s.state == "HOLD"  # in the air: hold, then follow
+
+
+def test_a_disarmed_vehicle_is_not_commanded():
+    s = following()
+    s.update(ok(2.0, armed=False, in_air=False))
+    assert s.state == "LANDED" and not s.streaming
+
+
+def test_a_failed_tick_holds_and_repeated_failures_end_in_failsafe():
+    s = following()
+    s.tick_failed("ZeroDivisionError: float division by zero", 2.0)
+    assert (s.state, s.reason) == ("HOLD", "control tick failed: ZeroDivisionError: float division by zero")
+    s.update(ok(2.5))
+    assert s.state == "HOLD"  # not straight back into the code that failed
+    s.update(ok(3.1))
+    assert s.state == "FOLLOW"
+    for k in range(4):
+        s.tick_failed("boom", 3.2 + 0.1 * k)
+    assert s.state == "FAILSAFE" and "repeatedly" in s.reason
+
+
+def test_stale_reasons_name_the_cause():
+    s = following()
+    s.update(ok(2.0, drone_age_s=0.4, drone_cause="mocap frames rejected: stamp far from the receive clock"))
+    assert s.reason == "drone pose stale for 0.3 s (mocap frames rejected: stamp far from the receive clock)"
+
+
+def test_leaving_the_fence_during_takeoff_holds():
+    s = Supervisor(CFG)
+    s.request("takeoff", ok(in_air=False, armed=False))
+    s.update(ok(1.0, fence_outside=True))
+    assert (s.state, s.reason) == ("HOLD", "left the geofence during take-off: returning")

@@ -19,11 +19,18 @@ def test_old_repeated_and_nonfinite_frames_are_dropped_and_counted():
     assert tr.ingest(frame(5, 1.0), 1.0)
     assert not tr.ingest(frame(5, 1.01), 1.01)  # repeated
     assert not tr.ingest(frame(3, 1.02), 1.02)  # older
-    assert not tr.ingest(frame(6, 1.03, human=(math.nan, 0.0, 1.7)), 1.03)
-    assert not tr.ingest(frame(7, 1.04, drone=(0.0, math.inf, 1.0)), 1.04)
+    # a non-finite body is left out of its frame; the rest of the frame is used
+    assert tr.ingest(frame(6, 1.03, human=(math.nan, 0.0, 1.7), drone=(1.1, 1.0, 1.8)), 1.03)
+    assert tr.ingest(frame(7, 1.04, drone=(0.0, math.inf, 1.0)), 1.04)
+    assert not tr.ingest(MocapFrame(seq=8, stamp_s=math.nan, bodies=[]), 1.05)  # no usable stamp
+    bad = [Body(name="human", kind="human", position=(math.nan, 0.0, 1.7)),
+           Body(name="drone1", kind="drone", position=(1.0, 1.0, 1e9))]
+    assert not tr.ingest(MocapFrame(seq=9, stamp_s=1.06, bodies=bad), 1.06)  # nothing usable
     c = tr.counters
-    assert (c.frames, c.accepted, c.dropped_old, c.dropped_nonfinite) == (5, 1, 2, 2)
+    assert (c.frames, c.accepted, c.dropped_old, c.dropped_nonfinite, c.dropped_empty) == (7, 3, 2, 1, 1)
+    assert c.bad_bodies == 4
     np.testing.assert_allclose(tr.human.pos, [0.0, 0.0, 1.7])  # the bad values never got in
+    np.testing.assert_allclose(tr.drone.pos, [1.1, 1.0, 1.8])
 
 
 def test_velocity_estimate_is_robust_to_noise_and_glitches():
