@@ -6,24 +6,45 @@ from .main import CliError
 
 
 def register(sub) -> None:
-    p = sub.add_parser("sim", help="the simulated world (what the demo starts)")
+    p = sub.add_parser("sim", help="the simulated world (what the demo starts)",
+                       epilog="examples:\n  asfm sim world --scenario plaza    (with asfm run)\n")
     s = p.add_subparsers(dest="sim_command", metavar="PART", required=True)
-    w = s.add_parser("world", help="crowd and human publishing mocap over Zenoh + a simulated vehicle")
-    w.add_argument("--scenario", default="promenade", help="scenario name or TOML file")
-    w.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
+    w = s.add_parser("world", help="crowd and human publishing mocap over Zenoh + a simulated vehicle",
+                     description="A social-force crowd and the accompanied human publish mocap frames to the "
+                     "daemon's Zenoh endpoint; a simulated PX4 or ArduCopter speaks MAVLink to its port.",
+                     epilog="""examples:
+  asfm run &  asfm sim world                       the demo's two processes by hand (default ports)
+  asfm sim world --scenario crowd --autopilot ardupilot --duration 120
+""")
+    w.add_argument("--scenario", default="promenade", metavar="NAME|FILE",
+                   help="shipped scenario (promenade, plaza, crowd, empty) or a TOML file")
+    w.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4", help="simulated autopilot")
     w.add_argument("--mavlink-url", default="udpout:127.0.0.1:14540", help="where the daemon listens")
     w.add_argument("--rate", type=float, default=120.0, help="mocap frame rate [Hz]")
+    w.add_argument("--fault", action="append", default=[], metavar="KIND@START[+DURATION]",
+                   help="inject a mocap fault, timed from when the world starts walking "
+                        "(e.g. drone_missing@10+0.3, seq_reset@12; kinds: asfm.sim.faults); repeatable")
     w.add_argument("--noise", type=float, default=0.002, help="mocap position noise σ [m]")
     w.add_argument("--duration", type=float, default=0.0, help="seconds to run (0 = until stopped)")
     w.add_argument("--start-height", type=float, default=0.0,
                    help="people wait until the drone is this high [m] (0 = walk from the start)")
     w.add_argument("--wait-for-follow", action="store_true",
                    help="people wait until the daemon's telemetry reports FOLLOW (what the demo uses)")
-    w.add_argument("--zenoh-endpoint", default=None, metavar="EP")
-    w.add_argument("--zenoh-config", default=None, metavar="FILE")
-    w.add_argument("--site", default="lab")
-    w.add_argument("--drone", default="drone1")
-    w.add_argument("--log-level", default="INFO")
+    w.add_argument("--zenoh-endpoint", default=None, metavar="EP",
+                   help="the daemon's Zenoh endpoint (default: ASFM_ZENOH_ENDPOINT or tcp/127.0.0.1:7450)")
+    w.add_argument("--zenoh-config", default=None, metavar="FILE", help="full Zenoh JSON5 config file")
+    w.add_argument("--site", default="lab", help="site key chunk")
+    w.add_argument("--drone", default="drone1", help="drone key chunk and the drone's mocap body name")
+    w.add_argument("--mocap", choices=["zenoh", "natnet"], default="zenoh",
+                   help="zenoh: publish MocapFrames; natnet: act as OptiTrack Motive (NatNet unicast, "
+                        "Y-up) for asfm mocap natnet")
+    w.add_argument("--natnet-port", type=int, default=1510, help="NatNet command port on 127.0.0.1")
+    w.add_argument("--natnet-version", default="4.1", choices=["3.0", "3.1", "4.0", "4.1", "4.2"],
+                   help="NatNet bitstream version")
+    w.add_argument("--natnet-body-map", default=None, metavar="FILE",
+                   help="write the body map of this world (for asfm mocap natnet --body-map) here")
+    w.add_argument("--log-level", default="INFO", type=str.upper,
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="log level")
     w.set_defaults(func=_world)
 
 
@@ -44,16 +65,42 @@ def _world(args) -> int:
 
     if not args.rate > 0:
         raise CliError(f"--rate must be > 0, got {args.rate}")
+    from asfm.sim.faults import Fault, FaultError
+
+    try:
+        faults = [Fault.parse(f) for f in args.fault]
+    except FaultError as exc:
+        raise CliError(str(exc)) from None
     start = scenario.drone_start or (0.0, 0.0, 0.0)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with SimVehicle(args.mavlink_url, autopilot=args.autopilot, home_enu=(start[0], start[1], 0.0)) as veh:
-        with connect(args, wait_s=10.0, what="asfm sim world") as session:
-            feed = MocapFeed(scenario, session, Keys(args.site, args.drone), veh, rate_hz=args.rate,
-                             noise_m=args.noise, drone_name=args.drone,
-                             start_height_m=args.start_height,
-                             wait_for_follow=args.wait_for_follow).start()
-            stop.wait(args.duration if args.duration > 0 else None)
-            feed.stop()
+    natnet = sink = None
+    if args.mocap == "natnet":
+        from pathlib import Path
+
+        from asfm.sim.natnet_feed import NatNetFeedSink, NatNetServer, body_map_toml
+
+        if args.natnet_body_map:
+            Path(args.natnet_body_map).write_text(body_map_toml(scenario, drone=args.drone))
+        try:
+            natnet = NatNetServer("127.0.0.1", args.natnet_port,
+                                  version=tuple(int(v) for v in args.natnet_version.split("."))).start()
+        except OSError as exc:
+            raise CliError(f"NatNet command port 127.0.0.1:{args.natnet_port}: "
+                           f"{exc.strerror or exc}") from None
+        sink = NatNetFeedSink(natnet)
+    home = (start[0], start[1], 0.0)
+    try:
+        with SimVehicle(args.mavlink_url, autopilot=args.autopilot, home_enu=home) as veh:
+            with connect(args, wait_s=10.0, what="asfm sim world") as session:
+                feed = MocapFeed(scenario, session, Keys(args.site, args.drone), veh, rate_hz=args.rate,
+                                 noise_m=args.noise, drone_name=args.drone,
+                                 start_height_m=args.start_height,
+                                 wait_for_follow=args.wait_for_follow, faults=faults, sink=sink).start()
+                stop.wait(args.duration if args.duration > 0 else None)
+                feed.stop()
+    finally:
+        if natnet is not None:
+            natnet.close()
     return 0

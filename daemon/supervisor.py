@@ -39,7 +39,7 @@ from .config import SupervisorSection
 STREAMING = frozenset({"TAKEOFF", "FOLLOW", "HOLD"})
 TICK_FAIL_HOLD_S = 1.0  # after a failed tick, HOLD at least this long before following again
 TICK_FAILS_MAX = 5  # this many failed ticks …
-TICK_FAIL_WINDOW_S = 2.0  # … within this window → FAILSAFE
+TICK_FAIL_WINDOW_S = 10.0  # … within this window → FAILSAFE (each retry comes after a 1 s hold)
 
 
 @dataclass(frozen=True)

@@ -14,11 +14,13 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from asfm.schemas import Body, Box, Cylinder, Keys, MocapFrame, SchemaError, Telemetry, decode, encode
 
+from .faults import Fault, FaultInjector
 from .scenario import Scenario
 from .world import World
 
@@ -38,6 +40,20 @@ def obstacle_bodies(scenario: Scenario) -> list[Body]:
     return out
 
 
+class _SinkPublisher:
+    """A publisher's ``put`` that hands the (decoded) frame to a callable instead of Zenoh."""
+
+    def __init__(self, sink: Callable[[MocapFrame], None]) -> None:
+        self.sink = sink
+
+    def put(self, data: bytes) -> None:
+        try:
+            frame = decode(MocapFrame, data)
+        except SchemaError:  # an injected garbage/truncated fault: nothing the sink can carry
+            return
+        self.sink(frame)
+
+
 def _yaw_quat(yaw: float) -> tuple[float, float, float, float]:
     return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
 
@@ -48,7 +64,8 @@ class MocapFeed:
     def __init__(self, scenario: Scenario, session, keys: Keys, vehicle, *, rate_hz: float = 120.0,
                  noise_m: float = 0.002, seed: int | None = None, human_name: str = "human",
                  drone_name: str = "drone1", start_height_m: float = 0.0,
-                 wait_for_follow: bool = False) -> None:
+                 wait_for_follow: bool = False, faults: list[Fault] | None = None,
+                 sink: Callable[[MocapFrame], None] | None = None) -> None:
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self.scenario = scenario
@@ -59,7 +76,8 @@ class MocapFeed:
         self.rng = np.random.default_rng(scenario.seed if seed is None else seed)
         self.keys = keys
         self.human_name, self.drone_name = human_name, drone_name
-        self._pub = session.declare_publisher(keys.mocap)
+        # sink: frames go there (e.g. a simulated NatNet server, asfm.sim.natnet_feed) instead of Zenoh
+        self._pub = session.declare_publisher(keys.mocap) if sink is None else _SinkPublisher(sink)
         self._obstacles = obstacle_bodies(scenario)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -73,6 +91,9 @@ class MocapFeed:
             self._tel_sub = session.declare_subscriber(keys.telemetry, self._on_telemetry)
         self.seq = 0
         self.overruns = 0
+        # Injected mocap faults (asfm.sim.faults), timed from the moment the world starts walking.
+        self.faults = FaultInjector(list(faults), human_name, drone_name) if faults else None
+        self._walk_t0: float | None = None
 
     def frame(self, stamp_s: float) -> MocapFrame:
         w = self.world
@@ -111,7 +132,15 @@ class MocapFeed:
             self.world.step(dt, drone_pos=np.asarray(truth.position, dtype=float)[None],
                             drone_vel=np.asarray(truth.velocity, dtype=float)[None])
         self.seq += 1
-        self._pub.put(encode(self.frame(time.monotonic())))
+        now = time.monotonic()
+        if self.started and self._walk_t0 is None:
+            self._walk_t0 = now
+        if self.faults is None:
+            self._pub.put(encode(self.frame(now)))
+            return
+        t = -1.0 if self._walk_t0 is None else now - self._walk_t0
+        for data in self.faults.apply(self.frame(now), t):
+            self._pub.put(data)
 
     def run(self, duration_s: float | None = None) -> None:
         period = 1.0 / self.rate_hz

@@ -1,0 +1,342 @@
+"""The fault matrix, flown: the real daemon in-process, the simulated PX4 over loopback UDP and
+the simulated world's mocap feed (``asfm.sim.feed``) with faults injected at chosen times
+(``asfm.sim.faults``, the same options as ``asfm sim world --fault``).
+
+Each flight takes off, follows the walking human of the ``empty`` scenario, and then meets its
+faults in turn; the assertions are about states, reasons and counters (what the daemon did),
+never about how fast the machine was. The README's reliability table points here.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from asfm.cli.common import send_control
+from asfm.daemon.config import load_config
+from asfm.daemon.runtime import Daemon
+from asfm.drivers.zenoh_io import make_config, open_session
+from asfm.schemas import Keys, SchemaError, Telemetry, Transition, decode
+from asfm.sim.faults import Fault, FaultError, FaultInjector
+from asfm.sim.feed import MocapFeed
+from asfm.sim.scenario import load_scenario
+from asfm.sim.vehicle import SimVehicle
+from asfm.sim.world import default_predictor
+
+pytestmark = pytest.mark.integration
+
+DRONE_TIMEOUT_S = 0.5
+DRONE_LAND_TIMEOUT_S = 3.0
+HUMAN_TIMEOUT_S = 0.5
+HUMAN_LAND_TIMEOUT_S = 4.0
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Flight:
+    """Daemon + simulated vehicle + simulated world with faults + an operator session."""
+
+    def __init__(self, faults: list[str]) -> None:
+        self.scenario = load_scenario("empty")
+        self.faults = [Fault.parse(f) for f in faults]
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        udp = free_port(socket.SOCK_DGRAM)
+        lo, hi = self.scenario.fence
+        self.cfg = load_config(None, {
+            "mavlink": {"url": f"udpin:127.0.0.1:{udp}", "heartbeat_timeout_s": 1.0,
+                        "command_timeout_s": 0.5},
+            "control": {"takeoff_height_m": 1.5, "takeoff_timeout_s": 15.0, "land_timeout_s": 15.0},
+            "supervisor": {"human_timeout_s": HUMAN_TIMEOUT_S, "human_land_timeout_s": HUMAN_LAND_TIMEOUT_S,
+                           "drone_timeout_s": DRONE_TIMEOUT_S, "drone_land_timeout_s": DRONE_LAND_TIMEOUT_S},
+            "model": {"guards": {"fence_min": list(lo), "fence_max": list(hi)}},
+        })
+        self.keys = Keys(self.cfg.site, self.cfg.drone)
+        start = self.scenario.drone_start
+        self.sim = SimVehicle(f"udpout:127.0.0.1:{udp}", autopilot="px4", heartbeat_rate_hz=5.0,
+                              status_rate_hz=5.0, takeoff_speed_mps=3.0, land_speed_mps=2.0,
+                              velocity_tau_s=0.1, home_enu=(start[0], start[1], 0.0))
+        self.lock = threading.Lock()
+        self.telemetry: list[tuple[float, Telemetry]] = []
+        self.events: list[Transition] = []
+
+    async def __aenter__(self) -> Flight:
+        self.sim.start()
+        self.daemon = Daemon(self.cfg, predictor=default_predictor(),
+                             zenoh_config=make_config("listen", endpoint=self.endpoint))
+        self.task = asyncio.ensure_future(self.daemon.run())
+        self.session = await self._connect()
+        self._subs = [self.session.declare_subscriber(self.keys.telemetry, self._on_tel),
+                      self.session.declare_subscriber(self.keys.events, self._on_evt)]
+        self.feed = MocapFeed(self.scenario, self.session, self.keys, self.sim, rate_hz=120.0,
+                              start_height_m=1.2, wait_for_follow=True, faults=self.faults).start()
+        await self.wait(lambda: self.daemon.vehicle.state().connected, 10, "the vehicle link")
+        await self.wait(lambda: (t := self.latest()) is not None and t.human_position is not None
+                        and t.drone_position is not None, 10, "telemetry with human and drone")
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        self.feed.stop()
+        self.daemon.stop()
+        try:
+            await asyncio.wait_for(self.task, 10.0)
+        finally:
+            for s in self._subs:
+                s.undeclare()
+            await asyncio.to_thread(self.session.close)
+            self.sim.stop()
+
+    async def _connect(self):
+        deadline = time.monotonic() + 10.0
+        while True:
+            if self.task.done():
+                self.task.result()
+            try:
+                conf = make_config("connect", endpoint=self.endpoint, connect_timeout_ms=500)
+                return await asyncio.to_thread(open_session, conf, what="test operator")
+            except Exception:
+                if time.monotonic() > deadline:
+                    raise
+                await asyncio.sleep(0.1)
+
+    def _on_tel(self, sample) -> None:
+        try:
+            t = decode(Telemetry, sample.payload.to_bytes())
+        except SchemaError:
+            return
+        with self.lock:
+            self.telemetry.append((time.monotonic(), t))
+
+    def _on_evt(self, sample) -> None:
+        try:
+            ev = decode(Transition, sample.payload.to_bytes())
+        except SchemaError:
+            return
+        with self.lock:
+            self.events.append(ev)
+
+    def latest(self) -> Telemetry | None:
+        with self.lock:
+            return self.telemetry[-1][1] if self.telemetry else None
+
+    def transitions(self) -> list[Transition]:
+        with self.lock:
+            return list(self.events)
+
+    async def wait(self, pred, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not pred():
+            if self.task.done():
+                self.task.result()
+            if time.monotonic() > deadline:
+                t = self.latest()
+                raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}; state "
+                                     f"{t.state if t else None!r}, transitions "
+                                     f"{[(e.to_state, e.reason) for e in self.transitions()]}")
+            await asyncio.sleep(0.02)
+
+    async def control(self, command: str):
+        return await asyncio.to_thread(send_control, self.session, self.keys, command)
+
+    async def take_off(self) -> None:
+        reply = await self.control("takeoff")
+        assert reply.ok, reply.message
+        await self.wait(lambda: (t := self.latest()) is not None and t.state == "FOLLOW", 20.0, "FOLLOW")
+        await self.wait(lambda: self.feed._walk_t0 is not None, 10.0, "the world to start walking")
+
+    def flight_time(self) -> float:
+        return time.monotonic() - self.feed._walk_t0
+
+    async def until(self, t_s: float) -> None:
+        """Wait until ``t_s`` seconds of flight time (the faults' clock)."""
+        await self.wait(lambda: self.flight_time() >= t_s, t_s + 30.0, f"flight time {t_s:g} s")
+
+    def window(self, a_s: float, b_s: float) -> list[Telemetry]:
+        t0 = self.feed._walk_t0
+        with self.lock:
+            return [t for r, t in self.telemetry if t0 + a_s <= r < t0 + b_s]
+
+
+def run(coro, timeout_s: float = 120.0) -> None:
+    asyncio.run(asyncio.wait_for(coro, timeout_s))
+
+
+def test_fault_specs_parse_and_bad_ones_name_the_problem():
+    assert Fault.parse("drone_missing@10+0.3") == Fault("drone_missing", 10.0, 0.3)
+    assert Fault.parse("seq_reset@2") == Fault("seq_reset", 2.0, 1.0)
+    for bad, why in (("warp@1", "unknown kind 'warp'"), ("nan", "expected KIND@START"),
+                     ("nan@x", "are seconds"), ("nan@1+0", "DURATION > 0"), ("nan@-1", "START must be ≥ 0")):
+        with pytest.raises(FaultError, match=why):
+            Fault.parse(bad)
+
+
+def test_injector_delays_in_bursts_and_keeps_every_frame():
+    from asfm.schemas import Body, MocapFrame
+
+    inj = FaultInjector([Fault("delay", 1.0, 1.0)])
+    sent = []
+    for k in range(300):  # 3 s at 100 Hz
+        body = Body(name="human", kind="human", position=(0, 0, 0))
+        f = MocapFrame(seq=k + 1, stamp_s=k / 100, bodies=[body])
+        sent.append(len(inj.apply(f, k / 100)))
+    assert sum(sent) == 300  # nothing lost, only held
+    bursts = [n for n in sent[100:201] if n]
+    assert len(bursts) == 5 and min(bursts[:-1]) >= 19  # every 200 ms, ~20 frames at once
+
+
+def test_mocap_faults_that_must_not_interrupt_following():
+    """Garbage, repeats, reorderings, forged stamps and sequences, a restarted source, bad
+    values for a tenth of a second and 200 ms delivery bursts: the drone keeps following."""
+    faults = ["duplicate@1+0.5", "out_of_order@2+0.5", "future_stamp@3+0.3", "seq_jump@4", "seq_reset@5",
+              "garbage@6+0.3", "truncated@7+0.1", "nan@8+0.1", "inf@9+0.1", "absurd@10+0.1",
+              "bad_quat@11+0.2", "human_invalid@12+0.2", "delay@13+2"]
+
+    async def scenario():
+        async with Flight(faults) as fl:
+            await fl.take_off()
+            start = fl.latest().counters
+            n_events = len(fl.transitions())
+            await fl.until(16.0)
+            after = fl.transitions()[n_events:]
+            assert after == [], f"following interrupted: {[(e.to_state, e.reason) for e in after]}"
+            c = fl.latest().counters
+            d = {k: c[k] - start.get(k, 0) for k in c}
+            n = fl.feed.faults.counts  # frames the feed altered, by fault: the counts to expect
+            expect_old = n["duplicate"] + n["out_of_order"] // 2 + 2  # + 2 frames before the re-lock
+            assert expect_old <= d["dropped_old"] <= expect_old + 2, (d, n)  # a reset costs 2, not uptime
+            assert d["resyncs"] == 1, d
+            assert d["dropped_stamp"] == n["future_stamp"], (d, n)
+            assert d["dropped_seq_jump"] == 1, d
+            assert d["decode_errors"] == n["garbage"] + n["truncated"], (d, n)
+            assert d["bad_bodies"] == n["nan"] + n["inf"] + n["absurd"] + n["bad_quat"], (d, n)
+            assert d["invalid_bodies"] == n["human_invalid"], (d, n)
+            # The 200 ms bursts: nothing lurches when a burst of frames catches up.
+            burst = fl.window(13.0, 15.5)
+            assert burst, "no telemetry during the delayed frames"
+            speeds = [np.hypot(*t.drone_velocity[:2]) for t in burst if t.drone_velocity]
+            assert max(speeds) < 2.5, f"velocity estimate jumped to {max(speeds):.2f} m/s"
+            assert all(t.state == "FOLLOW" for t in fl.window(1.0, 16.0))
+
+    run(scenario())
+
+
+def test_mocap_faults_that_must_hold_then_recover_and_then_land():
+    faults = ["drone_missing@1+0.3", "drone_missing@3+1.0", "human_missing@6+1.5", "frozen@10+1.5",
+              "drone_missing@15+6"]
+
+    async def scenario():
+        async with Flight(faults) as fl:
+            await fl.take_off()
+            n0 = len(fl.transitions())
+            await fl.until(2.5)
+            assert fl.transitions()[n0:] == [], "0.3 s without the drone's pose is within the hold threshold"
+            await fl.until(14.5)
+            seen = [(e.to_state, e.reason) for e in fl.transitions()[n0:]]
+            holds = [r for s, r in seen if s == "HOLD"]
+            assert any(r.startswith("drone pose stale for 0.5 s (body 'drone1' missing from the mocap frames")
+                       for r in holds), seen
+            assert any(r.startswith("human not seen for 0.5 s (body 'human' missing") for r in holds), seen
+            assert any("mocap pose frozen" in r for r in holds), seen
+            assert [s for s, _ in seen].count("FOLLOW") == 3, f"each hold recovers: {seen}"
+            assert "LANDING" not in [s for s, _ in seen]
+            await fl.wait(lambda: fl.latest().state == "LANDING", 15.0, "LANDING after 3 s without the drone")
+            last = fl.transitions()[-1]
+            assert last.reason.startswith("drone pose stale for 3 s (body 'drone1' missing"), last.reason
+            await fl.wait(lambda: fl.latest().state == "LANDED", 20.0, "LANDED")
+
+    run(scenario())
+
+
+def test_the_human_lost_for_good_lands():
+    async def scenario():
+        async with Flight(["human_missing@1+30"]) as fl:
+            await fl.take_off()
+            await fl.wait(lambda: fl.latest().state == "LANDING", 15.0, "LANDING")
+            reasons = [e.reason for e in fl.transitions()]
+            want = (f"human not seen for {HUMAN_LAND_TIMEOUT_S:g} s "
+                    "(body 'human' missing from the mocap frames)")
+            assert want in reasons, reasons
+            await fl.wait(lambda: fl.latest().state == "LANDED", 20.0, "LANDED")
+
+    run(scenario())
+
+
+def test_a_tick_that_raises_holds_and_the_loop_goes_on(monkeypatch):
+    """A bug in the controller step must not stop the tick loop nor leave the vehicle unattended."""
+    import asfm.daemon.runtime as runtime
+
+    real_step = runtime.step
+    broken = {"on": False}
+
+    def step(*a, **kw):
+        if broken["on"]:
+            raise ZeroDivisionError("float division by zero")
+        return real_step(*a, **kw)
+
+    monkeypatch.setattr(runtime, "step", step)
+
+    async def scenario():
+        async with Flight([]) as fl:
+            await fl.take_off()
+            broken["on"] = True
+            await fl.wait(lambda: fl.latest().state == "HOLD", 5.0, "HOLD after a failed tick")
+            why = fl.transitions()[-1].reason
+            assert why == "control tick failed: ZeroDivisionError: float division by zero", why
+            t_hold = time.monotonic()
+            await asyncio.sleep(0.5)
+            assert fl.latest().stamp_s > t_hold and fl.latest().state == "HOLD"  # ticks go on
+            assert fl.sim.last_setpoint() is not None
+            await fl.wait(lambda: fl.latest().state == "FAILSAFE", 10.0, "FAILSAFE when it keeps failing")
+            assert "repeatedly" in fl.transitions()[-1].reason
+            broken["on"] = False
+            assert (await fl.control("resume")).ok
+            await fl.wait(lambda: fl.latest().state == "FOLLOW", 10.0, "FOLLOW once the step works again")
+            assert fl.latest().counters["tick_errors"] >= 5
+
+    run(scenario())
+
+
+def test_the_human_walking_out_of_the_fence_leaves_the_drone_inside(tmp_path):
+    """The companion point goes out with the human; the fence keeps the drone in (the shared
+    controller step, flown offline by the batched world, whose fence is the scenario's)."""
+    from asfm.sim.world import World
+
+    path = tmp_path / "out_of_fence.toml"
+    path.write_text('''name = "out_of_fence"
+seed = 1
+[area]
+x = [-10.0, 10.0]
+y = [-10.0, 10.0]
+[fence]
+min = [-3.0, -8.0, 0.3]
+max = [3.0, 8.0, 4.0]
+[human]
+waypoints = [[-2.0, -6.0], [7.0, -6.0], [7.0, 4.0], [-2.0, 4.0]]
+loop = true
+speed_mps = 1.1
+[drone]
+start = [-2.0, -4.8, 1.5]
+''')
+    sc = load_scenario(str(path))
+    w = World(sc, experiments=1)
+    lo, hi = np.array(sc.fence[0]), np.array(sc.fence[1])
+    worst_out, human_out = 0.0, 0
+    for k in range(int(40.0 / w.dt_s)):
+        w.step()
+        if k * w.dt_s < 3.0:
+            continue
+        p = w.drone_pos[0]
+        worst_out = max(worst_out, float(np.max(np.r_[lo - p, p - hi])))
+        human_out += not (lo[0] <= w.human_pos[0][0] <= hi[0])
+    assert human_out * w.dt_s > 10.0, "the human never left the fence: the test would prove nothing"
+    assert worst_out <= 0.05, f"the drone left the fence by {worst_out:.2f} m"
+    assert math.isfinite(worst_out)
