@@ -267,10 +267,11 @@ def _check_ranges(obj: Any, prefix: str) -> None:
     if isinstance(obj, DaemonConfig):
         from asfm.schemas.keys import Keys
 
-        try:
-            Keys(obj.site, obj.drone)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
+        for name in ("site", "drone"):
+            try:
+                Keys(**{name: getattr(obj, name)})
+            except ValueError as exc:
+                raise ConfigError(f"{name}: {exc}") from None
         if obj.supervisor.human_land_timeout_s < obj.supervisor.human_timeout_s:
             raise ConfigError("supervisor.human_land_timeout_s: must be ≥ supervisor.human_timeout_s")
         if obj.supervisor.drone_land_timeout_s < obj.supervisor.drone_timeout_s:

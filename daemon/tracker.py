@@ -319,15 +319,11 @@ class Tracker:
         nb = len(bodies)
         # position and orientation of every body in one array call
         rows = np.fromiter(_ch([b.position + b.orientation for b in bodies]), float, 7 * nb).reshape(nb, 7)
-        ok = np.isfinite(rows).all(axis=1)
-        if ok.all():
-            ok = (np.abs(rows[:, :3]) <= self.max_position_m).all(axis=1)
-            q2 = (rows[:, 3:] * rows[:, 3:]).sum(axis=1)
-            ok &= (q2 >= 0.81) & (q2 <= 1.21)
-        else:
-            with np.errstate(invalid="ignore"):
-                q2 = (rows[:, 3:] * rows[:, 3:]).sum(axis=1)
-                ok &= (np.abs(rows[:, :3]) <= self.max_position_m).all(axis=1) & (q2 >= 0.81) & (q2 <= 1.21)
+        a = np.abs(rows)  # a NaN compares False: not ok
+        ok = (a[:, :3] <= self.max_position_m).all(axis=1) & (a[:, 3:] <= 1.1).all(axis=1)
+        q = np.where(ok[:, None], rows[:, 3:], 0.0)  # no overflow: only |q| ≤ 1.1 is squared
+        q2 = (q * q).sum(axis=1)
+        ok &= (q2 >= 0.81) & (q2 <= 1.21)
         n_bad = nb - int(ok.sum())
         if n_bad:
             self.counters.bad_bodies += n_bad

@@ -24,7 +24,7 @@ def test_shipped_example_config_loads_and_sets_the_tick():
         ({"model": {"drone_person": "bird"}}, "model.drone_person: unknown preset 'bird'"),
         ({"model": {"guards": {"fence_min": [0, 0]}}}, "model.guards.fence_min: expected a list of 3"),
         ({"supervisor": {"auto_takeoff": "yes"}}, "supervisor.auto_takeoff: expected true or false"),
-        ({"site": "my site"}, "site 'my site' must be one key chunk"),
+        ({"site": "my site"}, "site: site 'my site' must be one key chunk"),
         ({"mavlink": {"command_retries": 1.5}}, "mavlink.command_retries: expected an integer"),
         ({"model": {"guards": {"escape_speed_mps": -1.5}}}, "model.guards.escape_speed_mps: must be ≥ 0"),
         ({"model": {"guards": {"give_way_gain": -1}}}, "model.guards.give_way_gain: must be ≥ 0"),
