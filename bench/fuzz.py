@@ -59,7 +59,8 @@ def main() -> int:
                 fn()
                 result = "ok"
             except Exception as exc:  # hypothesis re-raises the shrunk counterexample
-                result = f"BROKEN: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
+                first = (str(exc).splitlines() or [""])[0][:200]
+                result = f"BROKEN: {type(exc).__name__}: {first}"
                 status = 1
             dt = time.perf_counter() - t0
             print(f"{name:<12} {args.cases:>8} {dt:>8.1f} {args.cases / dt:>9.0f}  {result}", flush=True)

@@ -62,7 +62,8 @@ def check_decoders(data: bytes) -> None:
             assert str(exc).split(" ", 2)[1] in (cls.__name__, f"{cls.__name__}:"), str(exc)
         else:
             assert isinstance(msg, cls)
-            assert decode(cls, encode(msg)) == msg  # what decodes re-encodes to the same message
+            again = encode(msg)  # what decodes re-encodes to the same message (bytes: NaN ≠ NaN)
+            assert encode(decode(cls, again)) == again
 
 
 # ------------------------------------------------------------------------------ config

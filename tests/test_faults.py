@@ -340,3 +340,132 @@ start = [-2.0, -4.8, 1.5]
     assert human_out * w.dt_s > 10.0, "the human never left the fence: the test would prove nothing"
     assert worst_out <= 0.05, f"the drone left the fence by {worst_out:.2f} m"
     assert math.isfinite(worst_out)
+
+
+def test_a_control_loop_starved_for_a_while_skips_its_missed_ticks_and_does_not_burst():
+    """The event loop blocked for 0.4 s (a starved CPU, a swapped-out process): the missed
+    deadlines are counted as overruns and skipped; no burst of catch-up setpoints follows."""
+
+    async def scenario():
+        async with Flight([]) as fl:
+            await fl.take_off()
+            await asyncio.sleep(0.5)
+            before = fl.latest().counters
+            time.sleep(0.4)  # on the daemon's loop: this test's coroutine is that loop's
+            resumed = time.monotonic()
+            await asyncio.sleep(0.2)
+            after = [t for r, t in fl.telemetry if r >= resumed]
+            assert after, "no telemetry after the stall"
+            c = fl.latest().counters
+            assert c["overruns"] - before["overruns"] >= 15  # ~20 ticks due in 0.4 s at 50 Hz
+            first = min(after, key=lambda t: t.stamp_s).counters
+            # 0.2 s after the stall: at most the ticks due in 0.2 s (+ the one that was late)
+            assert c["setpoints"] - first["setpoints"] <= 0.2 * fl.cfg.control.rate_hz + 2
+            assert fl.latest().state in ("FOLLOW", "HOLD")
+            await fl.wait(lambda: fl.latest().state == "FOLLOW", 5.0, "FOLLOW after the stall")
+
+    run(scenario())
+
+
+def test_the_daemon_killed_in_flight_and_restarted_does_not_rearm_and_says_the_vehicle_is_up(tmp_path):
+    """SIGKILL in FOLLOW; PX4 fails safe out of OFFBOARD (COM_OF_LOSS_T) and loiters. The new
+    daemon starts IDLE, says at start that a vehicle is airborne, sends nothing until an
+    operator says follow, and then takes it over."""
+    import signal
+    import subprocess
+    import sys
+
+    sc = load_scenario("empty")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    udp = free_port(socket.SOCK_DGRAM)
+    lo, hi = sc.fence
+    cfg = tmp_path / "asfm.toml"
+    cfg.write_text(f"""
+[zenoh]
+endpoint = "{endpoint}"
+[mavlink]
+url = "udpin:127.0.0.1:{udp}"
+heartbeat_timeout_s = 1.0
+command_timeout_s = 0.5
+[control]
+takeoff_height_m = 1.5
+[model.guards]
+fence_min = {list(lo)}
+fence_max = {list(hi)}
+""")
+    start = sc.drone_start
+    sim = SimVehicle(f"udpout:127.0.0.1:{udp}", autopilot="px4", heartbeat_rate_hz=5.0, status_rate_hz=5.0,
+                     takeoff_speed_mps=3.0, land_speed_mps=2.0, velocity_tau_s=0.1,
+                     home_enu=(start[0], start[1], 0.0))
+    keys = Keys()
+
+    def spawn(log):
+        return subprocess.Popen([sys.executable, "-m", "asfm.cli", "run", "--config", str(cfg)],
+                                stdout=subprocess.DEVNULL, stderr=open(log, "w"))
+
+    def connect():
+        deadline = time.monotonic() + 15.0
+        while True:
+            try:
+                return open_session(make_config("connect", endpoint=endpoint, connect_timeout_ms=500))
+            except Exception:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+
+    def status(s):
+        from asfm.cli.common import query_status
+        return query_status(s, keys, timeout_s=1.0)
+
+    def wait(pred, timeout_s, what, log):
+        deadline = time.monotonic() + timeout_s
+        while not pred():
+            if time.monotonic() > deadline:
+                raise AssertionError(f"timed out waiting for {what}; daemon log:\n{log.read_text()[-3000:]}")
+            time.sleep(0.1)
+
+    first, second = tmp_path / "first.log", tmp_path / "second.log"
+    sim.start()
+    d1 = spawn(first)
+    d2 = None
+    try:
+        s = connect()
+        feed = MocapFeed(sc, s, keys, sim, rate_hz=100.0).start()
+        try:
+            wait(lambda: (st := status(s)) is not None and st.vehicle_connected and st.human_seen
+                 and st.drone_seen, 20, "the first daemon to see everything", first)
+            assert send_control(s, keys, "takeoff").ok
+            wait(lambda: (st := status(s)) is not None and st.state == "FOLLOW", 25, "FOLLOW", first)
+        finally:
+            feed.stop()
+            s.close()
+        d1.send_signal(signal.SIGKILL)
+        d1.wait(5)
+        assert sim.true_state().position[2] > 1.0 and sim.armed
+        killed = time.monotonic()
+        d2 = spawn(second)
+        s = connect()
+        feed = MocapFeed(sc, s, keys, sim, rate_hz=100.0).start()
+        try:
+            wait(lambda: (st := status(s)) is not None and st.vehicle_connected and st.drone_seen, 20,
+                 "the second daemon to see the vehicle", second)
+            wait(lambda: "already in the air" in second.read_text(), 10, "the airborne warning", second)
+            time.sleep(2.0)
+            st = status(s)
+            assert st.state == "IDLE", st
+            sp = sim.last_setpoint()
+            assert sp is None or sp.stamp_s < killed + 0.5, "the new daemon commanded the vehicle unasked"
+            assert sim.armed and sim.true_state().position[2] > 1.0  # never disarmed, never re-armed
+            reply = send_control(s, keys, "follow")
+            assert reply.ok, reply.message
+            wait(lambda: (st := status(s)) is not None and st.state == "FOLLOW", 20, "FOLLOW after follow",
+                 second)
+        finally:
+            feed.stop()
+            s.close()
+    finally:
+        for d in (d1, d2):
+            if d is not None and d.poll() is None:
+                d.terminate()
+                d.wait(10)
+        sim.stop()
