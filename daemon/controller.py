@@ -6,9 +6,12 @@ batch dimensions ``...`` (none for the daemon, ``(E,)`` for the sweep).
 
 One tick, in order (shared/DESIGN.md):
   predictor → companion point now and predicted → ASFM forces + height force
-  → low-pass → approach envelope near people (giving way sideways) → velocity limits
-  (speed, accel, jerk)
-  → separation floor → geofence clamp.
+  → low-pass → :func:`shape_and_guard`: approach envelope near people (giving way sideways)
+  → velocity limits (speed, accel, jerk) → separation floor → geofence clamp.
+
+:func:`shape_and_guard` is the one safety path: the ASFM step, the APF baseline
+(``asfm.sim.apf``) and HOLD (:func:`hold_step`, the daemon's zero-velocity command) all go
+through it, so a guard changed here changes every one of them.
 
 The velocity v in the force laws is the step's own last command (the model's velocity, as in
 the thesis's semi-implicit integration v ← v + F·dt), not the measured one: a velocity-controlled
@@ -185,41 +188,94 @@ def step(
     sp = params.shaping
     f_lp = lowpass(state.shaping.force_lp, f_total, dt, sp.force_tau_s)
     raw = fm.clip_speed(v_model + f_lp * dt, sp.max_speed_h_mps, sp.max_speed_v_mps)
+    n_people, d_people = geometry[0][..., 0, :, :], geometry[1][..., 0, :]
+    g = shape_and_guard(raw, scene, state.shaping, params, n_people, d_people, people_mask)
+
+    to_human = scene.human_pos[..., :2] - r[..., :2]
+    yaw = np.arctan2(to_human[..., 1], to_human[..., 0])
+
+    out = StepOutput(
+        velocity=g.velocity, yaw=yaw, raw_velocity=raw,
+        f_goal=f_goal, f_goal_pred=f_goal_pred, f_people=f_people, f_obstacles=f_obst,
+        f_height=f_height, f_total=f_total, f_filtered=f_lp,
+        prediction=pred, companion=g_now, companion_pred=g_pred, nearest_person_m=g.nearest_person_m,
+        approach_limited=g.approach_limited, floor_active=g.floor_active, fence_clamped=g.fence_clamped,
+        fence_outside=g.fence_outside,
+    )
+    new_state = ControllerState(ShapingState(force_lp=f_lp, vel=g.shaper_vel, acc=g.shaper_acc), heading)
+    return out, new_state
+
+
+@dataclass(frozen=True)
+class Guarded:
+    """What :func:`shape_and_guard` decided: the command and the shaper's next (vel, acc)."""
+
+    velocity: np.ndarray  # (..., 3) the command to send, ENU m/s
+    shaper_vel: np.ndarray  # (..., 3)
+    shaper_acc: np.ndarray  # (..., 3)
+    nearest_person_m: np.ndarray  # (...) body distance to the nearest person (incl. the human)
+    approach_limited: np.ndarray  # (...) bool
+    floor_active: np.ndarray  # (...) bool
+    fence_clamped: np.ndarray  # (...) bool
+    fence_outside: np.ndarray  # (...) bool
+
+
+def shape_and_guard(
+    target: np.ndarray, scene: Scene, shaping: ShapingState, params: ControllerParams,
+    n_people: np.ndarray, d_people: np.ndarray, people_mask: np.ndarray, *, guards: bool = True,
+) -> Guarded:
+    """The one path from a method's velocity target (..., 3) [m/s] to the command sent.
+
+    approach envelope → speed/accel/jerk limits → separation floor → geofence clamp
+    (``asfm.daemon.model.guards``, ``asfm.daemon.model.shaping``). People are the accompanied
+    human first, then the others (:func:`people_with_human`), with their body geometry
+    n̂ (..., P, 3) and distance r (..., P) from the drone. ``guards=False`` shapes only (the
+    APF baseline measured as a method on its own).
+    """
+    sp, gp, r = params.shaping, params.guards, scene.drone_pos
+    no = np.zeros(r.shape[:-1], dtype=bool)
+    dist, away = nearest_of(n_people, d_people, people_mask)
+    if not guards:
+        v_shaped, a_shaped = limit_velocity(shaping, target, params.dt_s, sp)
+        outside = np.any((r < gp.fence_min_array) | (r > gp.fence_max_array), axis=-1)
+        return Guarded(v_shaped, v_shaped, a_shaped, dist, no, no, no, outside)
     # The approach envelope shapes the target, so braking near people is smooth too; the hard
     # floor after the shaper stays the last resort.
-    n_people, d_people = geometry[0][..., 0, :, :], geometry[1][..., 0, :]
     people_vel = None
     if scene.people_vel is not None:
         people_vel = np.concatenate([scene.human_vel[..., None, :], scene.people_vel], axis=-2)
     # No stepping round the accompanied human (person 0): the companion goal places the drone.
-    target, braking = approach_limit(raw, n_people, d_people, people_mask, params.guards, people_vel,
+    target, braking = approach_limit(target, n_people, d_people, people_mask, gp, people_vel,
                                      r[..., :2] - scene.human_pos[..., :2], _others(people_mask))
-    v_shaped, a_shaped = limit_velocity(state.shaping, target, dt, sp)
-
+    v_shaped, a_shaped = limit_velocity(shaping, target, params.dt_s, sp)
     # Guards: safety beats smoothness.
-    dist, away = nearest_of(n_people, d_people, people_mask)
-    away = escape_direction(n_people, d_people, people_mask, dist, away, params.guards)
-    v_cmd, floor_on = separation_floor(v_shaped, dist, away, params.guards)
-    v_cmd, fenced, outside = geofence_clamp(r, v_cmd, params.guards)
+    away = escape_direction(n_people, d_people, people_mask, dist, away, gp)
+    v_cmd, floor_on = separation_floor(v_shaped, dist, away, gp)
+    v_cmd, fenced, outside = geofence_clamp(r, v_cmd, gp)
     overridden = floor_on | fenced | outside
     # An override breaks the shaper's continuity: restart it from the command actually sent,
     # at rest acceleration (which keeps its invariant).
     new_vel = np.where(overridden[..., None], fm.clip_speed(v_cmd, sp.max_speed_h_mps, sp.max_speed_v_mps),
                        v_shaped)
     new_acc = np.where(overridden[..., None], 0.0, a_shaped)
+    return Guarded(v_cmd, new_vel, new_acc, dist, braking, floor_on, fenced, outside)
 
-    to_human = scene.human_pos[..., :2] - r[..., :2]
-    yaw = np.arctan2(to_human[..., 1], to_human[..., 0])
 
-    out = StepOutput(
-        velocity=v_cmd, yaw=yaw, raw_velocity=raw,
-        f_goal=f_goal, f_goal_pred=f_goal_pred, f_people=f_people, f_obstacles=f_obst,
-        f_height=f_height, f_total=f_total, f_filtered=f_lp,
-        prediction=pred, companion=g_now, companion_pred=g_pred, nearest_person_m=dist,
-        approach_limited=braking, floor_active=floor_on, fence_clamped=fenced, fence_outside=outside,
-    )
-    new_state = ControllerState(ShapingState(force_lp=f_lp, vel=new_vel, acc=new_acc), heading)
-    return out, new_state
+def hold_step(
+    scene: Scene, state: ControllerState, params: ControllerParams
+) -> tuple[Guarded, ControllerState]:
+    """HOLD (pure): a zero-velocity target through :func:`shape_and_guard` — the drone brakes
+    within the acceleration and jerk limits, and still gives way to walkers, keeps the
+    separation floor and the geofence. The held heading and force low-pass carry over."""
+    r = scene.drone_pos
+    people, people_mask = people_with_human(scene)
+    n_people, d_people = fm.pair_geometry(r[..., None, :], 0.0, people, params.person_height_m,
+                                          state.shaping.vel[..., None, :])
+    n_people, d_people = n_people[..., 0, :, :], d_people[..., 0, :]
+    g = shape_and_guard(np.zeros_like(r), scene, state.shaping, params, n_people, d_people, people_mask)
+    new_state = ControllerState(ShapingState(force_lp=state.shaping.force_lp, vel=g.shaper_vel,
+                                             acc=g.shaper_acc), state.heading)
+    return g, new_state
 
 
 def empty_scene_arrays(batch: tuple[int, ...] = ()) -> dict[str, np.ndarray]:

@@ -22,17 +22,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from asfm.daemon.controller import ControllerState, Scene, StepOutput, companion_targets, people_with_human
-from asfm.daemon.model import forces as fm
-from asfm.daemon.model.guards import (
-    approach_limit,
-    escape_direction,
-    geofence_clamp,
-    nearest_of,
-    separation_floor,
+from asfm.daemon.controller import (
+    ControllerState,
+    Scene,
+    StepOutput,
+    companion_targets,
+    people_with_human,
+    shape_and_guard,
 )
+from asfm.daemon.model import forces as fm
 from asfm.daemon.model.params import ControllerParams
-from asfm.daemon.model.shaping import ShapingState, limit_velocity, lowpass
+from asfm.daemon.model.shaping import ShapingState, lowpass
 
 
 @dataclass(frozen=True)
@@ -108,28 +108,11 @@ def step(
     sp = params.shaping
     f_lp = lowpass(state.shaping.force_lp, total, dt, sp.force_tau_s)
     raw = fm.clip_speed(f_lp, sp.max_speed_h_mps, sp.max_speed_v_mps)
-    no = np.zeros(r.shape[:-1], dtype=bool)
-    target, braking = approach_limit(raw, n_p, rho_p, people_mask, params.guards) if apf.guards else (raw, no)
-    v_shaped, a_shaped = limit_velocity(state.shaping, target, dt, sp)
-    dist, away = nearest_of(n_p, rho_p, people_mask)
-    v_cmd = v_shaped
-    floor_on, fenced = no, no
-    if apf.guards:
-        away = escape_direction(n_p, rho_p, people_mask, dist, away, params.guards)
-        v_cmd, floor_on = separation_floor(v_cmd, dist, away, params.guards)
-        v_cmd, fenced, outside = geofence_clamp(r, v_cmd, params.guards)
-    else:
-        lo = np.asarray(params.guards.fence_min)
-        hi = np.asarray(params.guards.fence_max)
-        outside = np.any((r < lo) | (r > hi), axis=-1)
-    overridden = floor_on | fenced
-    new_vel = np.where(
-        overridden[..., None], fm.clip_speed(v_cmd, sp.max_speed_h_mps, sp.max_speed_v_mps), v_shaped
-    )
-    new_acc = np.where(overridden[..., None], 0.0, a_shaped)
+    # The daemon's one safety path (the same envelope, give-way, floor and fence as the ASFM's).
+    g = shape_and_guard(raw, scene, state.shaping, params, n_p, rho_p, people_mask, guards=apf.guards)
     to_human = scene.human_pos[..., :2] - r[..., :2]
     out = StepOutput(
-        velocity=v_cmd,
+        velocity=g.velocity,
         yaw=np.arctan2(to_human[..., 1], to_human[..., 0]),
         raw_velocity=raw,
         f_goal=a_now,
@@ -142,10 +125,10 @@ def step(
         prediction=pred,
         companion=g_now,
         companion_pred=g_pred,
-        nearest_person_m=dist,
-        approach_limited=braking,
-        floor_active=floor_on,
-        fence_clamped=fenced,
-        fence_outside=outside,
+        nearest_person_m=g.nearest_person_m,
+        approach_limited=g.approach_limited,
+        floor_active=g.floor_active,
+        fence_clamped=g.fence_clamped,
+        fence_outside=g.fence_outside,
     )
-    return out, ControllerState(ShapingState(force_lp=f_lp, vel=new_vel, acc=new_acc), heading)
+    return out, ControllerState(ShapingState(force_lp=f_lp, vel=g.shaper_vel, acc=g.shaper_acc), heading)

@@ -520,17 +520,22 @@ def test_operator_flight_and_losing_the_human():
             assert following and all(t.setpoint is not None and t.forces is not None for t in following)
             assert following[-1].setpoint_rate_hz >= 20
 
-            # The human disappears: HOLD with zero velocity, then LANDING.
+            # The human disappears: HOLD brakes to zero velocity (within the shaper's acceleration
+            # and jerk limits, as every command does), then LANDING.
             rig.feed.human = None
             hidden = time.monotonic()
             await rig.wait_state("HOLD", 3.0)
-            await rig.settle(0.3)
+            await rig.settle(0.5)
             held = [t for t in rig.since(hidden) if t.state == "HOLD" and t.setpoint is not None]
-            assert held and all(t.setpoint.velocity == (0.0, 0.0, 0.0) for t in held), [
-                (t.setpoint, t.guards, t.drone_position, t.nearest_person_m) for t in held[:5]]
+            speeds = [math.dist(t.setpoint.velocity, (0, 0, 0)) for t in held]
+            assert held and all(b <= a + 1e-9 for a, b in zip(speeds, speeds[1:], strict=False)), speeds
+            t_hold = held[0].stamp_s
+            late = [t for t in held if t.stamp_s - t_hold >= 0.3]
+            assert late and all(math.dist(t.setpoint.velocity, (0, 0, 0)) < 1e-6 for t in late), [
+                (t.setpoint, t.guards, t.drone_position, t.nearest_person_m) for t in late[:5]]
             sp = sim.last_setpoint()
             assert rig.sim_setpoint_age_s() < 0.2 and sim.mode == "OFFBOARD"
-            assert sp.velocity_ned == (0.0, 0.0, 0.0) and sp.type_mask == TYPE_MASK_VELOCITY_YAW_RATE
+            assert max(map(abs, sp.velocity_ned)) < 1e-6 and sp.type_mask == TYPE_MASK_VELOCITY_YAW_RATE
             await rig.wait_state("LANDING", 5.0)
             await rig.wait_state("LANDED", 10.0)
             ev = {e.to_state: e for e in rig.transitions()}
