@@ -1,36 +1,54 @@
-"""A simulated MAVLink multicopter that behaves like PX4 or ArduCopter, over real MAVLink on UDP.
+"""A simulated MAVLink multicopter that behaves like PX4 or ArduCopter, over real MAVLink.
 
-Close enough to exercise every driver path, not a flight model:
+Close enough to exercise every driver path, and as hard to fly as the real autopilots:
 
+- Transport: pymavlink's UDP (``udpout:HOST:PORT`` / ``udpin:…``), or a TCP server as ArduPilot's
+  SITL serves it (``tcpin:127.0.0.1:5760``; port 0 picks a free one, see :attr:`SimVehicle.url_for_gcs`):
+  one GCS at a time, a new connection replaces the old, the port stops listening while rebooting.
 - HEARTBEAT with the autopilot's id, MAV_TYPE_QUADROTOR and its custom modes (PX4
   ``main << 16 | sub << 24``; ArduCopter mode numbers).
 - Pre-arm check: refuses to arm (and to enter OFFBOARD/GUIDED) without a position estimate,
   which comes from the vision pose the driver forwards (VISION_POSITION_ESTIMATE, or ODOMETRY
   with estimator type VISION for PX4, any estimator type for ArduPilot), unless
-  ``own_position_estimate``.
+  ``own_position_estimate`` ("PreArm: Need Position Estimate" as ArduCopter says it).
 - COMMAND_LONG: arm/disarm, NAV_TAKEOFF (PX4: param 7 AMSL, NaN = default height; ArduCopter:
   metres above home, GUIDED only), NAV_LAND, DO_SET_MODE, REQUEST_MESSAGE,
-  SET_MESSAGE_INTERVAL; anything else MAV_RESULT_UNSUPPORTED. Refusals come with a STATUSTEXT.
+  SET_MESSAGE_INTERVAL, PREFLIGHT_REBOOT_SHUTDOWN (param 1 = 1: reboot); anything else
+  MAV_RESULT_UNSUPPORTED. Refusals come with a STATUSTEXT. REQUEST_DATA_STREAM too.
+- Streams: ``streams="always"`` sends telemetry at its configured rates from boot (PX4's
+  mavlink instance does); ``"on_request"`` (ArduPilot's default here) sends only HEARTBEAT,
+  STATUSTEXT and acknowledgements until SET_MESSAGE_INTERVAL or REQUEST_DATA_STREAM asks,
+  and forgets every request on reboot, as ArduCopter does with SRx_ rates of 0.
 - SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED with its type_mask honoured
   (position and/or velocity, yaw or yaw rate).
 - PX4: OFFBOARD only after setpoints streamed > ``offboard_stream_min_rate_hz`` for
   > ``offboard_stream_min_s``; leaves OFFBOARD for AUTO.LOITER when they stop for
   ``offboard_loss_timeout_s`` (COM_OF_LOSS_T). ArduCopter: stops after ``guided_timeout_s``
   without a setpoint (GUID_TIMEOUT).
-- First-order velocity response (time constant ``velocity_tau_s``) with an acceleration
-  limit; ground contact; auto-disarm after landing.
+- Velocity response (:class:`VehicleResponse`): the wanted velocity reaches the controller
+  ``delay_s`` late, then is shaped like ArduCopter's AC_PosControl / PX4's velocity controller:
+  ``a_target = clamp(K_v (v_wanted − v), a_max)``, ``a`` moves towards ``a_target`` at most
+  ``j_max`` per second, ``v += a dt`` (horizontal and vertical limits apart). Ground contact;
+  auto-disarm after landing.
 - LOCAL_POSITION_NED and ATTITUDE at ``telemetry_rate_hz``; SYS_STATUS (draining battery),
-  EXTENDED_SYS_STATE, GLOBAL_POSITION_INT, HOME_POSITION at ``status_rate_hz``.
+  EXTENDED_SYS_STATE, GLOBAL_POSITION_INT, HOME_POSITION, SYSTEM_TIME at ``status_rate_hz``.
 
 The local frame is the mocap frame: LOCAL_POSITION_NED is ``enu_to_ned(true position)``.
 Test hooks: ``pilot_set_mode`` (a pilot's mode switch), ``pause_link`` / ``resume_link``,
+``set_heartbeats`` (heartbeats lost and back), ``set_command_fault`` (a command denied or never
+acknowledged), ``reboot`` (link drops, the vehicle comes back disarmed on the ground with a new
+boot time), ``kill`` / ``revive`` (the process dies: a TCP port stops listening),
 ``set_battery_pct``, ``set_own_position_estimate``; ``true_state`` for the mocap feed.
 """
 
 from __future__ import annotations
 
+import collections
+import errno
 import logging
 import math
+import select
+import socket
 import threading
 import time
 from collections.abc import Sequence
@@ -41,38 +59,261 @@ import numpy as np
 
 from asfm.drivers.mavlink import dialect as dl
 from asfm.drivers.mavlink import frames
-from asfm.drivers.mavlink.link import open_connection
+from asfm.drivers.mavlink.link import mavutil, open_connection
 
 log = logging.getLogger(__name__)
 
-MAV_TYPE_QUADROTOR = 2
-MAV_TYPE_GCS = 6
-MAV_STATE_STANDBY = 3
-MAV_STATE_ACTIVE = 4
-MAV_FRAME_LOCAL_NED = 1
-MAV_ESTIMATOR_TYPE_VISION = 2
-MAV_ESTIMATOR_TYPE_VIO = 3
+_M = mavutil.mavlink
+MAV_TYPE_QUADROTOR = _M.MAV_TYPE_QUADROTOR
+MAV_TYPE_GCS = _M.MAV_TYPE_GCS
+MAV_STATE_STANDBY = _M.MAV_STATE_STANDBY
+MAV_STATE_ACTIVE = _M.MAV_STATE_ACTIVE
+MAV_FRAME_LOCAL_NED = _M.MAV_FRAME_LOCAL_NED
+MAV_ESTIMATOR_TYPE_VISION = _M.MAV_ESTIMATOR_TYPE_VISION
+MAV_ESTIMATOR_TYPE_VIO = _M.MAV_ESTIMATOR_TYPE_VIO
 
-ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
-SEV_CRITICAL, SEV_WARNING, SEV_INFO = 2, 4, 6
+ACCEPTED = _M.MAV_RESULT_ACCEPTED
+TEMPORARILY_REJECTED = _M.MAV_RESULT_TEMPORARILY_REJECTED
+DENIED = _M.MAV_RESULT_DENIED
+UNSUPPORTED = _M.MAV_RESULT_UNSUPPORTED
+FAILED = _M.MAV_RESULT_FAILED
+SEV_CRITICAL, SEV_WARNING, SEV_INFO = _M.MAV_SEVERITY_CRITICAL, _M.MAV_SEVERITY_WARNING, _M.MAV_SEVERITY_INFO
 
-CMD_CONDITION_YAW = 115
-CMD_NAV_LAND = 21
-CMD_NAV_TAKEOFF = 22
-CMD_DO_SET_MODE = 176
-CMD_ARM_DISARM = 400
-CMD_SET_MESSAGE_INTERVAL = 511
-CMD_REQUEST_MESSAGE = 512
-FORCE_MAGIC = 21196
+CMD_CONDITION_YAW = _M.MAV_CMD_CONDITION_YAW
+CMD_NAV_LAND = _M.MAV_CMD_NAV_LAND
+CMD_NAV_TAKEOFF = _M.MAV_CMD_NAV_TAKEOFF
+CMD_DO_SET_MODE = _M.MAV_CMD_DO_SET_MODE
+CMD_ARM_DISARM = _M.MAV_CMD_COMPONENT_ARM_DISARM
+CMD_SET_MESSAGE_INTERVAL = _M.MAV_CMD_SET_MESSAGE_INTERVAL
+CMD_REQUEST_MESSAGE = _M.MAV_CMD_REQUEST_MESSAGE
+CMD_REBOOT = _M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN
+FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param 2 "force" (common.xml), no enum for it
 
-_M_POS = 0b111
-_M_VEL = 0b111 << 3
-_M_YAW = 1 << 10
-_M_YAW_RATE = 1 << 11
+_M_POS = (_M.POSITION_TARGET_TYPEMASK_X_IGNORE | _M.POSITION_TARGET_TYPEMASK_Y_IGNORE
+          | _M.POSITION_TARGET_TYPEMASK_Z_IGNORE)
+_M_VEL = (_M.POSITION_TARGET_TYPEMASK_VX_IGNORE | _M.POSITION_TARGET_TYPEMASK_VY_IGNORE
+          | _M.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+_M_YAW = _M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+_M_YAW_RATE = _M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 
-LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
+LANDED_ON_GROUND = _M.MAV_LANDED_STATE_ON_GROUND
+LANDED_IN_AIR = _M.MAV_LANDED_STATE_IN_AIR
+LANDED_TAKEOFF = _M.MAV_LANDED_STATE_TAKEOFF
+LANDED_LANDING = _M.MAV_LANDED_STATE_LANDING
 GRAVITY = 9.81
 EARTH_RADIUS_M = 6_378_137.0
+
+# The streamed messages, and which REQUEST_DATA_STREAM group turns each on (ArduPilot's
+# GCS_MAVLink stream groups; EXTENDED_SYS_STATE is put in EXTRA3 here).
+ID_SYS_STATUS = _M.MAVLINK_MSG_ID_SYS_STATUS
+ID_SYSTEM_TIME = _M.MAVLINK_MSG_ID_SYSTEM_TIME
+ID_ATTITUDE = _M.MAVLINK_MSG_ID_ATTITUDE
+ID_LOCAL_POSITION_NED = _M.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+ID_GLOBAL_POSITION_INT = _M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+ID_HOME_POSITION = _M.MAVLINK_MSG_ID_HOME_POSITION
+ID_EXTENDED_SYS_STATE = _M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+STREAMED_IDS = (ID_SYS_STATUS, ID_SYSTEM_TIME, ID_ATTITUDE, ID_LOCAL_POSITION_NED, ID_GLOBAL_POSITION_INT,
+                ID_HOME_POSITION, ID_EXTENDED_SYS_STATE)
+DATA_STREAM_GROUPS: dict[int, tuple[int, ...]] = {
+    _M.MAV_DATA_STREAM_EXTENDED_STATUS: (ID_SYS_STATUS, ID_SYSTEM_TIME),
+    _M.MAV_DATA_STREAM_POSITION: (ID_LOCAL_POSITION_NED, ID_GLOBAL_POSITION_INT),
+    _M.MAV_DATA_STREAM_EXTRA1: (ID_ATTITUDE,),
+    _M.MAV_DATA_STREAM_EXTRA3: (ID_EXTENDED_SYS_STATE, ID_HOME_POSITION),
+}
+DATA_STREAM_GROUPS[_M.MAV_DATA_STREAM_ALL] = tuple(i for g in list(DATA_STREAM_GROUPS.values()) for i in g)
+
+CommandFault = Literal["deny", "ignore"]
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleResponse:
+    """How the simulated vehicle's velocity follows the wanted one (ENU, m, s).
+
+    ``v_w(t)``: the wanted velocity (setpoint, or the mode's own), seen by the controller
+    ``delay_s`` late (the estimator, attitude loop and motor lag together, as one dead time).
+    Per step: ``a_t = clamp(K_v (v_w − v), a_max)``, ``a ← a + clamp(a_t − a, j_max dt)``,
+    ``v ← v + a dt``; horizontal (norm) and vertical limits apart. ``K_v = 1 / tau_s``.
+
+    Presets (sources: the autopilots' parameter defaults):
+
+    - :data:`ARDUCOPTER_RESPONSE`: AC_PosControl input shaping in GUIDED velocity control,
+      PSC_JERK_XY = 5 m/s³, WPNAV_ACCEL = 250 cm/s² (a_max horizontal), PSC_JERK_Z = 5 m/s³,
+      PILOT_ACCEL_Z = 250 cm/s²; the shaping gain K_v = j_max / a_max = 2 /s (AC_PosControl's
+      kinematic shaping); dead time 0.15 s, calibrated so that the daemon's following error on
+      it matches the real ArduCopter 4.7 SITL's (bench/sim_vehicle_calibration.py, RESULTS.md).
+    - :data:`PX4_RESPONSE`: mc_pos_control in OFFBOARD velocity: MPC_XY_VEL_P_ACC = 1.8 /s,
+      MPC_ACC_HOR = 3 m/s², MPC_JERK_MAX = 8 m/s³, MPC_ACC_UP_MAX = 4 m/s², MPC_Z_VEL_P_ACC
+      = 4 /s; dead time 0.10 s, calibrated against the same ArduCopter figures (no PX4 SITL
+      reference was measured).
+    - :func:`first_order`: no dead time, no jerk limit (the fast response unit tests use).
+    """
+
+    delay_s: float = 0.0
+    tau_s: float = 0.5
+    max_accel_h_mps2: float = 2.5
+    max_jerk_h_mps3: float = 5.0
+    tau_z_s: float = 0.5
+    max_accel_z_mps2: float = 2.5
+    max_jerk_z_mps3: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.delay_s) and 0.0 <= self.delay_s <= 2.0):
+            raise ValueError(f"VehicleResponse.delay_s must be in [0, 2] s, got {self.delay_s}")
+        for name in ("tau_s", "max_accel_h_mps2", "max_jerk_h_mps3", "tau_z_s", "max_accel_z_mps2",
+                     "max_jerk_z_mps3"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"VehicleResponse.{name} must be > 0, got {getattr(self, name)}")
+
+
+ARDUCOPTER_RESPONSE = VehicleResponse(delay_s=0.15, tau_s=0.5, max_accel_h_mps2=2.5, max_jerk_h_mps3=5.0,
+                                      tau_z_s=0.5, max_accel_z_mps2=2.5, max_jerk_z_mps3=5.0)
+PX4_RESPONSE = VehicleResponse(delay_s=0.10, tau_s=1 / 1.8, max_accel_h_mps2=3.0, max_jerk_h_mps3=8.0,
+                               tau_z_s=0.25, max_accel_z_mps2=4.0, max_jerk_z_mps3=8.0)
+RESPONSES: dict[str, VehicleResponse] = {"ardupilot": ARDUCOPTER_RESPONSE, "px4": PX4_RESPONSE}
+
+
+def first_order(tau_s: float, max_accel_mps2: float) -> VehicleResponse:
+    """A plain first-order, acceleration-limited response: no dead time, no jerk limit."""
+    return VehicleResponse(delay_s=0.0, tau_s=tau_s, max_accel_h_mps2=max_accel_mps2,
+                           max_jerk_h_mps3=math.inf, tau_z_s=tau_s, max_accel_z_mps2=max_accel_mps2,
+                           max_jerk_z_mps3=math.inf)
+
+
+def _clamp_norm(v: np.ndarray, limit: float) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v * (limit / n) if n > limit else v
+
+
+class _UdpTransport:
+    """pymavlink's own UDP connection."""
+
+    def __init__(self, url: str, system_id: int, component_id: int) -> None:
+        self.conn = open_connection(url, source_system=system_id, source_component=component_id)
+        self.mav = self.conn.mav
+        self.url_for_gcs = url
+
+    def recv(self) -> list[Any]:
+        out = []
+        for _ in range(1000):
+            msg = self.conn.recv_msg()
+            if msg is None:
+                break
+            out.append(msg)
+        return out
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def drop_peer(self) -> None:
+        pass
+
+    def listen(self) -> None:
+        pass
+
+    def stop_listening(self) -> None:
+        pass
+
+
+class _TcpServerTransport:
+    """A TCP server as ArduPilot SITL's serial0 (``tcpin:HOST:PORT``): one GCS at a time.
+
+    Writes go to the connected GCS (blocking up to 0.5 s, then it is dropped as ArduPilot's
+    TCP port does with a client that does not read); with none connected they are discarded.
+    """
+
+    def __init__(self, url: str, system_id: int, component_id: int) -> None:
+        host, _, port_s = url.removeprefix("tcpin:").rpartition(":")
+        try:
+            self.addr = (host or "127.0.0.1", int(port_s))
+        except ValueError:
+            raise ValueError(f"TCP server url must be tcpin:HOST:PORT, got {url!r}") from None
+        self.mav = _M.MAVLink(self, srcSystem=system_id, srcComponent=component_id)
+        self.mav.robust_parsing = True
+        self._parser = _M.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self._parser.robust_parsing = True
+        self._listener: socket.socket | None = None
+        self._client: socket.socket | None = None
+        self.connections = 0
+        self.listen()
+        self.port = self.addr[1]
+        self.url_for_gcs = f"tcp:{self.addr[0]}:{self.port}"
+
+    def listen(self) -> None:
+        if self._listener is not None:
+            return
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(self.addr)
+        s.listen(4)
+        s.setblocking(False)
+        self.addr = s.getsockname()[:2]  # port 0 → the one picked, kept across reboots
+        self._listener = s
+
+    def stop_listening(self) -> None:
+        """The process is gone: nobody listens, the connected GCS sees the connection closed."""
+        self.drop_peer()
+        if self._listener is not None:
+            self._listener.close()
+            self._listener = None
+
+    def drop_peer(self) -> None:
+        if self._client is not None:
+            try:
+                self._client.close()
+            except OSError:
+                pass
+            self._client = None
+            self._parser = _M.MAVLink(None, srcSystem=self.mav.srcSystem, srcComponent=self.mav.srcComponent)
+            self._parser.robust_parsing = True
+
+    def write(self, buf: bytes) -> None:  # the MAVLink encoder's file
+        c = self._client
+        if c is None:
+            return
+        try:
+            c.settimeout(0.5)
+            c.sendall(buf)
+        except OSError:
+            self.drop_peer()
+
+    def recv(self) -> list[Any]:
+        if self._listener is not None:
+            try:
+                conn, _ = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
+                conn = None
+            except OSError:
+                conn = None
+            if conn is not None:
+                self.drop_peer()  # a new GCS replaces the old one
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                self._client = conn
+                self.connections += 1
+        c = self._client
+        out: list[Any] = []
+        if c is None:
+            return out
+        for _ in range(64):
+            try:
+                r, _, _ = select.select([c], [], [], 0)
+                if not r:
+                    break
+                data = c.recv(65536)
+            except OSError as e:
+                if e.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
+                    break
+                self.drop_peer()
+                break
+            if not data:
+                self.drop_peer()
+                break
+            msgs = self._parser.parse_buffer(data)
+            if msgs:
+                out.extend(msgs)
+        return out
+
+    def close(self) -> None:
+        self.stop_listening()
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,8 +361,10 @@ class SimVehicle:
         home_lon_deg: float = 8.545594,
         own_position_estimate: bool = False,
         vision_timeout_s: float = 0.5,
-        velocity_tau_s: float = 0.25,
-        max_accel_mps2: float = 4.0,
+        response: VehicleResponse | None = None,
+        velocity_tau_s: float | None = None,
+        max_accel_mps2: float | None = None,
+        streams: Literal["always", "on_request"] | None = None,
         max_speed_mps: float = 8.0,
         max_yaw_rate_radps: float = 2.0,
         position_gain_per_s: float = 1.5,
@@ -142,10 +385,21 @@ class SimVehicle:
     ) -> None:
         if autopilot not in dl.DIALECTS:
             raise ValueError(f"autopilot must be 'px4' or 'ardupilot', got {autopilot!r}")
+        if streams is None:
+            streams = "on_request" if autopilot == "ardupilot" else "always"
+        if streams not in ("always", "on_request"):
+            raise ValueError(f"streams must be 'always' or 'on_request', got {streams!r}")
+        if response is None:
+            # velocity_tau_s / max_accel_mps2 alone: the plain first-order response.
+            if velocity_tau_s is not None or max_accel_mps2 is not None:
+                response = first_order(0.25 if velocity_tau_s is None else velocity_tau_s,
+                                       4.0 if max_accel_mps2 is None else max_accel_mps2)
+            else:
+                response = RESPONSES[autopilot]
+        elif velocity_tau_s is not None or max_accel_mps2 is not None:
+            raise ValueError("give response or velocity_tau_s/max_accel_mps2, not both")
         for name, value in (
             ("rate_hz", rate_hz),
-            ("velocity_tau_s", velocity_tau_s),
-            ("max_accel_mps2", max_accel_mps2),
             ("heartbeat_rate_hz", heartbeat_rate_hz),
             ("telemetry_rate_hz", telemetry_rate_hz),
             ("status_rate_hz", status_rate_hz),
@@ -164,8 +418,8 @@ class SimVehicle:
         self.home_lat_deg = float(home_lat_deg)
         self.home_lon_deg = float(home_lon_deg)
         self.vision_timeout_s = float(vision_timeout_s)
-        self.velocity_tau_s = float(velocity_tau_s)
-        self.max_accel_mps2 = float(max_accel_mps2)
+        self.response = response
+        self.streams = streams
         self.max_speed_mps = float(max_speed_mps)
         self.max_yaw_rate_radps = float(max_yaw_rate_radps)
         self.position_gain_per_s = float(position_gain_per_s)
@@ -187,9 +441,18 @@ class SimVehicle:
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._conn: Any = None
+        self._conn: Any = None  # the transport (_UdpTransport or _TcpServerTransport)
         self._t0 = time.monotonic()
         self._paused = False
+        self._heartbeats_on = True
+        self._dead_until: float | None = None  # killed/rebooting: silent, TCP not listening, until then
+        self._command_faults: dict[int, CommandFault] = {}
+        # Stream intervals [s] per message id; "always" starts with the configured rates.
+        self._intervals: dict[int, float] = {}
+        self._next_send: dict[int, float] = {}
+        self.boots = 1
+        # Velocity dead time: (stamp, wanted ENU velocity) history.
+        self._v_hist: collections.deque[tuple[float, np.ndarray]] = collections.deque()
         # Vehicle state (guarded by _lock).
         self._p = self.home_enu.copy()
         self._v = np.zeros(3)
@@ -220,9 +483,13 @@ class SimVehicle:
             "condition_yaw": 0,
             "offboard_failsafes": 0,
             "guided_timeouts": 0,
+            "stream_requests": 0,
+            "reboots": 0,
+            "commands_ignored": 0,
         }
         self._last_gcs_heartbeat_s: float | None = None
         self._ack_target = (0, 0)
+        self.ekf_origin: tuple[float, float, float] | None = None  # as set by SET_GPS_GLOBAL_ORIGIN
         self._guided_timed_out = False
         self._statustexts: list[str] = []
 
@@ -231,9 +498,11 @@ class SimVehicle:
     def start(self) -> SimVehicle:
         if self._thread is not None:
             raise RuntimeError("SimVehicle already started")
-        self._conn = open_connection(
-            self.url, source_system=self.system_id, source_component=self.component_id
-        )
+        if self.url.startswith("tcpin:"):
+            self._conn = _TcpServerTransport(self.url, self.system_id, self.component_id)
+        else:
+            self._conn = _UdpTransport(self.url, self.system_id, self.component_id)
+        self._reset_streams()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name=f"sim-vehicle:{self.url}", daemon=True)
         self._thread.start()
@@ -250,6 +519,18 @@ class SimVehicle:
 
     def __enter__(self) -> SimVehicle:
         return self.start()
+
+    @property
+    def url_for_gcs(self) -> str:
+        """Where a GCS connects: ``tcp:HOST:PORT`` for the TCP server (its real port), else ``url``."""
+        if self._conn is None:
+            raise RuntimeError("SimVehicle not started")
+        return self._conn.url_for_gcs
+
+    @property
+    def tcp_connections(self) -> int:
+        """GCS connections the TCP server accepted so far (0 for UDP)."""
+        return getattr(self._conn, "connections", 0)
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
@@ -312,6 +593,101 @@ class SimVehicle:
     def resume_link(self) -> None:
         self._paused = False
 
+    def set_heartbeats(self, enabled: bool) -> None:
+        """Stop (False) or resume sending HEARTBEAT; everything else keeps flowing."""
+        self._heartbeats_on = bool(enabled)
+
+    def set_command_fault(self, command: int, fault: CommandFault | None) -> None:
+        """Make a MAV_CMD fail: ``"deny"`` answers MAV_RESULT_DENIED, ``"ignore"`` never acknowledges;
+        None restores normal handling."""
+        if fault not in (None, "deny", "ignore"):
+            raise ValueError(f"fault must be 'deny', 'ignore' or None, got {fault!r}")
+        with self._lock:
+            if fault is None:
+                self._command_faults.pop(int(command), None)
+            else:
+                self._command_faults[int(command)] = fault
+
+    def reboot(self, downtime_s: float = 1.0) -> None:
+        """The autopilot restarts: silent for ``downtime_s`` (a TCP port stops listening and the GCS
+        connection is closed), then back with a new boot time, disarmed on the ground, in its boot
+        mode, every stream request forgotten."""
+        if not (math.isfinite(downtime_s) and downtime_s >= 0):
+            raise ValueError(f"downtime_s must be finite and >= 0, got {downtime_s}")
+        self._go_down(time.monotonic() + downtime_s)
+
+    def kill(self) -> None:
+        """The autopilot's process dies (until :meth:`revive`, which boots it afresh)."""
+        self._go_down(math.inf)
+
+    def revive(self) -> None:
+        with self._lock:
+            if self._dead_until is not None:
+                self._dead_until = time.monotonic()
+
+    @property
+    def alive(self) -> bool:
+        return self._dead_until is None
+
+    def _go_down(self, until: float) -> None:
+        with self._lock:
+            self._dead_until = until
+            if self._conn is not None:
+                self._conn.stop_listening()
+
+    def _boot(self, now: float) -> None:
+        """Power-on state (called with the lock held)."""
+        self._t0 = now
+        self.boots += 1
+        self.counters["reboots"] += 1
+        self._p = np.array([self._p[0], self._p[1], self.home_enu[2]])
+        self._v = np.zeros(3)
+        self._a = np.zeros(3)
+        self._v_hist.clear()
+        self._yaw_rate = 0.0
+        self._armed = False
+        self._mode = "AUTO.LOITER" if self.autopilot == "px4" else "STABILIZE"
+        self._hold_p = self._p.copy()
+        self._hold_yaw = self._yaw
+        self._takeoff_z = None
+        self._landed_state = LANDED_ON_GROUND
+        self._last_vision_s = None
+        self._setpoint = None
+        self._sp_stream_start_s = None
+        self._guided_timed_out = False
+        self._reset_streams()
+        self.ekf_origin = None
+        self._dead_until = None
+        if self._conn is not None:
+            self._conn.listen()
+
+    def _reset_streams(self) -> None:
+        self._intervals = {}
+        if self.streams == "always":
+            for i in (ID_ATTITUDE, ID_LOCAL_POSITION_NED):
+                self._intervals[i] = self.telemetry_period_s
+            for i in (ID_SYS_STATUS, ID_SYSTEM_TIME, ID_GLOBAL_POSITION_INT, ID_HOME_POSITION,
+                      ID_EXTENDED_SYS_STATE):
+                self._intervals[i] = self.status_period_s
+        self._next_send = {}
+
+    def _default_interval_s(self, msg_id: int) -> float:
+        fast = (ID_ATTITUDE, ID_LOCAL_POSITION_NED)
+        return self.telemetry_period_s if msg_id in fast else self.status_period_s
+
+    def _set_interval(self, msg_id: int, interval_us: float) -> bool:
+        """SET_MESSAGE_INTERVAL: −1 stops, 0 = the default rate, else the interval in µs."""
+        if msg_id not in STREAMED_IDS:
+            return False
+        self.counters["stream_requests"] += 1
+        if interval_us < 0:
+            self._intervals.pop(msg_id, None)
+        else:
+            default = self._default_interval_s(msg_id)
+            self._intervals[msg_id] = default if interval_us == 0 else interval_us / 1e6
+        self._next_send.pop(msg_id, None)
+        return True
+
     def set_battery_pct(self, pct: float) -> None:
         if not 0.0 <= pct <= 100.0:
             raise ValueError(f"battery pct must be in [0, 100], got {pct}")
@@ -329,23 +705,30 @@ class SimVehicle:
         now = time.monotonic()
         next_tick = now
         last = now
-        next_hb = next_tel = next_status = now
+        next_hb = now
         while not self._stop.is_set():
             now = time.monotonic()
             try:
+                dead = self._dead_until
+                if dead is not None:
+                    if now >= dead:
+                        with self._lock:
+                            self._boot(now)
+                        next_hb = now
+                    else:
+                        self._conn.recv()  # a dead process reads nothing: drop what arrives
+                        last = now
+                        self._stop.wait(period)
+                        continue
                 self._drain(now)
                 with self._lock:
                     self._step(now, min(now - last, 0.1))
                 last = now
                 if now >= next_hb:
-                    self._send_heartbeat()
+                    if self._heartbeats_on:
+                        self._send_heartbeat()
                     next_hb = max(next_hb + self.heartbeat_period_s, now)
-                if now >= next_tel:
-                    self._send_telemetry(now)
-                    next_tel = max(next_tel + self.telemetry_period_s, now)
-                if now >= next_status:
-                    self._send_status(now)
-                    next_status = max(next_status + self.status_period_s, now)
+                self._send_streams(now)
             except Exception:
                 log.exception("sim vehicle tick failed")
             next_tick += period
@@ -355,8 +738,28 @@ class SimVehicle:
             elif delay > 0:
                 self._stop.wait(delay)
 
+    def _send_streams(self, now: float) -> None:
+        due = []
+        with self._lock:
+            for msg_id, interval in self._intervals.items():
+                nxt = self._next_send.get(msg_id, now)
+                if now >= nxt:
+                    due.append(msg_id)
+                    self._next_send[msg_id] = max(nxt + interval, now)
+        if due:
+            self._send_messages(due, now)
+
+    def _send_messages(self, ids: Sequence[int], now: float) -> None:
+        ids = set(ids)
+        if ids & {ID_LOCAL_POSITION_NED, ID_ATTITUDE}:
+            self._send_telemetry(now, ids)
+        if ids & {ID_SYS_STATUS, ID_SYSTEM_TIME, ID_GLOBAL_POSITION_INT, ID_EXTENDED_SYS_STATE}:
+            self._send_status(now, ids)
+        if ID_HOME_POSITION in ids:
+            self._send_home()
+
     def _send(self, msg: Any) -> None:
-        if self._paused or self._conn is None:
+        if self._paused or self._conn is None or self._dead_until is not None:
             return
         self._conn.mav.send(msg)
 
@@ -377,11 +780,7 @@ class SimVehicle:
     # ------------------------------------------------------------------ receiving
 
     def _drain(self, now: float) -> None:
-        conn = self._conn
-        for _ in range(1000):
-            msg = conn.recv_msg()
-            if msg is None:
-                return
+        for msg in self._conn.recv():
             if self._paused or msg.get_type() == "BAD_DATA":
                 continue
             with self._lock:
@@ -404,8 +803,18 @@ class SimVehicle:
             self._on_setpoint(msg, now)
         elif t == "SET_MODE" and self._for_us(msg):
             name = self._decode_mode(msg.custom_mode)
-            ack_cmd = CMD_DO_SET_MODE if self.autopilot == "px4" else 11
+            ack_cmd = CMD_DO_SET_MODE if self.autopilot == "px4" else _M.MAVLINK_MSG_ID_SET_MODE
             self._ack(ack_cmd, self._request_mode(name, now))
+        elif t == "REQUEST_DATA_STREAM" and self._for_us(msg):
+            # ArduPilot's older stream control: a group at req_message_rate Hz (0 or stop: off).
+            for msg_id in DATA_STREAM_GROUPS.get(msg.req_stream_id, ()):
+                on = msg.start_stop and msg.req_message_rate > 0
+                self._set_interval(msg_id, 1e6 / msg.req_message_rate if on else -1)
+        elif t == "SET_GPS_GLOBAL_ORIGIN" and self._for_us(msg):
+            # Both autopilots answer with GPS_GLOBAL_ORIGIN once the EKF origin is set.
+            self.ekf_origin = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
+            self._send(self._conn.mav.gps_global_origin_encode(msg.latitude, msg.longitude, msg.altitude,
+                                                                 int(time.time() * 1e6)))
         elif t == "VISION_POSITION_ESTIMATE":
             q = frames.euler_to_quat([msg.roll, msg.pitch, msg.yaw])
             self._on_vision((msg.x, msg.y, msg.z), q, now)
@@ -483,6 +892,12 @@ class SimVehicle:
     def _command(self, msg: Any, now: float) -> None:
         c = msg.command
         px4 = self.autopilot == "px4"
+        fault = self._command_faults.get(c)
+        if fault == "ignore":
+            self.counters["commands_ignored"] += 1
+            return
+        if fault == "deny":
+            return self._refuse(c, DENIED, f"{c}: denied (simulated fault)")
         if c == CMD_ARM_DISARM:
             force = int(round(msg.param2)) == FORCE_MAGIC
             if msg.param1 >= 0.5:
@@ -537,7 +952,15 @@ class SimVehicle:
             sent = self._send_requested(int(msg.param1), now)
             return self._ack(c, ACCEPTED if sent else DENIED)
         if c == CMD_SET_MESSAGE_INTERVAL:
-            return self._ack(c, ACCEPTED)
+            return self._ack(c, ACCEPTED if self._set_interval(int(msg.param1), msg.param2) else DENIED)
+        if c == CMD_REBOOT:
+            if int(round(msg.param1)) != 1:
+                return self._ack(c, UNSUPPORTED)
+            if self._armed:
+                return self._refuse(c, self._fail, "Reboot denied: armed")
+            self._ack(c, ACCEPTED)
+            self._go_down(now + 1.0)
+            return None
         if c == CMD_CONDITION_YAW:
             self.counters["condition_yaw"] += 1
             return self._ack(c, UNSUPPORTED if px4 else ACCEPTED)
@@ -575,14 +998,10 @@ class SimVehicle:
             self._guided_timed_out = False
 
     def _send_requested(self, msg_id: int, now: float) -> bool:
-        if msg_id == 242:
-            self._send_home()
-        elif msg_id == 0:
+        if msg_id == _M.MAVLINK_MSG_ID_HEARTBEAT:
             self._send_heartbeat()
-        elif msg_id in (1, 245, 33):
-            self._send_status(now)
-        elif msg_id in (30, 32):
-            self._send_telemetry(now)
+        elif msg_id in STREAMED_IDS:
+            self._send_messages([msg_id], now)
         else:
             return False
         return True
@@ -668,6 +1087,18 @@ class SimVehicle:
         self._hold_yaw = self._yaw
         return v, yaw_rate
 
+    def _delayed(self, now: float, v_des: np.ndarray) -> np.ndarray:
+        """The wanted velocity as the controller sees it, ``response.delay_s`` late."""
+        delay = self.response.delay_s
+        if delay <= 0:
+            return v_des
+        h = self._v_hist
+        h.append((now, v_des))
+        while len(h) > 1 and h[1][0] <= now - delay:
+            h.popleft()
+        # The newest wanted velocity at least delay_s old; none yet (just booted): standing still.
+        return h[0][1] if h[0][0] <= now - delay else np.zeros(3)
+
     def _step(self, now: float, dt: float) -> None:
         if dt <= 0:
             return
@@ -675,14 +1106,21 @@ class SimVehicle:
         speed = float(np.linalg.norm(v_des))
         if speed > self.max_speed_mps:
             v_des = v_des * (self.max_speed_mps / speed)
-        # First-order response, acceleration-limited: a = (v_des - v) / tau, |a| <= a_max.
-        a = (v_des - self._v) / self.velocity_tau_s
-        an = float(np.linalg.norm(a))
-        if an > self.max_accel_mps2:
-            a = a * (self.max_accel_mps2 / an)
-        # Never overshoot the target within one step.
-        if an * dt > 0 and np.linalg.norm(a * dt) > np.linalg.norm(v_des - self._v):
-            a = (v_des - self._v) / dt
+        v_des = self._delayed(now, v_des)
+        r = self.response
+        err = v_des - self._v
+        a_prev = self._a
+        a = np.empty(3)
+        # Horizontal (norm-limited) and vertical apart, as both autopilots' position controllers.
+        for sl, tau, a_max, j_max in ((slice(0, 2), r.tau_s, r.max_accel_h_mps2, r.max_jerk_h_mps3),
+                                      (slice(2, 3), r.tau_z_s, r.max_accel_z_mps2, r.max_jerk_z_mps3)):
+            a_t = _clamp_norm(err[sl] / tau, a_max)
+            a_s = a_prev[sl] + _clamp_norm(a_t - a_prev[sl], j_max * dt)
+            # Never overshoot the target within one step.
+            e = float(np.linalg.norm(err[sl]))
+            if float(np.linalg.norm(a_s)) * dt > e and float(np.dot(a_s, err[sl])) > 0:
+                a_s = err[sl] / dt
+            a[sl] = a_s
         self._a = a
         self._v = self._v + a * dt
         self._p = self._p + self._v * dt
@@ -694,6 +1132,7 @@ class SimVehicle:
             self._v[2] = max(self._v[2], 0.0)
             if self._landed_state != LANDED_TAKEOFF and v_des[2] <= 0.0:
                 self._v[:2] = 0.0  # on the ground only a climb moves it
+                self._a = np.zeros(3)
                 if self._landed_state != LANDED_ON_GROUND:
                     self._landed_state = LANDED_ON_GROUND
                     if self._mode == self.dialect.land_mode and self._armed:
@@ -723,7 +1162,7 @@ class SimVehicle:
             )
         )
 
-    def _send_telemetry(self, now: float) -> None:
+    def _send_telemetry(self, now: float, ids: set[int]) -> None:
         with self._lock:
             pos = frames.enu_to_ned(self._p)
             vel = frames.enu_to_ned(self._v)
@@ -732,8 +1171,10 @@ class SimVehicle:
             yaw_rate_ned = float(frames.yaw_rate_enu_to_ned(self._yaw_rate))
         t = self._time_boot_ms(now)
         mav = self._conn.mav
-        self._send(mav.local_position_ned_encode(t, *(float(c) for c in pos), *(float(c) for c in vel)))
-        self._send(mav.attitude_encode(t, *(float(c) for c in rpy_ned), 0.0, 0.0, yaw_rate_ned))
+        if ID_LOCAL_POSITION_NED in ids:
+            self._send(mav.local_position_ned_encode(t, *(float(c) for c in pos), *(float(c) for c in vel)))
+        if ID_ATTITUDE in ids:
+            self._send(mav.attitude_encode(t, *(float(c) for c in rpy_ned), 0.0, 0.0, yaw_rate_ned))
 
     def _send_home(self) -> None:
         h = frames.enu_to_ned(self.home_enu)
@@ -751,7 +1192,7 @@ class SimVehicle:
             )  # fmt: skip
         )
 
-    def _send_status(self, now: float) -> None:
+    def _send_status(self, now: float, ids: set[int]) -> None:
         with self._lock:
             pct = self._battery_pct
             landed = self._landed_state
@@ -761,10 +1202,16 @@ class SimVehicle:
         mav = self._conn.mav
         voltage_mv = int(self.battery_cells * (3.3 + 0.9 * pct / 100.0) * 1000)
         current_ca = 1500 if self._armed else 50
-        self._send(
-            mav.sys_status_encode(0, 0, 0, 200, voltage_mv, current_ca, int(round(pct)), 0, 0, 0, 0, 0, 0)
-        )
-        self._send(mav.extended_sys_state_encode(0, landed))
+        if ID_SYS_STATUS in ids:
+            self._send(
+                mav.sys_status_encode(0, 0, 0, 200, voltage_mv, current_ca, int(round(pct)), 0, 0, 0, 0, 0, 0)
+            )
+        if ID_SYSTEM_TIME in ids:
+            self._send(mav.system_time_encode(int(time.time() * 1e6), self._time_boot_ms(now)))
+        if ID_EXTENDED_SYS_STATE in ids:
+            self._send(mav.extended_sys_state_encode(0, landed))
+        if ID_GLOBAL_POSITION_INT not in ids:
+            return
         rel = p - self.home_enu
         lat = self.home_lat_deg + math.degrees(rel[1] / EARTH_RADIUS_M)
         lon = self.home_lon_deg + math.degrees(
@@ -784,7 +1231,6 @@ class SimVehicle:
                 hdg,
             )
         )
-        self._send_home()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -793,7 +1239,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     import signal
 
     ap = argparse.ArgumentParser(prog="python -m asfm.sim.vehicle", description=__doc__.split("\n")[0])
-    ap.add_argument("--url", default="udpout:127.0.0.1:14540", help="pymavlink connection string")
+    ap.add_argument("--url", default="udpout:127.0.0.1:14540",
+                    help="udpout:HOST:PORT / udpin:… (pymavlink), or tcpin:HOST:PORT (serve TCP as SITL)")
     ap.add_argument("--autopilot", choices=sorted(dl.DIALECTS), default="px4")
     ap.add_argument("--home", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("E", "N", "U"))
     ap.add_argument(
@@ -808,7 +1255,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         autopilot=args.autopilot,
         home_enu=args.home,
         own_position_estimate=args.own_position_estimate,
-    ):
+    ) as sim:
+        print(f"simulated {args.autopilot} on {args.url}: connect to {sim.url_for_gcs}", flush=True)
         stop.wait()
     return 0
 

@@ -15,10 +15,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-MAV_AUTOPILOT_ARDUPILOTMEGA = 3
-MAV_AUTOPILOT_PX4 = 12
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-MAV_MODE_FLAG_SAFETY_ARMED = 128
+from .link import mavutil
+
+MAV_AUTOPILOT_ARDUPILOTMEGA = mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA  # 3
+MAV_AUTOPILOT_PX4 = mavutil.mavlink.MAV_AUTOPILOT_PX4  # 12
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED  # 1
+MAV_MODE_FLAG_SAFETY_ARMED = mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # 128
 
 PX4_MAIN_MODES: dict[int, str] = {
     1: "MANUAL",

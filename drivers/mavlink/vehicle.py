@@ -1,9 +1,17 @@
 """Async-first MAVLink vehicle driver for PX4 and ArduCopter. asfm speaks ENU; this speaks NED.
 
 Threads and the loop: pymavlink reads in its own thread (``link.Link``), which updates a
-lock-guarded snapshot of the vehicle and hands acknowledgements and events to the asyncio
-loop with ``call_soon_threadsafe``. Sends are a single non-blocking datagram under a lock,
-so ``send_velocity`` / ``send_vision_pose`` may be called from the loop directly.
+snapshot of the vehicle and hands acknowledgements and events to the asyncio loop with
+``call_soon_threadsafe``. Sends never block (a non-blocking datagram, or a bounded queue to
+the link's writer thread; dropped and counted when the link is down), so ``send_velocity`` /
+``send_vision_pose`` may be called from the loop directly. The link reconnects by itself.
+
+Renewal: when the link is lost every piece of vehicle state (mode, armed, landed state,
+position, battery, home) goes back to unknown until heard again; on (re)connection the
+streams are requested again (``stream_rate_hz``) and the EKF origin re-sent (``ekf_origin``);
+a new boot (time_boot_ms of SYSTEM_TIME / ATTITUDE / LOCAL_POSITION_NED going back) is a
+``rebooted`` event and renews everything too. Streams that stop while heartbeats continue
+(a reboot faster than the heartbeat time-out) are requested again.
 
 Typical flows (the runtime orders them; the driver does not guess):
 
@@ -14,7 +22,9 @@ Typical flows (the runtime orders them; the driver does not guess):
   ``takeoff(h)`` → ``send_velocity`` at ≥ 1 Hz (it stops after GUID_TIMEOUT, 3 s) → ``land()``.
   ``takeoff`` switches to GUIDED itself when needed.
 - Both need the vision pose (``send_vision_pose`` at 30–50 Hz) before arming.
-- Real autopilots may need ``request_streams()`` for LOCAL_POSITION_NED and friends.
+- ArduPilot sends LOCAL_POSITION_NED and friends only when asked: ``stream_rate_hz``.
+- The vehicle's own pose (GPS, its VIO, SITL) in the site's ENU frame: :meth:`Vehicle.pose_enu`
+  and :meth:`Vehicle.on_pose`, through the configured :class:`LocalFrame` alignment.
 
 If the vehicle leaves OFFBOARD/GUIDED without our asking (a pilot's mode switch or an
 autopilot failsafe), a ``mode_changed`` event with ``pilot_takeover=True`` is emitted: the
@@ -33,6 +43,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, NamedTuple
 
+import numpy as np
+
 from asfm.schemas.messages import VehicleState
 
 from . import frames
@@ -41,41 +53,138 @@ from .link import Link, mavutil
 
 log = logging.getLogger(__name__)
 
+_M = mavutil.mavlink
 # SET_POSITION_TARGET_LOCAL_NED type_mask: set bits are *ignored* fields.
-TYPE_MASK_VELOCITY = 3527  # vx, vy, vz used
-TYPE_MASK_VELOCITY_YAW = 2503  # + yaw
-TYPE_MASK_VELOCITY_YAW_RATE = 1479  # + yaw rate
-MAV_FRAME_LOCAL_NED = 1
+_IGNORE_POS = _M.POSITION_TARGET_TYPEMASK_X_IGNORE | _M.POSITION_TARGET_TYPEMASK_Y_IGNORE | (
+    _M.POSITION_TARGET_TYPEMASK_Z_IGNORE
+)
+_IGNORE_ACC = _M.POSITION_TARGET_TYPEMASK_AX_IGNORE | _M.POSITION_TARGET_TYPEMASK_AY_IGNORE | (
+    _M.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+)
+_IGNORE_YAW = _M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+_IGNORE_YAW_RATE = _M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+TYPE_MASK_VELOCITY = _IGNORE_POS | _IGNORE_ACC | _IGNORE_YAW | _IGNORE_YAW_RATE  # 3527: vx, vy, vz used
+TYPE_MASK_VELOCITY_YAW = _IGNORE_POS | _IGNORE_ACC | _IGNORE_YAW_RATE  # 2503: + yaw
+TYPE_MASK_VELOCITY_YAW_RATE = _IGNORE_POS | _IGNORE_ACC | _IGNORE_YAW  # 1479: + yaw rate
+MAV_FRAME_LOCAL_NED = _M.MAV_FRAME_LOCAL_NED
 
-MAV_CMD_NAV_LAND = 21
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_DO_SET_MODE = 176
-MAV_CMD_COMPONENT_ARM_DISARM = 400
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
-MAV_CMD_REQUEST_MESSAGE = 512
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_IN_PROGRESS = 5
-FORCE_ARM_MAGIC = 21196.0
+MAV_CMD_NAV_LAND = _M.MAV_CMD_NAV_LAND
+MAV_CMD_NAV_TAKEOFF = _M.MAV_CMD_NAV_TAKEOFF
+MAV_CMD_DO_SET_MODE = _M.MAV_CMD_DO_SET_MODE
+MAV_CMD_COMPONENT_ARM_DISARM = _M.MAV_CMD_COMPONENT_ARM_DISARM
+MAV_CMD_SET_MESSAGE_INTERVAL = _M.MAV_CMD_SET_MESSAGE_INTERVAL
+MAV_CMD_REQUEST_MESSAGE = _M.MAV_CMD_REQUEST_MESSAGE
+MAV_RESULT_ACCEPTED = _M.MAV_RESULT_ACCEPTED
+MAV_RESULT_IN_PROGRESS = _M.MAV_RESULT_IN_PROGRESS
+FORCE_ARM_MAGIC = 21196.0  # COMPONENT_ARM_DISARM param 2 "force" (common.xml: a number, no enum)
 
-MSG_ID_HOME_POSITION = 242
+MSG_ID_HOME_POSITION = _M.MAVLINK_MSG_ID_HOME_POSITION
 STREAMED_MESSAGES = {  # id: name, for request_streams
-    1: "SYS_STATUS",
-    30: "ATTITUDE",
-    32: "LOCAL_POSITION_NED",
-    33: "GLOBAL_POSITION_INT",
-    242: "HOME_POSITION",
-    245: "EXTENDED_SYS_STATE",
+    _M.MAVLINK_MSG_ID_SYS_STATUS: "SYS_STATUS",
+    _M.MAVLINK_MSG_ID_SYSTEM_TIME: "SYSTEM_TIME",
+    _M.MAVLINK_MSG_ID_ATTITUDE: "ATTITUDE",
+    _M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "LOCAL_POSITION_NED",
+    _M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: "GLOBAL_POSITION_INT",
+    _M.MAVLINK_MSG_ID_HOME_POSITION: "HOME_POSITION",
+    _M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: "EXTENDED_SYS_STATE",
 }
+# REQUEST_DATA_STREAM groups asked when SET_MESSAGE_INTERVAL is not supported (old ArduPilot).
+FALLBACK_DATA_STREAMS = (
+    _M.MAV_DATA_STREAM_EXTENDED_STATUS,
+    _M.MAV_DATA_STREAM_POSITION,
+    _M.MAV_DATA_STREAM_EXTRA1,
+    _M.MAV_DATA_STREAM_EXTRA3,
+)
+# A time_boot_ms this much behind the newest one seen is a new boot, not reordering [ms]
+# (ATTITUDE and LOCAL_POSITION_NED may stamp samples a few ms apart).
+REBOOT_BACKSTEP_MS = 250
+# Over a silence longer than this [s], a clock that advanced by less than half the wall time
+# restarted (it was up only briefly before): also a new boot.
+REBOOT_GAP_S = 2.0
+# Streamed telemetry silent this long while heartbeats arrive: request the streams again [s].
+STREAM_SILENCE_S = 2.0
 
 _LANDED_STATES: dict[int, Literal["unknown", "on_ground", "in_air", "takeoff", "landing"]] = {
-    0: "unknown",
-    1: "on_ground",
-    2: "in_air",
-    3: "takeoff",
-    4: "landing",
+    _M.MAV_LANDED_STATE_UNDEFINED: "unknown",
+    _M.MAV_LANDED_STATE_ON_GROUND: "on_ground",
+    _M.MAV_LANDED_STATE_IN_AIR: "in_air",
+    _M.MAV_LANDED_STATE_TAKEOFF: "takeoff",
+    _M.MAV_LANDED_STATE_LANDING: "landing",
 }
 
-EventKind = Literal["connected", "link_lost", "link_restored", "mode_changed", "armed_changed", "statustext"]
+EventKind = Literal[
+    "connected", "link_lost", "link_restored", "rebooted", "mode_changed", "armed_changed", "statustext"
+]
+
+
+@dataclass(frozen=True, slots=True)
+class LocalFrame:
+    """Where the vehicle's local frame (LOCAL_POSITION_NED, its EKF origin) sits in the site's ENU.
+
+    ``p_site = origin_enu + Rz(yaw_rad) · ned_to_enu(p_local)``, velocities rotated alike,
+    ``q_site = q_z(yaw_rad) ⊗ q_local_enu``. ``yaw_rad`` is the angle [rad] from the site's east
+    axis to the east axis of the vehicle's local ENU, counter-clockwise seen from above (so a
+    vehicle whose local north is the site's east has ``yaw_rad = −π/2``); ``origin_enu`` [m] the
+    site position of the vehicle's local origin. The identity (both zero) when the EKF takes the
+    mocap pose as its position (VISION_POSITION_ESTIMATE in the site frame).
+    """
+
+    origin_enu: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    yaw_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        o = _finite3(self.origin_enu, "LocalFrame.origin_enu")
+        object.__setattr__(self, "origin_enu", o)
+        if not math.isfinite(self.yaw_rad):
+            raise ValueError(f"LocalFrame.yaw_rad must be finite, got {self.yaw_rad}")
+
+    def _rot(self) -> np.ndarray:
+        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+    def position(self, p_ned: Sequence[float]) -> tuple[float, float, float]:
+        p = self._rot() @ frames.ned_to_enu(p_ned) + np.asarray(self.origin_enu)
+        return (float(p[0]), float(p[1]), float(p[2]))
+
+    def vector(self, v_ned: Sequence[float]) -> tuple[float, float, float]:
+        v = self._rot() @ frames.ned_to_enu(v_ned)
+        return (float(v[0]), float(v[1]), float(v[2]))
+
+    def orientation(self, rpy_ned: Sequence[float]) -> tuple[float, float, float, float]:
+        """Quaternion (x, y, z, w), site ENU / FLU body, from the vehicle's NED/FRD roll, pitch, yaw."""
+        roll, pitch, yaw = frames.euler_ned_to_enu(rpy_ned)
+        q = frames.euler_to_quat([roll, pitch, frames.wrap_angle(yaw + self.yaw_rad)])
+        return (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+
+    def euler(self, rpy_ned: Sequence[float]) -> tuple[float, float, float]:
+        roll, pitch, yaw = frames.euler_ned_to_enu(rpy_ned)
+        return (float(roll), float(pitch), float(frames.wrap_angle(yaw + self.yaw_rad)))
+
+    @property
+    def identity(self) -> bool:
+        return self.yaw_rad == 0.0 and self.origin_enu == (0.0, 0.0, 0.0)
+
+    def to_local_position(self, p_site: Sequence[float]) -> np.ndarray:
+        """Site ENU position → the vehicle's local ENU (the inverse of :meth:`position`, before NED)."""
+        return self._rot().T @ (np.asarray(p_site, dtype=float) - np.asarray(self.origin_enu))
+
+    def to_local_vector(self, v_site: Sequence[float]) -> np.ndarray:
+        return self._rot().T @ np.asarray(v_site, dtype=float)
+
+
+@dataclass(frozen=True, slots=True)
+class VehiclePose:
+    """The vehicle's own pose estimate in the site's ENU (see :class:`LocalFrame`).
+
+    ``stamp_s``: time.monotonic() when the LOCAL_POSITION_NED arrived; ``time_boot_ms`` its own
+    stamp on the autopilot's clock; ``orientation`` None until an ATTITUDE was heard.
+    """
+
+    stamp_s: float
+    time_boot_ms: int
+    position: tuple[float, float, float]
+    velocity: tuple[float, float, float]
+    orientation: tuple[float, float, float, float] | None
 
 
 @dataclass(frozen=True, slots=True)
@@ -92,6 +201,9 @@ class VehicleEvent:
     armed: bool | None = None
     text: str = ""
     severity: int | None = None  # MAV_SEVERITY: 0 emergency … 7 debug
+    # "rebooted": the boot time before and after (ms on the autopilot's clock).
+    previous_boot_ms: int | None = None
+    boot_ms: int | None = None
 
 
 class CommandError(Exception):
@@ -158,8 +270,21 @@ class Vehicle:
         vision_message: Literal["vision_position_estimate", "odometry"] = "vision_position_estimate",
         statustext_keep: int = 10,
         event_queue_size: int = 1024,
-        stream_rate_hz: float | None = None,
+        stream_rate_hz: float | None = 20.0,
+        pose_rate_hz: float | None = None,
+        local_frame: LocalFrame | None = None,
+        ekf_origin: tuple[float, float, float] | None = None,
+        reconnect_min_s: float = 0.5,
+        reconnect_max_s: float = 2.0,
     ) -> None:
+        """``stream_rate_hz``: SET_MESSAGE_INTERVAL for :data:`STREAMED_MESSAGES` on every
+        (re)connection and reboot (None: never ask); ``pose_rate_hz`` the rate asked for
+        LOCAL_POSITION_NED and ATTITUDE (default ``stream_rate_hz``; 50 when the drone's pose comes
+        from the vehicle). ``local_frame``: the vehicle's local frame
+        in the site's ENU (identity by default). ``ekf_origin``: (latitude deg, longitude deg,
+        altitude m AMSL) sent as SET_GPS_GLOBAL_ORIGIN on every (re)connection, so an EKF fed
+        only vision poses has an origin (ArduPilot needs one to use them). ``reconnect_*``:
+        back-off of the link's reconnection."""
         if command_timeout_s <= 0:
             raise ValueError(f"command_timeout_s must be > 0, got {command_timeout_s}")
         if command_retries < 0:
@@ -168,8 +293,19 @@ class Vehicle:
             raise ValueError(f"vision_rate_hz must be > 0 or None, got {vision_rate_hz}")
         if stream_rate_hz is not None and not stream_rate_hz > 0:
             raise ValueError(f"stream_rate_hz must be > 0 or None, got {stream_rate_hz}")
+        if ekf_origin is not None:
+            lat, lon, alt = _finite3(ekf_origin, "ekf_origin")
+            if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+                raise ValueError(f"ekf_origin latitude/longitude out of range: {ekf_origin}")
+            ekf_origin = (lat, lon, alt)
+        if pose_rate_hz is not None and not pose_rate_hz > 0:
+            raise ValueError(f"pose_rate_hz must be > 0 or None, got {pose_rate_hz}")
         self.stream_rate_hz = stream_rate_hz
+        self.pose_rate_hz = pose_rate_hz
+        self.local_frame = local_frame or LocalFrame()
+        self.ekf_origin = ekf_origin
         self._stream_task: asyncio.Task[dict[str, str]] | None = None
+        self._streams_requested_s: float | None = None  # monotonic; None: not (yet) asked
         if vision_message not in ("vision_position_estimate", "odometry"):
             raise ValueError(
                 f"vision_message must be 'vision_position_estimate' or 'odometry', got {vision_message!r}"
@@ -188,6 +324,8 @@ class Vehicle:
             heartbeat_timeout_s=heartbeat_timeout_s,
             gcs_heartbeat_rate_hz=gcs_heartbeat_rate_hz,
             target_system=target_system,
+            reconnect_min_s=reconnect_min_s,
+            reconnect_max_s=reconnect_max_s,
         )
         self._t0 = time.monotonic()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -195,6 +333,7 @@ class Vehicle:
         self._cmd_lock: asyncio.Lock | None = None
         self._acks: dict[int, asyncio.Queue[tuple[int, int]]] = {}
         self._callbacks: list[Callable[[VehicleEvent], Any]] = []
+        self._pose_callbacks: list[Callable[[VehiclePose], Any]] = []
         self.events: asyncio.Queue[VehicleEvent] = asyncio.Queue(maxsize=event_queue_size)
         # Snapshot written only by the reader thread, read by state(): each field is one
         # assignment of an immutable value, so a reader never sees a half-written one.
@@ -209,6 +348,11 @@ class Vehicle:
         self._battery_pct: float | None = None
         self._home_amsl_m: float | None = None
         self._home_from_home_position = False
+        self._local_stamp: tuple[float, int] | None = None  # (monotonic, time_boot_ms) of the position
+        self._boot_ms: int | None = None  # newest time_boot_ms heard in this boot
+        self._boot_rx_s: float | None = None  # monotonic time it arrived
+        self._last_stream_rx_s: float | None = None  # monotonic time of the last streamed message
+        self.ekf_origin_confirmed = False  # GPS_GLOBAL_ORIGIN heard since the last (re)connection
         self._statustext: collections.deque[str] = collections.deque(maxlen=statustext_keep)
         self._statustext_log: collections.deque[tuple[float, str]] = collections.deque(maxlen=32)
         # Modes we asked for, with the monotonic time the request stops explaining a change.
@@ -231,6 +375,9 @@ class Vehicle:
             "events_dropped",
             "mode_changes",
             "pilot_takeovers",
+            "reboots_detected",
+            "stream_requests",
+            "ekf_origin_sent",
         ):
             self._counters[k] = 0
 
@@ -241,7 +388,13 @@ class Vehicle:
         self._loop = asyncio.get_running_loop()
         self._connected_event = asyncio.Event()
         self._cmd_lock = asyncio.Lock()
-        await asyncio.to_thread(self._link.open)
+        # UDP: bound now, or ConnectionError (the port is taken: a configuration error). TCP and
+        # serial: if the autopilot is not there yet (a SITL not listening, no device) that is one
+        # log line, and the link keeps trying in its own thread. A malformed url: ValueError.
+        if self._link.stream:
+            await asyncio.to_thread(self._link.try_open)
+        else:
+            await asyncio.to_thread(self._link.open)
         self._link.start()
 
     async def wait_connected(self, timeout_s: float = 10.0) -> str:
@@ -265,6 +418,8 @@ class Vehicle:
     async def close(self) -> None:
         if self._stream_task is not None and not self._stream_task.done():
             self._stream_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self._stream_task
         await asyncio.to_thread(self._link.close)
 
     async def __aenter__(self) -> Vehicle:
@@ -322,12 +477,35 @@ class Vehicle:
 
         return remove
 
+    def on_pose(self, fn: Callable[[VehiclePose], Any]) -> Callable[[], None]:
+        """Call ``fn(pose)`` on the loop for every LOCAL_POSITION_NED (the vehicle's own estimate,
+        in the site's ENU through ``local_frame``); returns a function that unregisters it."""
+        self._pose_callbacks.append(fn)
+
+        def remove() -> None:
+            with contextlib.suppress(ValueError):
+                self._pose_callbacks.remove(fn)
+
+        return remove
+
+    def pose_enu(self) -> VehiclePose | None:
+        """The latest LOCAL_POSITION_NED (+ ATTITUDE) in the site's ENU, or None (none since the
+        link was last lost)."""
+        p, v, att, st = self._position_ned, self._velocity_ned, self._attitude_ned, self._local_stamp
+        if p is None or v is None or st is None:
+            return None
+        f = self.local_frame
+        q = None if att is None else f.orientation(att)
+        return VehiclePose(st[0], st[1], f.position(p), f.vector(v), q)
+
     def state(self) -> VehicleState:
-        """The vehicle as last reported, in ENU (position from LOCAL_POSITION_NED)."""
+        """The vehicle as last reported, in the site's ENU (position from LOCAL_POSITION_NED,
+        through ``local_frame``)."""
         now = time.monotonic()
         self._state_seq += 1
         last_hb = self._link.last_heartbeat_s
         p, v, att = self._position_ned, self._velocity_ned, self._attitude_ned
+        f = self.local_frame
         return VehicleState(
             seq=self._state_seq,
             stamp_s=now,
@@ -337,9 +515,9 @@ class Vehicle:
             armed=self._armed,
             landed_state=self._landed_state,
             guided=self.guided,
-            position=None if p is None else tuple(frames.ned_to_enu(p).tolist()),
-            velocity=None if v is None else tuple(frames.ned_to_enu(v).tolist()),
-            attitude_rpy=None if att is None else tuple(frames.euler_ned_to_enu(att).tolist()),
+            position=None if p is None else f.position(p),
+            velocity=None if v is None else f.vector(v),
+            attitude_rpy=None if att is None else f.euler(att),
             battery_v=self._battery_v,
             battery_pct=self._battery_pct,
             heartbeat_age_s=None if last_hb is None else now - last_hb,
@@ -371,15 +549,17 @@ class Vehicle:
         if yaw_rad is not None:
             if not math.isfinite(yaw_rad):
                 raise ValueError(f"yaw_rad must be finite, got {yaw_rad}")
-            yaw, mask = float(frames.yaw_enu_to_ned(yaw_rad)), TYPE_MASK_VELOCITY_YAW
+            local_yaw = yaw_rad - self.local_frame.yaw_rad
+            yaw, mask = float(frames.yaw_enu_to_ned(local_yaw)), TYPE_MASK_VELOCITY_YAW
         elif yaw_rate_radps is not None:
             if not math.isfinite(yaw_rate_radps):
                 raise ValueError(f"yaw_rate_radps must be finite, got {yaw_rate_radps}")
             yaw_rate, mask = float(frames.yaw_rate_enu_to_ned(yaw_rate_radps)), TYPE_MASK_VELOCITY_YAW_RATE
-        if self._link.target_system is None or self._link._conn is None:
+        if self._link.target_system is None or not self._link.is_open:
             self._counters["setpoints_dropped_not_connected"] += 1
             return None
-        vn, ve, vd = (float(c) for c in frames.enu_to_ned((e, n, u)))
+        local = (e, n, u) if self.local_frame.identity else self.local_frame.to_local_vector((e, n, u))
+        vn, ve, vd = (float(c) for c in frames.enu_to_ned(local))
         msg = self._link.mav.set_position_target_local_ned_encode(
             self._time_boot_ms(),
             self._link.target_system,
@@ -419,8 +599,13 @@ class Vehicle:
         if now - self._last_vision_s < self._vision_min_interval_s:
             self._counters["vision_rate_limited"] += 1
             return False
-        if self._link.target_system is None or self._link._conn is None:
+        if self._link.target_system is None or not self._link.is_open:
             return False
+        f = self.local_frame
+        if not f.identity:
+            pos = f.to_local_position(pos)
+            qz = (0.0, 0.0, math.sin(-f.yaw_rad / 2), math.cos(-f.yaw_rad / 2))
+            quaternion_xyzw_enu = frames.quat_multiply(qz, quaternion_xyzw_enu)
         x, y, z = (float(c) for c in frames.enu_to_ned(pos))
         q_ned = frames.quat_enu_to_ned(quaternion_xyzw_enu)
         usec = max(int(stamp_s * 1e6), 0)
@@ -581,16 +766,61 @@ class Vehicle:
         """
         if rate_hz <= 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        self._counters["stream_requests"] += 1
+        self._streams_requested_s = time.monotonic()
         out: dict[str, str] = {}
+        pose_ids = (_M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, _M.MAVLINK_MSG_ID_ATTITUDE)
         for msg_id, name in STREAMED_MESSAGES.items():
+            rate = self.pose_rate_hz if msg_id in pose_ids and self.pose_rate_hz else rate_hz
             try:
                 await self.command_long(
-                    MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 1e6 / rate_hz), retries=0
+                    MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 1e6 / rate), retries=0
                 )
                 out[name] = "accepted"
             except CommandError as e:
                 out[name] = e.result
+        if "accepted" not in out.values() and self._link.target_system is not None:
+            # An autopilot without SET_MESSAGE_INTERVAL (old ArduPilot): the stream groups instead.
+            for stream_id in FALLBACK_DATA_STREAMS:
+                msg = self._link.mav.request_data_stream_encode(
+                    self._link.target_system, self._link.target_component, stream_id,
+                    max(1, round(rate_hz)), 1,
+                )  # fmt: skip
+                self._link.send(msg)
         return out
+
+    def send_ekf_origin(self) -> bool:
+        """SET_GPS_GLOBAL_ORIGIN with ``ekf_origin`` (no acknowledgement in MAVLink: the autopilot
+        answers GPS_GLOBAL_ORIGIN, which sets ``ekf_origin_confirmed``). True if sent."""
+        if self.ekf_origin is None or self._link.target_system is None:
+            return False
+        lat, lon, alt = self.ekf_origin
+        msg = self._link.mav.set_gps_global_origin_encode(
+            self._link.target_system, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+            time.monotonic_ns() // 1000,
+        )  # fmt: skip
+        if self._link.send(msg) is None:
+            return False
+        self._counters["ekf_origin_sent"] += 1
+        return True
+
+    def _renew(self, why: str) -> None:
+        """On the loop, after a (re)connection or reboot: ask the streams and set the EKF origin again."""
+        if self.ekf_origin is not None:
+            self.ekf_origin_confirmed = False
+            self.send_ekf_origin()
+        if self.stream_rate_hz is None:
+            return
+        if self._stream_task is not None and not self._stream_task.done():
+            self._stream_task.cancel()
+        log.info("requesting telemetry streams at %g Hz (%s)", self.stream_rate_hz, why)
+        self._stream_task = asyncio.ensure_future(self.request_streams(self.stream_rate_hz))
+        self._stream_task.add_done_callback(self._stream_task_done)
+
+    @staticmethod
+    def _stream_task_done(t: asyncio.Task) -> None:
+        if not t.cancelled() and t.exception() is not None:
+            log.warning("stream request failed: %s", t.exception())
 
     async def _home_amsl(self) -> float | None:
         if self._home_amsl_m is None:
@@ -640,8 +870,10 @@ class Vehicle:
     def _dispatch(self, event: VehicleEvent) -> None:
         if event.kind == "connected" and self._connected_event is not None:
             self._connected_event.set()
-            if self.stream_rate_hz is not None and self._stream_task is None:
-                self._stream_task = asyncio.ensure_future(self.request_streams(self.stream_rate_hz))
+        if event.kind in ("connected", "link_restored", "rebooted") or event.kind == "_streams_silent":
+            self._renew(event.kind)
+        if event.kind.startswith("_"):
+            return  # internal: not for the runtime
         if self.events.full():
             with contextlib.suppress(asyncio.QueueEmpty):
                 self.events.get_nowait()
@@ -655,7 +887,48 @@ class Vehicle:
 
     def _on_link_state(self, state: str) -> None:
         kind: EventKind = {"connected": "connected", "lost": "link_lost", "restored": "link_restored"}[state]  # type: ignore[assignment]
-        self._post(VehicleEvent(kind, time.monotonic(), autopilot=self.autopilot, mode=self._mode))
+        mode = self._mode
+        if state == "lost":
+            self._forget_state()
+        self._post(VehicleEvent(kind, time.monotonic(), autopilot=self.autopilot, mode=mode))
+
+    def _forget_state(self) -> None:
+        """Everything the vehicle told us is unknown until it says it again (reader/watchdog thread)."""
+        self._mode = ""
+        self._armed = False
+        self._landed_state = "unknown"
+        self._position_ned = self._velocity_ned = self._attitude_ned = None
+        self._local_stamp = None
+        self._battery_v = self._battery_pct = None
+        self._home_amsl_m = None
+        self._home_from_home_position = False
+        self._expected_modes.clear()
+        self._last_stream_rx_s = None
+        self._streams_requested_s = None  # asked again on restore; no "silent" check until then
+        self.ekf_origin_confirmed = False
+
+    def _check_boot(self, msg: Any) -> None:
+        """A time_boot_ms going back is a new boot of the autopilot: report it, forget its state."""
+        if msg.get_srcComponent() != self._link.target_component:
+            return
+        t = int(msg.time_boot_ms)
+        now = time.monotonic()
+        prev, prev_rx = self._boot_ms, self._boot_rx_s
+        self._last_stream_rx_s = now
+        gap_s = 0.0 if prev_rx is None else now - prev_rx
+        slow = prev is not None and gap_s > REBOOT_GAP_S and t - prev < 500.0 * gap_s
+        if prev is not None and (t + REBOOT_BACKSTEP_MS < prev or slow):
+            self._counters["reboots_detected"] += 1
+            log.warning("autopilot rebooted (time since boot %.1f s → %.1f s)", prev / 1000, t / 1000)
+            mode, armed = self._mode, self._armed
+            self._forget_state()
+            self._mode, self._armed = mode, armed  # from this boot's heartbeats: still true
+            self._boot_ms, self._boot_rx_s = t, now
+            self._post(VehicleEvent("rebooted", time.monotonic(), autopilot=self.autopilot, mode=mode,
+                                    armed=armed, previous_boot_ms=prev, boot_ms=t))
+            return
+        if prev is None or t >= prev:
+            self._boot_ms, self._boot_rx_s = t, now
 
     def _from_vehicle(self, msg: Any) -> bool:
         return msg.get_srcSystem() == self._link.target_system
@@ -698,6 +971,14 @@ class Vehicle:
             )
         if armed != prev_armed:
             self._post(VehicleEvent("armed_changed", now, autopilot=d.name, mode=mode, armed=armed))
+        # Heartbeats but no streamed telemetry for a while after asking: the autopilot forgot our
+        # request (a reboot quicker than the heartbeat time-out): ask again.
+        asked = self._streams_requested_s
+        last_rx = self._last_stream_rx_s
+        if (asked is not None and now - asked > STREAM_SILENCE_S
+                and (last_rx is None or now - last_rx > STREAM_SILENCE_S)):
+            self._streams_requested_s = now  # one request per silence period
+            self._post(VehicleEvent("_streams_silent", now))  # type: ignore[arg-type]
 
     def _on_command_ack(self, msg: Any) -> None:
         loop = self._loop
@@ -715,11 +996,37 @@ class Vehicle:
             q.put_nowait((result, progress))
 
     def _on_local_position(self, msg: Any) -> None:
+        self._check_boot(msg)
         self._position_ned = (msg.x, msg.y, msg.z)
         self._velocity_ned = (msg.vx, msg.vy, msg.vz)
+        self._local_stamp = (time.monotonic(), int(msg.time_boot_ms))
+        if self._pose_callbacks:
+            pose = self.pose_enu()
+            loop = self._loop
+            if pose is not None and loop is not None and not loop.is_closed():
+                with contextlib.suppress(RuntimeError):
+                    loop.call_soon_threadsafe(self._deliver_pose, pose)
+
+    def _deliver_pose(self, pose: VehiclePose) -> None:
+        for fn in list(self._pose_callbacks):
+            try:
+                fn(pose)
+            except Exception:
+                log.exception("vehicle pose callback failed")
 
     def _on_attitude(self, msg: Any) -> None:
+        self._check_boot(msg)
         self._attitude_ned = (msg.roll, msg.pitch, msg.yaw)
+
+    def _on_system_time(self, msg: Any) -> None:
+        self._check_boot(msg)
+
+    def _on_gps_global_origin(self, msg: Any) -> None:
+        if self.ekf_origin is None:
+            return
+        lat, lon, _ = self.ekf_origin
+        if abs(msg.latitude - lat * 1e7) <= 1 and abs(msg.longitude - lon * 1e7) <= 1:
+            self.ekf_origin_confirmed = True
 
     def _on_sys_status(self, msg: Any) -> None:
         self._battery_v = None if msg.voltage_battery == 0xFFFF else msg.voltage_battery / 1000.0
@@ -764,13 +1071,17 @@ class Vehicle:
         "HOME_POSITION": _on_home_position,
         "GLOBAL_POSITION_INT": _on_global_position,
         "TIMESYNC": _on_timesync,
+        "SYSTEM_TIME": _on_system_time,
+        "GPS_GLOBAL_ORIGIN": _on_gps_global_origin,
     }
 
 
 __all__ = [
     "CommandError",
+    "LocalFrame",
     "Vehicle",
     "VehicleEvent",
+    "VehiclePose",
     "TYPE_MASK_VELOCITY",
     "TYPE_MASK_VELOCITY_YAW",
     "TYPE_MASK_VELOCITY_YAW_RATE",

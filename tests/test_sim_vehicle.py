@@ -1,0 +1,171 @@
+"""The simulated vehicle on its own: its velocity response model and its ArduPilot-like streams.
+
+The response is stepped directly (no threads, no sockets): a velocity step in GUIDED must show
+the dead time, the acceleration and jerk limits of the configured :class:`VehicleResponse`.
+The streams are checked with a bare pymavlink GCS on loopback UDP.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from asfm.drivers.mavlink import frames
+from asfm.drivers.mavlink.link import mavutil, open_connection
+from asfm.sim.vehicle import (
+    ARDUCOPTER_RESPONSE,
+    LANDED_IN_AIR,
+    PX4_RESPONSE,
+    SimSetpoint,
+    SimVehicle,
+    VehicleResponse,
+    first_order,
+)
+
+M = mavutil.mavlink
+DT = 0.01
+
+
+def _flying(response: VehicleResponse, autopilot: str = "ardupilot") -> SimVehicle:
+    sim = SimVehicle("udpout:127.0.0.1:9", autopilot=autopilot, response=response, rate_hz=1 / DT)
+    sim._armed = True
+    sim._mode = sim.dialect.guided_mode
+    sim._landed_state = LANDED_IN_AIR
+    sim._p = np.array([0.0, 0.0, 2.0])
+    return sim
+
+
+def _step_response(response: VehicleResponse, v_cmd_enu=(2.0, 0.0, 0.0), seconds: float = 4.0):
+    """Velocity step at t = 0; returns (t, v, a) sampled every DT."""
+    sim = _flying(response)
+    t0 = 1000.0
+    ts, vs, accs = [], [], []
+    for k in range(int(seconds / DT)):
+        now = t0 + k * DT
+        sim._setpoint = SimSetpoint(now, 0, 1, None, tuple(frames.enu_to_ned(v_cmd_enu)), None, None)
+        sim._step(now, DT)
+        ts.append(k * DT)
+        vs.append(sim._v.copy())
+        accs.append(sim._a.copy())
+    return np.array(ts), np.array(vs), np.array(accs)
+
+
+@pytest.mark.parametrize("response", [ARDUCOPTER_RESPONSE, PX4_RESPONSE], ids=["arducopter", "px4"])
+def test_velocity_step_shows_dead_time_and_acceleration_and_jerk_limits(response):
+    t, v, a = _step_response(response)
+    moving = np.flatnonzero(np.abs(v[:, 0]) > 1e-9)
+    assert t[moving[0]] >= response.delay_s - DT  # nothing happens before the dead time
+    assert t[moving[0]] <= response.delay_s + 2 * DT
+    ah = np.linalg.norm(a[:, :2], axis=1)
+    assert ah.max() <= response.max_accel_h_mps2 + 1e-9
+    jerk = np.linalg.norm(np.diff(a[:, :2], axis=0), axis=1) / DT
+    assert jerk.max() <= response.max_jerk_h_mps3 + 1e-6
+    assert v[-1, 0] == pytest.approx(2.0, abs=0.05)  # it gets there
+    assert abs(v[:, 1]).max() < 1e-9 and abs(v[:, 2]).max() < 1e-9
+    # Slower than the plain first-order model the unit tests use: it lags the command.
+    _, v_fast, _ = _step_response(first_order(0.1, 8.0))
+    i = int(0.5 / DT)
+    assert v[i, 0] < v_fast[i, 0] - 0.5
+
+
+def test_legacy_first_order_arguments_and_bad_response():
+    sim = SimVehicle("udpout:127.0.0.1:9", velocity_tau_s=0.1, max_accel_mps2=8.0)
+    assert sim.response.delay_s == 0 and math.isinf(sim.response.max_jerk_h_mps3)
+    assert SimVehicle("udpout:127.0.0.1:9", autopilot="ardupilot").response == ARDUCOPTER_RESPONSE
+    with pytest.raises(ValueError, match="not both"):
+        SimVehicle("udpout:127.0.0.1:9", response=PX4_RESPONSE, velocity_tau_s=0.1)
+    with pytest.raises(ValueError, match="delay_s"):
+        VehicleResponse(delay_s=-1.0)
+    with pytest.raises(ValueError, match="streams"):
+        SimVehicle("udpout:127.0.0.1:9", streams="sometimes")
+
+
+# ----------------------------------------------------------------------------- streams over MAVLink
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _collect(gcs, seconds: float) -> dict[str, list]:
+    out: dict[str, list] = {}
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        msg = gcs.recv_match(blocking=True, timeout=0.05)
+        if msg is not None:
+            out.setdefault(msg.get_type(), []).append(msg)
+    return out
+
+
+def test_ardupilot_streams_only_when_requested_and_forgets_on_reboot():
+    port = _free_udp_port()
+    gcs = open_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+    sim = SimVehicle(f"udpout:127.0.0.1:{port}", autopilot="ardupilot", heartbeat_rate_hz=10.0)
+    try:
+        sim.start()
+        got = _collect(gcs, 0.6)
+        assert "HEARTBEAT" in got
+        assert not {"LOCAL_POSITION_NED", "EXTENDED_SYS_STATE", "ATTITUDE"} & set(got)
+        gcs.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                  M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 100_000, 0, 0, 0, 0, 0)
+        gcs.mav.request_data_stream_send(1, 1, M.MAV_DATA_STREAM_POSITION, 10, 1)
+        got = _collect(gcs, 0.8)
+        acks = [m for m in got.get("COMMAND_ACK", []) if m.command == M.MAV_CMD_SET_MESSAGE_INTERVAL]
+        assert acks and acks[0].result == M.MAV_RESULT_ACCEPTED
+        assert len(got.get("EXTENDED_SYS_STATE", [])) >= 3  # 10 Hz asked
+        assert "LOCAL_POSITION_NED" in got and "GLOBAL_POSITION_INT" in got  # the POSITION group
+        assert "ATTITUDE" not in got  # not asked
+        boot_ms = got["LOCAL_POSITION_NED"][-1].time_boot_ms
+        sim.reboot(0.3)
+        time.sleep(0.5)
+        got = _collect(gcs, 0.6)
+        assert "HEARTBEAT" in got and "LOCAL_POSITION_NED" not in got  # requests forgotten
+        gcs.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                  M.MAVLINK_MSG_ID_SYSTEM_TIME, 100_000, 0, 0, 0, 0, 0)
+        got = _collect(gcs, 0.5)
+        assert got["SYSTEM_TIME"][0].time_boot_ms < boot_ms  # a new boot
+        assert sim.counters["reboots"] == 1 and not sim.armed and sim.true_state().on_ground
+    finally:
+        sim.stop()
+        gcs.close()
+
+
+def test_px4_streams_from_boot():
+    port = _free_udp_port()
+    gcs = open_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+    try:
+        with SimVehicle(f"udpout:127.0.0.1:{port}", autopilot="px4"):
+            got = _collect(gcs, 1.2)
+        assert {"LOCAL_POSITION_NED", "ATTITUDE", "EXTENDED_SYS_STATE", "SYS_STATUS"} <= set(got)
+    finally:
+        gcs.close()
+
+
+def test_world_drone_from_a_real_vehicle_over_mavlink():
+    """``asfm sim world --vehicle URL``: the drone is the vehicle's own pose, asked for (ArduPilot
+    streams nothing unasked) on a link of its own, in the site's ENU through the local frame."""
+    from asfm.drivers.mavlink.vehicle import LocalFrame
+    from asfm.sim.external_vehicle import MavlinkDroneSource
+
+    with SimVehicle("tcpin:127.0.0.1:0", autopilot="ardupilot", home_enu=(1.0, 2.0, 0.0),
+                    home_yaw_rad=0.3, heartbeat_rate_hz=10.0) as sim:
+        src = MavlinkDroneSource(sim.url_for_gcs, frame=LocalFrame(origin_enu=(-6.0, -2.8, 0.0)),
+                                 rerequest_s=0.3)
+        with src:
+            deadline = time.monotonic() + 10.0
+            while (src.true_state() is None or src.true_state().orientation == (0.0, 0.0, 0.0, 1.0)) \
+                    and time.monotonic() < deadline:
+                time.sleep(0.02)
+            st = src.true_state()
+            assert st is not None, "no LOCAL_POSITION_NED: streams not requested?"
+            assert st.position == pytest.approx((-5.0, -0.8, 0.0), abs=1e-5)
+            yaw = math.atan2(2 * st.orientation[2] * st.orientation[3], 1 - 2 * st.orientation[2] ** 2)
+            assert yaw == pytest.approx(0.3, abs=1e-5)
+            assert src.publish_as_mocap and st.on_ground and not st.armed
+        assert sim.counters["stream_requests"] >= 2
