@@ -1,0 +1,1 @@
+"""Motion-capture bridges: OptiTrack NatNet (own decoder) and libmotioncapture → MocapFrame (ENU)."""
