@@ -40,7 +40,9 @@ def make_config(
 
     role "listen": peer listening on ``endpoint`` (the daemon). role "connect": peer that
     listens nowhere and connects to ``endpoint``, failing fast after ``connect_timeout_ms``
-    (tools, the simulated world). A ``config_file`` is used as it is, whatever the role.
+    (tools, the simulated world). role "client": client session connected to ``endpoint``,
+    routed by that peer, so it sees every peer's traffic there (recorders, viewers; a peer
+    does not forward between two other peers). A ``config_file`` is used as it is.
     """
     if config_file is not None:
         try:
@@ -53,18 +55,33 @@ def make_config(
     conf.insert_json5("scouting/multicast/enabled", "false")
     if role == "listen":
         conf.insert_json5("listen/endpoints", f'["{ep}"]')
-    elif role == "connect":
+    elif role in ("connect", "client"):
+        if role == "client":
+            conf.insert_json5("mode", '"client"')
         conf.insert_json5("listen/endpoints", "[]")
         conf.insert_json5("connect/endpoints", f'["{ep}"]')
         conf.insert_json5("connect/timeout_ms", str(int(connect_timeout_ms)))
         conf.insert_json5("connect/exit_on_failure", "true")
     else:
-        raise ZenohConfigError(f"zenoh role must be 'listen' or 'connect', not {role!r}")
+        raise ZenohConfigError(f"zenoh role must be 'listen', 'connect' or 'client', not {role!r}")
     return conf
 
 
+_log_inited = False
+
+
 def open_session(conf: zenoh.Config, *, what: str = "") -> zenoh.Session:
-    """zenoh.open with a clear error (e.g. nothing listening at the endpoint)."""
+    """zenoh.open with a clear error (e.g. nothing listening at the endpoint).
+
+    With ``RUST_LOG`` set, Zenoh's own log goes to stderr, e.g.
+    ``RUST_LOG=warn,zenoh::net::routing::interceptor::access_control=trace`` names the
+    certificate and user of every message an access-control rule refuses (what the shipped
+    systemd unit sets).
+    """
+    global _log_inited
+    if not _log_inited and os.environ.get("RUST_LOG"):
+        _log_inited = True
+        zenoh.try_init_log_from_env()
     try:
         return zenoh.open(conf)
     except Exception as exc:
@@ -104,3 +121,28 @@ class BatchHandoff:
             self._scheduled = False
         if items:
             self._drain(items)
+
+
+def config_identity(conf: zenoh.Config) -> str | None:
+    """The identity a session with ``conf`` authenticates as: the common name of its TLS
+    certificate (``transport/link/tls/connect_certificate``), else its ``usrpwd`` user, else
+    None (an unauthenticated session). A hardened site's access control binds each identity to
+    its own control key, so this is the operator name a tool must use there."""
+    import json
+
+    from .site_pki import common_name, load_cert
+
+    def get(key: str):
+        try:
+            return json.loads(conf.get_json(key))
+        except Exception:  # key absent from this config
+            return None
+
+    cert = get("transport/link/tls/connect_certificate")
+    if cert:
+        try:
+            return common_name(load_cert(cert))
+        except (OSError, ValueError) as exc:
+            raise ZenohConfigError(f"zenoh config: certificate {cert}: {exc}") from None
+    user = get("transport/auth/usrpwd/user")
+    return str(user) if user else None

@@ -11,7 +11,9 @@ key                                         kind           payload
 ``asfm/<site>/<drone>/vehicle``             pub/sub        :class:`VehicleState`
 ``asfm/<site>/<drone>/events``              pub/sub        :class:`Transition`
 ``asfm/<site>/<drone>/status``              queryable      :class:`DaemonStatus`
-``asfm/<site>/<drone>/control``             queryable      :class:`ControlRequest` → ``ControlReply``
+``asfm/<site>/<drone>/control/<operator>``  queryable      :class:`ControlRequest` → ``ControlReply``
+                                                           (the daemon serves ``control/**``; the
+                                                           last chunk names the operator)
 ``asfm/<site>/sim/truth``                   pub/sub        :class:`MocapFrame` (the simulator's
                                                            noiseless world, incl. the vehicle)
 ==========================================  =============  ==================================
@@ -73,7 +75,35 @@ class Keys:
 
     @property
     def control(self) -> str:
+        """The bare control key: no operator named (only an unsecured site accepts it)."""
         return self._drone("control")
+
+    def control_for(self, operator: str) -> str:
+        """``.../control/<operator>``: where ``operator`` sends commands. A hardened site's access
+        control lets each operator's authenticated session query only its own key, so the
+        daemon takes the operator's identity from the key's last chunk."""
+        return f"{self.control}/{_check('operator', operator)}"
+
+    @property
+    def control_all(self) -> str:
+        """What the daemon serves: the bare control key and every ``control/<operator>``."""
+        return f"{self.control}/**"
+
+    def operator_of(self, key: str) -> str | None:
+        """The operator a control key names: ``""`` for the bare key, ``None`` when ``key`` is
+        not ``control`` or ``control/<one chunk>`` of this drone (a wildcard, two chunks, ...)."""
+        key = str(key)
+        if key == self.control:
+            return ""
+        head, sep, name = key.rpartition("/")
+        if head != self.control or not sep or not _CHUNK.match(name):
+            return None
+        return name
+
+    @property
+    def site_all(self) -> str:
+        """Every key of this site."""
+        return f"{ROOT}/{self.site}/**"
 
     @property
     def all_drones_telemetry(self) -> str:

@@ -1,0 +1,166 @@
+"""``asfm site init DIR``: a hardened site (CA, certificates, credentials, every role's Zenoh
+config); ``asfm site router``: a Zenoh router for members on other machines."""
+
+from __future__ import annotations
+
+from .main import CliError
+
+# deploy/zenoh/secure/ is exactly `asfm site init deploy/zenoh/secure --template` with these
+# (tests/test_security.py checks it): a ground station on the LAN and a router for other machines.
+CLOSE_TIMEOUT_S = 5.0  # asfm site router: longest wait for its Zenoh session to close on SIGTERM
+SHIPPED_TEMPLATE_ARGS = (
+    "--install-dir", "/etc/asfm/site",
+    "--daemon-endpoint", "tls/groundstation.local:7450", "--daemon-listen", "tls/0.0.0.0:7450",
+    "--router-endpoint", "tls/router.local:7451", "--router-listen", "tls/0.0.0.0:7451",
+)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("site", help="hardened sites: certificates, credentials, access control, router")
+    s = p.add_subparsers(dest="site_command", metavar="PART", required=True)
+    i = s.add_parser(
+        "init", help="generate a site: CA, per-member certificates and keys, credentials, Zenoh configs",
+        description="Generate everything a hardened site needs into DIR: a CA, a certificate and key per "
+        "member (daemon, operators, viewers, mocap bridges, optional router), the daemon's credentials "
+        "file and every member's Zenoh config (mutual TLS + user/password, access control held by the "
+        "daemon). Keys, credentials and configs with a password are created mode 0600, DIR 0700.",
+        epilog="""examples:
+  asfm site init site/                                    # everything on this machine, loopback TLS
+  asfm site init /etc/asfm/site --daemon-endpoint tls/gs.local:7450 --daemon-listen tls/0.0.0.0:7450 \\
+      --host gs.local --host 192.168.1.10 --operator alice --operator bob --viewer wall --mocap optitrack
+  asfm site init site/ --router-endpoint tls/router.local:7451 --router-host router.local
+
+then:  asfm run --zenoh-config DIR/daemon.json5
+       asfm ctl status --zenoh-config DIR/alice.json5     (operator alice: commands as alice)
+       asfm watch --zenoh-config DIR/wall.json5           (viewer)
+""")
+    i.add_argument("dir", metavar="DIR", help="folder to create the site in (refused if it holds one)")
+    i.add_argument("--site", default="lab", help="site key chunk (default lab)")
+    i.add_argument("--drone", default="drone1", help="drone key chunk (default drone1)")
+    i.add_argument("--daemon-endpoint", default="tls/127.0.0.1:7450", metavar="EP",
+                   help="where sessions reach the daemon (default tls/127.0.0.1:7450)")
+    i.add_argument("--daemon-listen", default="", metavar="EP",
+                   help="what the daemon listens on, if not --daemon-endpoint (e.g. tls/0.0.0.0:7450)")
+    i.add_argument("--host", action="append", default=[], metavar="NAME",
+                   help="a name or address the daemon is reached by, for its certificate (repeatable; "
+                   "localhost and 127.0.0.1 are always included)")
+    i.add_argument("--operator", action="append", default=[], metavar="NAME",
+                   help="an operator (repeatable; default one named 'operator')")
+    i.add_argument("--viewer", action="append", default=[], metavar="NAME",
+                   help="a viewer (repeatable; default one named 'viewer')")
+    i.add_argument("--mocap", action="append", default=[], metavar="NAME",
+                   help="a mocap bridge (repeatable; default one named 'mocap')")
+    i.add_argument("--router-endpoint", default="", metavar="EP",
+                   help="also a router for members on other machines, reached here (tls/HOST:PORT)")
+    i.add_argument("--router-listen", default="", metavar="EP",
+                   help="what the router listens on, if not that")
+    i.add_argument("--router-host", action="append", default=[], metavar="NAME",
+                   help="a name or address the router is reached by (repeatable)")
+    i.add_argument("--install-dir", default="", metavar="PATH",
+                   help="where DIR will be installed (the paths the configs use; default DIR itself)")
+    i.add_argument("--template", action="store_true",
+                   help="configs only, placeholder passwords, no keys (how deploy/zenoh/secure/ is made)")
+    i.set_defaults(func=_init)
+
+    r = s.add_parser("router", help="run a Zenoh router with a site's router.json5 (what zenohd -c would do)",
+                     description="Open one Zenoh session in router mode with the given config and keep it "
+                     "open until SIGINT/SIGTERM: the hub that members on other machines connect to. "
+                     "zenohd with the same file does the same job (it is not on PyPI).")
+    r.epilog = "examples:\n" + "".join(f"  {x}\n" for x in (
+        'asfm site router site/router.json5',
+    ))
+    r.add_argument("--zenoh-config", required=True, metavar="FILE", help="the site's router.json5")
+    r.add_argument("--duration", type=float, default=0.0, help="seconds to run (0 = until stopped)")
+    r.set_defaults(func=_router)
+
+
+def _init(args) -> int:
+    from asfm.drivers.zenoh_site import write_site
+    from asfm.schemas import Keys
+
+    try:
+        keys = Keys(args.site, args.drone)
+        plan = write_site(
+            args.dir, keys, daemon_endpoint=args.daemon_endpoint, daemon_listen=args.daemon_listen,
+            operators=tuple(args.operator or ["operator"]), viewers=tuple(args.viewer or ["viewer"]),
+            mocaps=tuple(args.mocap or ["mocap"]), daemon_hosts=("localhost", "127.0.0.1", *args.host),
+            router_endpoint=args.router_endpoint, router_listen=args.router_listen,
+            router_hosts=("localhost", "127.0.0.1", *args.router_host) if args.router_endpoint else (),
+            install_dir=args.install_dir, template=args.template,
+        )
+    except (ValueError, FileExistsError, OSError) as exc:
+        raise CliError(f"site init: {exc}") from None
+    d = plan.install_dir
+    if args.template:
+        print(f"site template in {args.dir} (configs refer to {d}; no keys, placeholder passwords)")
+        return 0
+    print(f"site {keys.site} / drone {keys.drone} in {args.dir} (configs refer to {d})")
+    print(f"  CA:          {d}/ca.crt  (ca.key signs new members: keep it offline once the site is set up)")
+    print(f"  daemon:      asfm run --zenoh-config {d}/daemon.json5   (listens on "
+          f"{plan.daemon_listen or plan.daemon_endpoint}; credentials.txt is its password list)")
+    for m in plan.members:
+        if m.role in ("daemon", "router"):
+            continue
+        via = f", via router: {d}/{m.name}-via-router.json5" if plan.router else ""
+        print(f"  {m.role:<11}  {m.name}: {d}/{m.name}.json5{via}")
+    if plan.router:
+        print(f"  router:      asfm site router --zenoh-config {d}/router.json5   (listens on "
+              f"{plan.router_listen or plan.router_endpoint}, connects to {plan.daemon_endpoint})")
+    print("  private (0600): *.key, credentials.txt, *.json5; give each machine only its member's files")
+    return 0
+
+
+def _router(args) -> int:
+    import os
+    import signal
+    import sys
+    import threading
+
+    from asfm.drivers.zenoh_io import ZenohConfigError, make_config, open_session
+
+    from .common import setup_logging
+
+    setup_logging("INFO")
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        conf = make_config(config_file=args.zenoh_config)
+        mode = conf.get_json("mode").strip('"')
+        if mode != "router":
+            raise CliError(f"{args.zenoh_config}: mode is {mode!r}; a router config has mode \"router\"")
+        session = open_session(conf, what="asfm site router")
+    except ZenohConfigError as exc:
+        raise CliError(str(exc)) from None
+    print(f"asfm site router: up ({session.zid()})", flush=True)
+    try:
+        stop.wait(args.duration if args.duration > 0 else None)
+    finally:
+        # A router's close waits on its links; seen once here to hang past 10 s with the daemon
+        # still connected. Bound it: a router holds no state worth a hung shutdown.
+        closer = threading.Thread(target=session.close, daemon=True)
+        closer.start()
+        closer.join(CLOSE_TIMEOUT_S)
+        if closer.is_alive():
+            print(f"asfm site router: session close did not finish in {CLOSE_TIMEOUT_S:g} s; exiting",
+                  file=sys.stderr, flush=True)
+            os._exit(0)
+    return 0
+
+
+def demo_site(folder, keys, endpoint: str, record: bool = False):
+    """``asfm demo --secure``: a fresh site for the demo's daemon at ``endpoint`` (members
+    ``operator``, ``viewer``, ``mocap``). Returns (site folder, the demo's own config: operator)."""
+    from pathlib import Path
+
+    from asfm.drivers.zenoh_site import write_site
+
+    if record:
+        raise CliError("--record with --secure: a hardened site lets a viewer subscribe to named keys "
+                       "only, not to the asfm/<site>/** a recording takes; record without --secure")
+    folder = Path(folder)
+    try:
+        write_site(folder, keys, daemon_endpoint=endpoint, daemon_hosts=("localhost", "127.0.0.1"))
+    except (ValueError, FileExistsError, OSError) as exc:
+        raise CliError(f"demo --secure: {exc}") from None
+    return folder, str(folder / "operator.json5")
