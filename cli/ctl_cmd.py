@@ -4,15 +4,43 @@ from __future__ import annotations
 
 from asfm.schemas import Keys, to_builtins
 
-from .common import add_zenoh_args, connect, query_status, send_control
+from .common import add_zenoh_args, connect, operator_name, query_status, send_control
 from .main import CliError
+
+VERBS = ("status", "takeoff", "follow", "hold", "land", "resume")
 
 
 def register(sub) -> None:
-    p = sub.add_parser("ctl", help="query or command a running daemon")
-    p.add_argument("command", choices=["status", "takeoff", "follow", "hold", "land", "resume"])
+    p = sub.add_parser(
+        "ctl", help="query or command a running daemon",
+        description="Send one operator command to a running daemon and print its reply. The daemon "
+        "answers what will really happen: ok, or refused with the reason (exit status 1).",
+        epilog="""verbs:
+  status    print the daemon's state, links, PM QoS request and counters (JSON)
+  takeoff   arm, climb to control.takeoff_height_m, then follow the human
+  follow    follow the human again (after hold)
+  hold      stop where it is and hover, still commanded by the daemon
+  land      land where it is, then disarm
+  resume    leave FAILSAFE once the vehicle link is back (an operator decision)
+
+With --wait S, an accepted takeoff, land, follow or resume is followed until its outcome (the
+state it leads to, or the state and reason it ended in instead); exit status 1 unless it
+succeeded within S seconds.
+
+examples:
+  asfm ctl status
+  asfm ctl takeoff --wait 30
+  asfm ctl land --zenoh-endpoint tcp/127.0.0.1:7450
+""")
+    p.add_argument("command", metavar="VERB", choices=list(VERBS),
+                   help="one of " + ", ".join(VERBS) + " (see below)")
     add_zenoh_args(p)
     p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for the reply")
+    p.add_argument("--wait", type=float, default=0.0, metavar="S",
+                   help="follow an accepted command until its outcome, at most S seconds (0: reply only)")
+    p.add_argument("--operator", default=None, metavar="NAME",
+                   help="operator name (default: the certificate name of --zenoh-config, else the login "
+                   "name)")
     p.set_defaults(func=_ctl)
 
 
@@ -27,6 +55,36 @@ def _ctl(args) -> int:
                 raise CliError(f"no status reply on {keys.status}")
             print(json.dumps(to_builtins(st), indent=2))
             return 0
-        reply = send_control(s, keys, args.command, args.timeout)
-        print(f"{'ok' if reply.ok else 'refused'}: {reply.message} (state {reply.state})")
-        return 0 if reply.ok else 1
+        if not args.wait >= 0:
+            raise CliError(f"--wait must be ≥ 0 seconds, got {args.wait}")
+        reply = send_control(s, keys, args.command, args.timeout, operator_name(args))
+        print(f"{'ok' if reply.ok else 'refused'}: {reply.message} (state {reply.state})", flush=True)
+        if not reply.ok or args.wait == 0 or args.command not in OUTCOMES:
+            return 0 if reply.ok else 1
+        return _wait_outcome(s, keys, args.command, args.wait)
+
+
+# verb → (the state it succeeds in, the states it passes through on the way)
+OUTCOMES = {"takeoff": ("FOLLOW", ("TAKEOFF",)), "land": ("LANDED", ("LANDING",)),
+            "follow": ("FOLLOW", ("HOLD",)), "resume": ("FOLLOW", ("HOLD", "FAILSAFE"))}
+
+
+def _wait_outcome(session, keys, command: str, wait_s: float) -> int:
+    """Poll the status until the command's target state, or another state (its failure)."""
+    import time
+
+    goal, passing = OUTCOMES[command]
+    t0 = time.monotonic()
+    st = None
+    while time.monotonic() - t0 < wait_s:
+        st = query_status(session, keys, 1.0)
+        if st is not None and st.state == goal:
+            print(f"{command}: done, {st.state} ({st.reason}) after {time.monotonic() - t0:.1f} s")
+            return 0
+        if st is not None and st.state not in passing:
+            print(f"{command}: failed, {st.state} ({st.reason})")
+            return 1
+        time.sleep(0.2)
+    where = f"{st.state} ({st.reason})" if st is not None else "no status reply"
+    print(f"{command}: no outcome within {wait_s:g} s: {where}")
+    return 1

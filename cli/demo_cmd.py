@@ -6,13 +6,26 @@ speaking MAVLink on loopback UDP) as two processes, then acts as the operator: t
 accompanies the human through the scenario, lands, and exits 0 when all of it happened.
 Every message crosses real Zenoh and real MAVLink. The report is computed from the daemon's
 telemetry as any subscriber sees it.
+
+Isolation: by default the demo's daemon listens on a free loopback TCP port and a free UDP
+port, so a daemon already running on the machine (the service on ``tcp/127.0.0.1:7450``,
+MAVLink 14540) is never touched. The demo gives its daemon a random nonce (``ASFM_INSTANCE``)
+and checks that every status reply carries it before it starts the world and before each
+command it sends, so no frame, vehicle or command of the demo reaches another daemon.
+
+Output: one line per phase from the first second, a live summary, and a verdict line
+(``PASS  took off, followed 54 s, ...`` or ``FAIL  ...``); the JSON report only with --report.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
+import re
+import secrets
 import signal
+import socket
 import statistics
 import subprocess
 import sys
@@ -27,22 +40,117 @@ from .main import CliError
 
 DROP_COUNTERS = ("dropped_old", "dropped_nonfinite", "decode_errors")
 SETTLE_S = 5.0  # companion error is scored after this long in FOLLOW
+MIN_DURATION_S = 15.0  # take-off, a few seconds of following, landing
+LAND_BEFORE_END_S = 8.0  # the land request goes out this long before --duration ends
+FLOOR_M = 0.5  # the controller's separation floor (daemon/model/guards), for the verdict's wording
+START_TIMEOUT_S = 45.0  # generous: a busy 2-core machine takes seconds to import and bind
+READY_TIMEOUT_S = 60.0
+
+EXAMPLES = """examples:
+  asfm demo                                   60 s on the promenade with a simulated PX4
+  asfm demo --scenario plaza --duration 30    shorter, another scene
+  asfm demo --autopilot ardupilot --report r.json
+  asfm watch --zenoh-endpoint EP              (another terminal) the live telemetry; the demo prints EP
+"""
+
+
+def _duration(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not v >= MIN_DURATION_S or v == float("inf"):
+        raise argparse.ArgumentTypeError(
+            f"must be at least {MIN_DURATION_S:g} s (take-off and landing alone take about 10 s), got {text}")
+    return v
+
+
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"must be 0 (pick a free one) or 1-65535, got {v}")
+    return v
+
+
+def _scenario_names() -> str:
+    try:
+        from asfm.sim.scenario import shipped_scenarios
+
+        return "|".join(n for n in shipped_scenarios() if n != "sweep")
+    except Exception:  # help must never fail
+        return "promenade|plaza|crowd|empty"
 
 
 def register(sub) -> None:
-    p = sub.add_parser("demo", help="closed-loop simulated demo: take off, accompany the human, land")
-    p.add_argument("--scenario", default="promenade", help="scenario name or TOML file (default promenade)")
-    p.add_argument("--duration", type=float, default=60.0, help="seconds from take-off request to landed")
-    p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
-    p.add_argument("--report", default=None, metavar="PATH", help="write a JSON report here")
+    p = sub.add_parser(
+        "demo", help="closed-loop simulated demo: take off, accompany the human, land",
+        description="Start the daemon and a simulated world (crowd, mocap feed, simulated autopilot) on "
+        "free loopback ports, take off, accompany the walking human, land, and print a verdict. "
+        "Exit status 0 when the drone took off, followed and landed.",
+        epilog=EXAMPLES,
+    )
+    p.add_argument("--scenario", default="promenade", metavar="NAME|FILE",
+                   help=f"shipped scenario ({_scenario_names()}) or a TOML file")
+    p.add_argument("--duration", type=_duration, default=60.0, metavar="S",
+                   help=f"seconds from the take-off request to the land request + {LAND_BEFORE_END_S:g} s "
+                   f"(>= {MIN_DURATION_S:g})")
+    p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4",
+                   help="which simulated autopilot the daemon flies")
+    p.add_argument("--report", default=None, metavar="PATH", help="also write the JSON report here")
     p.add_argument("--zenoh-endpoint", default=None, metavar="EP",
-                   help="loopback endpoint the demo's daemon listens on (default: the asfm default)")
-    p.add_argument("--mavlink-port", type=int, default=14540, help="loopback UDP port of the MAVLink link")
-    p.add_argument("--quiet", action="store_true", help="no live summary")
-    p.add_argument("--log-dir", default=None, help="keep the daemon's and the world's logs here")
+                   help="loopback endpoint the demo's daemon listens on (default: a free port)")
+    p.add_argument("--mavlink-port", type=_port, default=0, metavar="PORT",
+                   help="loopback UDP port of the MAVLink link (default: 0 = a free port)")
+    p.add_argument("--quiet", action="store_true", help="only the verdict line (and errors)")
+    p.add_argument("--mocap", choices=["zenoh", "natnet"], default="zenoh",
+                   help="natnet: the world streams NatNet and asfm mocap natnet bridges it to Zenoh")
+    p.add_argument("--record", default=None, metavar="FILE.mcap",
+                   help="record the flight (mocap, telemetry, vehicle, events) into this MCAP file")
+    p.add_argument("--log-dir", default=None, metavar="DIR",
+                   help="keep the daemon's and the world's logs here (default: a new temporary folder)")
+    p.add_argument("--secure", action="store_true",
+                   help="a hardened site: generate one (asfm site init) in the log folder and run every "
+                   "process with its role's config (mutual TLS, user/password, access control)")
     p.set_defaults(func=_demo, zenoh_config=None, site="lab", drone="drone1")
 
 
+# ============================================================================ what it starts
+def daemon_argv(args, endpoint: str, port: int) -> list[str]:
+    """``asfm run`` arguments of the demo's daemon (options that change the daemon add here)."""
+    site = getattr(args, "secure_site", None)
+    secure = ["--zenoh-config", str(site / "daemon.json5")] if site else []
+    return ["run", "--zenoh-endpoint", endpoint, "--mavlink-url", f"udpin:127.0.0.1:{port}", *secure]
+
+
+def world_argv(args, endpoint: str, port: int) -> list[str]:
+    """``asfm sim world`` arguments of the demo's world (options that change the feed add here)."""
+    return ["sim", "world", "--scenario", args.scenario, "--autopilot", args.autopilot,
+            "--zenoh-endpoint", endpoint, "--mavlink-url", f"udpout:127.0.0.1:{port}",
+            "--duration", str(args.duration + 60.0), "--wait-for-follow",
+            *(["--zenoh-config", str(args.secure_site / "mocap.json5")] if getattr(args, "secure_site", None)
+              else [])]
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A loopback port nobody holds right now (the kernel's pick for port 0)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def port_is_free(port: int, kind: int = socket.SOCK_STREAM) -> bool:
+    with socket.socket(socket.AF_INET, kind) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+# ============================================================================ telemetry
 class _Recorder:
     """Collects telemetry and transitions from Zenoh threads."""
 
@@ -74,6 +182,10 @@ class _Recorder:
         with self.lock:
             return self.telemetry[-1][1] if self.telemetry else None
 
+    def transitions_since(self, i: int) -> list[Transition]:
+        with self.lock:
+            return [t for _, t in self.transitions[i:]]
+
 
 def _percentile(xs: list[float], q: float) -> float | None:
     if not xs:
@@ -92,9 +204,13 @@ def build_report(rec: _Recorder, started: float, ended: float) -> dict:
     took_off = any(t.to_state == "FOLLOW" for t in trans) or "FOLLOW" in states
     landed = any(t.to_state == "LANDED" for t in trans)
     follow_start = None
+    followed_s = 0.0
     errs, seps, rates, lats = [], [], [], []
+    prev = None
     for now, t in tel:
         if t.state == "FOLLOW":
+            if prev is not None and prev[1].state == "FOLLOW":
+                followed_s += now - prev[0]
             follow_start = follow_start or now
             if now - follow_start >= SETTLE_S and t.distance_companion_m is not None:
                 errs.append(t.distance_companion_m)
@@ -106,12 +222,14 @@ def build_report(rec: _Recorder, started: float, ended: float) -> dict:
             seps.append(t.nearest_person_m)
         if t.latency_ms is not None and t.setpoint is not None:
             lats.append(t.latency_ms)
+        prev = (now, t)
     last = tel[-1][1] if tel else None
     c = last.counters if last else {}
     return {
         "took_off": took_off,
         "landed": landed,
         "duration_s": round(ended - started, 3),
+        "followed_s": round(followed_s, 1),
         "median_companion_error_m": statistics.median(errs) if errs else None,
         "min_separation_m": min(seps) if seps else None,
         "setpoint_rate_hz_min": min(rates) if rates else None,
@@ -126,10 +244,83 @@ def build_report(rec: _Recorder, started: float, ended: float) -> dict:
     }
 
 
-def _spawn(argv: list[str], log_path: Path | None) -> subprocess.Popen:
-    out = open(log_path, "w") if log_path else subprocess.DEVNULL  # noqa: SIM115 (closed by the child's exit)
-    return subprocess.Popen([sys.executable, "-m", "asfm.cli", *argv], stdout=out, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, start_new_session=True)
+def verdict(report: dict) -> str:
+    """One line read at a glance: PASS when the drone took off, followed and landed, and the
+    demo's daemon exited cleanly; FAIL otherwise, with what was missing first."""
+    clean_exit = report.get("daemon_exit", 0) in (0, -signal.SIGTERM)
+    ok = bool(report["took_off"] and report["landed"] and clean_exit)
+    parts = ["took off" if report["took_off"] else "did NOT take off"]
+    if report["took_off"]:
+        parts.append(f"followed {report['followed_s']:.0f} s")
+    if report["median_companion_error_m"] is not None:
+        parts.append(f"median error {report['median_companion_error_m']:.2f} m")
+    sep = report["min_separation_m"]
+    if sep is not None:
+        inside = f" (inside the {FLOOR_M:g} m floor)" if sep < FLOOR_M else ""
+        parts.append(f"closest person {sep:.2f} m{inside}")
+    parts.append("landed" if report["landed"] else "did NOT land")
+    if not clean_exit:
+        parts.append(f"daemon exited with status {report['daemon_exit']}")
+    return ("PASS  " if ok else "FAIL  ") + ", ".join(parts)
+
+
+VERDICT_RE = re.compile(
+    r"^(?P<verdict>PASS|FAIL)  (?P<took>took off|did NOT take off)"
+    r"(?:, followed (?P<followed_s>\d+) s)?"
+    r"(?:, median error (?P<error_m>[\d.]+) m)?"
+    r"(?:, closest person (?P<closest_m>[\d.]+) m[^,]*)?"
+    r", (?P<landed>landed|did NOT land)"
+)
+
+
+# ============================================================================ processes
+_RUST_PATH = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
+
+
+def _cause(log_path: Path) -> str:
+    """The most telling line of a dead child's log: its ``asfm: error:`` line, else the last
+    error or traceback line, else the last line; without library source paths."""
+    try:
+        lines = [ln.strip() for ln in log_path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return "no log"
+    if not lines:
+        return "nothing in its log"
+    pick = next((ln for ln in reversed(lines) if ln.startswith("asfm: error:")), None)
+    if pick is None:
+        pick = next((ln for ln in reversed(lines) if "Error" in ln or "ERROR" in ln), lines[-1])
+    return _RUST_PATH.sub("", pick.removeprefix("asfm: error: "))
+
+
+class _Children:
+    """The demo's child processes and their logs; fails fast when one dies."""
+
+    def __init__(self, log_dir: Path, instance: str) -> None:
+        self.log_dir = log_dir
+        self.instance = instance
+        self.procs: list[tuple[str, subprocess.Popen, Path]] = []
+
+    def spawn(self, name: str, argv: list[str], log_name: str) -> subprocess.Popen:
+        path = self.log_dir / log_name
+        env = {**os.environ, "ASFM_INSTANCE": self.instance}
+        with open(path, "w") as out:  # the child holds its own descriptor
+            p = subprocess.Popen([sys.executable, "-m", "asfm.cli", *argv], stdout=out,
+                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+                                 env=env)
+        self.procs.append((name, p, path))
+        return p
+
+    def check(self) -> None:
+        for name, p, path in self.procs:
+            if p.poll() is not None:
+                raise CliError(f"the demo's {name} exited with status {p.returncode}: {_cause(path)} "
+                               f"(logs in {self.log_dir})")
+
+    def stop_all(self) -> dict[str, int]:
+        rcs = {}
+        for name, p, _ in reversed(self.procs):
+            rcs[name] = _stop(p, name)
+        return rcs
 
 
 def _stop(p: subprocess.Popen, name: str, timeout_s: float = 8.0) -> int:
@@ -144,106 +335,195 @@ def _stop(p: subprocess.Popen, name: str, timeout_s: float = 8.0) -> int:
     return p.returncode
 
 
-def _wait(pred, timeout_s: float, procs, what: str) -> None:
+def _wait(pred, timeout_s: float, kids: _Children, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if pred():
             return
-        for name, p in procs:
-            if p.poll() is not None:
-                raise CliError(f"{name} exited with status {p.returncode} while waiting for {what}")
+        kids.check()
         time.sleep(0.1)
-    raise CliError(f"timed out after {timeout_s:g} s waiting for {what}")
+    kids.check()
+    raise CliError(f"timed out after {timeout_s:g} s waiting for {what} (logs in {kids.log_dir})")
 
 
+# ============================================================================ the demo
 def _demo(args) -> int:
     import tempfile
 
-    from asfm.drivers.zenoh_io import default_endpoint
+    t_start = time.monotonic()
+    quiet = args.quiet
+
+    def say(msg: str) -> None:
+        if not quiet:
+            print(f"[{time.monotonic() - t_start:5.1f}s] {msg}", flush=True)
 
     from .scenario_arg import scenario_from_arg
-    from .watch_cmd import summary_line
 
     scenario_from_arg(args.scenario)  # a bad scenario is reported here, before anything starts
-    endpoint = args.zenoh_endpoint or default_endpoint()
+    if args.zenoh_endpoint is None:
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+    else:
+        endpoint = args.zenoh_endpoint
+        m = re.fullmatch(r"tcp/127\.0\.0\.1:(\d+)", endpoint)
+        if m and not port_is_free(int(m.group(1))):
+            raise CliError(f"--zenoh-endpoint {endpoint}: that port is already in use (another asfm "
+                           "daemon?); leave the option out and the demo picks a free one")
+    port = args.mavlink_port or free_port(socket.SOCK_DGRAM)
+    if args.mavlink_port and not port_is_free(port, socket.SOCK_DGRAM):
+        raise CliError(f"--mavlink-port {port}: that UDP port is already in use (another daemon or "
+                       "vehicle?); leave the option out and the demo picks a free one")
     args.zenoh_endpoint = endpoint
     keys = Keys(args.site, args.drone)
     log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix="asfm-demo-"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    port = args.mavlink_port
-    daemon = _spawn(["run", "--zenoh-endpoint", endpoint, "--mavlink-url", f"udpin:127.0.0.1:{port}"],
-                    log_dir / "daemon.log")
-    procs = [("daemon", daemon)]
-    world = None
+    if args.secure:
+        from .site_cmd import demo_site
+
+        endpoint = "tls/" + endpoint.split("/", 1)[1]
+        args.zenoh_endpoint = endpoint
+        args.secure_site, args.zenoh_config = demo_site(log_dir / "site", keys, endpoint, bool(args.record))
+    instance = secrets.token_hex(6)
+    kids = _Children(log_dir, instance)
+    if not quiet:
+        print(f"asfm demo: scenario {args.scenario}, simulated {args.autopilot}, {args.duration:g} s; "
+              f"logs in {log_dir}", flush=True)
+    say(f"starting the daemon on {endpoint} (MAVLink udp 127.0.0.1:{port})")
+    kids.spawn("daemon", daemon_argv(args, endpoint, port), "daemon.log")
     rec = _Recorder()
     started = time.monotonic()
-    rc = 1
+    report: dict | None = None
     try:
-        session = connect(args, wait_s=15.0, what="asfm demo")
+        try:
+            session = connect(args, wait_s=START_TIMEOUT_S, what="asfm demo")
+        except CliError:
+            kids.check()  # the daemon died: say why, not "nobody answers"
+            raise
         with session:
             sub_t = session.declare_subscriber(keys.telemetry, rec.on_tel)
             sub_e = session.declare_subscriber(keys.events, rec.on_evt)
-            _wait(lambda: query_status(session, keys, 0.5) is not None, 15.0, procs, "the daemon's status")
-            world = _spawn(["sim", "world", "--scenario", args.scenario, "--autopilot", args.autopilot,
-                            "--zenoh-endpoint", endpoint, "--mavlink-url", f"udpout:127.0.0.1:{port}",
-                            "--duration", str(args.duration + 60.0), "--wait-for-follow"],
-                           log_dir / "world.log")
-            procs.append(("simulated world", world))
+            foreign: list[str] = []
+
+            def ours():
+                """The status of the demo's own daemon, or None (a reply of another is noted)."""
+                st = query_status(session, keys, 0.5)
+                if st is not None and st.instance != instance:
+                    foreign.append(st.instance or "(none)")
+                    return None
+                return st
+
+            def confirmed(what: str):
+                st = ours()
+                if st is None:
+                    kids.check()
+                    who = f"another asfm daemon (instance {foreign[-1]})" if foreign else "nobody"
+                    raise CliError(f"{who} answers at {endpoint} instead of the demo's daemon; nothing was "
+                                   f"sent ({what}). Logs in {log_dir}")
+                return st
+
+            try:
+                _wait(lambda: ours() is not None, START_TIMEOUT_S, kids, "the demo's daemon to answer")
+            except CliError:
+                if foreign:
+                    raise CliError(f"another asfm daemon (instance {foreign[-1]}) answers at {endpoint}, "
+                                   f"not the demo's; nothing was sent to it. Logs in {log_dir}") from None
+                raise
+            # The daemon binds its MAVLink port just after it starts answering: wait for that
+            # before the simulated vehicle starts sending there.
+            _wait(lambda: not port_is_free(port, socket.SOCK_DGRAM), START_TIMEOUT_S, kids,
+                  f"the daemon to open MAVLink udp 127.0.0.1:{port}")
+            watch = (f"--zenoh-config {args.secure_site / 'viewer.json5'}" if args.secure
+                     else f"--zenoh-endpoint {endpoint}")
+            say(f"daemon up (pid {kids.procs[0][1].pid}); watch it live: asfm watch {watch}")
+            if args.record:
+                from .record_cmd import start_recorder
+
+                start_recorder(kids, args, endpoint, _wait)
+                say(f"recording into {args.record}")
+            say(f"starting the world: scenario {args.scenario}, simulated {args.autopilot}")
+            world = world_argv(args, endpoint, port)
+            if args.mocap == "natnet":
+                from .mocap_cmd import demo_natnet
+
+                world += demo_natnet(args, kids, endpoint, log_dir)
+                say("mocap through NatNet: world -> NatNet UDP -> asfm mocap natnet -> Zenoh")
+            kids.spawn("simulated world", world, "world.log")
+            say("waiting for the vehicle's heartbeat and the mocap of human and drone")
+            seen = {"vehicle": False, "mocap": False}
 
             def ready() -> bool:
-                st = query_status(session, keys, 0.5)
-                return bool(st and st.vehicle_connected and st.human_seen and st.drone_seen)
+                st = ours()
+                if st is None:
+                    return False
+                if st.vehicle_connected and not seen["vehicle"]:
+                    seen["vehicle"] = True
+                    say(f"vehicle heartbeat received ({args.autopilot})")
+                if st.human_seen and st.drone_seen and not seen["mocap"]:
+                    seen["mocap"] = True
+                    say("mocap: human and drone seen")
+                return bool(st.vehicle_connected and st.human_seen and st.drone_seen)
 
-            _wait(ready, 20.0, procs, "vehicle link and mocap of human and drone")
+            _wait(ready, READY_TIMEOUT_S, kids, "the vehicle link and the mocap of human and drone")
             t_request = time.monotonic()
-            land_at = t_request + max(args.duration - 8.0, 5.0)
+            land_at = t_request + max(args.duration - LAND_BEFORE_END_S, 5.0)
 
-            def show() -> None:
-                if args.quiet:
-                    return
-                t = rec.latest()
-                if t is not None:
-                    line = f"[{time.monotonic() - started:5.1f}s] " + summary_line(t)
-                    tty = sys.stdout.isatty()
-                    print(("\r\033[K" + line) if tty else line, end="" if tty else "\n", flush=True)
+            def command(verb: str):
+                confirmed(verb)
+                return send_control(session, keys, verb, operator="operator" if args.secure else "cli")
 
-            _wait(lambda: send_control(session, keys, "takeoff").ok, 10.0, procs, "take-off accepted")
-            last_show = 0.0
+            say("take-off requested")
+            _wait(lambda: command("takeoff").ok, 10.0, kids, "take-off accepted")
+            n_tr = 0
+            last_show = time.monotonic()
             landing = False
+            landed_seen_at = None  # a LANDED event, or LANDED telemetry (events can be missed)
+            tty = sys.stdout.isatty()
+            live_open = False
             while True:
                 now = time.monotonic()
-                for name, p in procs:
-                    if p.poll() is not None:
-                        raise CliError(f"{name} exited with status {p.returncode}; logs in {log_dir}")
+                kids.check()
+                for tr in rec.transitions_since(n_tr):
+                    n_tr += 1
+                    if live_open:
+                        print(flush=True)
+                        live_open = False
+                    words = {"TAKEOFF": "taking off", "FOLLOW": "following the human",
+                             "LANDING": "landing", "LANDED": "landed", "HOLD": "holding"}
+                    say(f"{words.get(tr.to_state, tr.to_state)} ({tr.from_state} -> {tr.to_state}"
+                        + (f": {tr.reason}" if tr.reason else "") + ")")
+                    if tr.to_state == "LANDED" and landing:
+                        landed_seen_at = landed_seen_at or now - 1.0
                 t = rec.latest()
                 state = t.state if t else "?"
                 if not landing and now >= land_at:
-                    reply = send_control(session, keys, "land")
-                    landing = reply.ok
+                    say("land requested")
+                    landing = command("land").ok
                 if state == "LANDED" and landing:
-                    break
+                    landed_seen_at = landed_seen_at or now
+                    if now - landed_seen_at >= 1.0:  # the LANDED event has had a second to arrive
+                        break
                 if now > land_at + 30.0:
-                    raise CliError(f"not landed 30 s after the land request (state {state})")
-                if now - last_show >= (0.5 if sys.stdout.isatty() else 2.0):
+                    raise CliError(f"not landed 30 s after the land request (state {state}); "
+                                   f"logs in {log_dir}")
+                if not quiet and t is not None and now - last_show >= (0.5 if tty else 5.0):
                     last_show = now
-                    show()
+                    from .watch_cmd import summary_line
+
+                    line = f"[{now - t_start:5.1f}s]   " + summary_line(t)
+                    print(("\r\033[K" + line) if tty else line, end="" if tty else "\n", flush=True)
+                    live_open = tty
                 time.sleep(0.05)
-            if not args.quiet:
-                print()
-            ended = time.monotonic()
-            report = build_report(rec, started, ended)
-            rc = 0 if report["took_off"] and report["landed"] else 1
+            if live_open:
+                print(flush=True)
+            report = build_report(rec, started, time.monotonic())
             del sub_t, sub_e
     finally:
-        if world is not None:
-            _stop(world, "simulated world")
-        d_rc = _stop(daemon, "daemon")
-    if d_rc not in (0, -signal.SIGTERM):
-        print(f"asfm demo: daemon exited with status {d_rc}; log {log_dir / 'daemon.log'}", file=sys.stderr)
-        rc = 1
-    report["daemon_exit"] = d_rc
-    text = json.dumps(report, indent=2)
+        rcs = kids.stop_all()
+    report["daemon_exit"] = rcs.get("daemon", 0)
+    report["log_dir"] = str(log_dir)
+    line = verdict(report)
     if args.report:
-        Path(args.report).write_text(text + "\n")
-    print(text)
-    return rc
+        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
+        if not quiet:
+            print(f"report written to {args.report}")
+    print(line, flush=True)
+    return 0 if line.startswith("PASS") else 1

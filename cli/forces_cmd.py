@@ -4,10 +4,19 @@ from __future__ import annotations
 
 
 def register(sub) -> None:
-    p = sub.add_parser("forces", help="print the ASFM force components for an example scene")
-    p.add_argument("--drone", type=float, nargs=3, default=[0.5, 1.0, 1.5], metavar=("X", "Y", "Z"))
-    p.add_argument("--human", type=float, nargs=3, default=[0.0, 0.0, 0.0], metavar=("X", "Y", "Z"))
-    p.add_argument("--human-velocity", type=float, nargs=2, default=[1.0, 0.0], metavar=("VX", "VY"))
+    p = sub.add_parser("forces", help="print the ASFM force components for an example scene",
+                       description="One controller step of the daemon's own code on a small scene (ENU, "
+                       "metres): each force component, the companion point and the first velocity command.",
+                       epilog="""examples:
+  asfm forces
+  asfm forces --drone 0 2 1.5 --pedestrian 1 1 --pedestrian -1 2
+""")
+    p.add_argument("--drone", type=float, nargs=3, default=[0.5, 1.0, 1.5], metavar=("X", "Y", "Z"),
+                   help="drone position [m]")
+    p.add_argument("--human", type=float, nargs=3, default=[0.0, 0.0, 0.0], metavar=("X", "Y", "Z"),
+                   help="accompanied human's position [m]")
+    p.add_argument("--human-velocity", type=float, nargs=2, default=[1.0, 0.0], metavar=("VX", "VY"),
+                   help="the human's walking velocity [m/s]")
     p.add_argument("--pedestrian", type=float, nargs=2, action="append", default=None, metavar=("X", "Y"),
                    help="another person's floor position (repeatable; default one at 2, 1.5)")
     p.set_defaults(func=_forces)

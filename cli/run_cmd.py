@@ -6,13 +6,26 @@ from .main import CliError
 
 
 def register(sub) -> None:
-    p = sub.add_parser("run", help="run the control daemon")
-    p.add_argument("--config", default=None, metavar="FILE", help="daemon TOML config (deploy/asfm.toml)")
+    p = sub.add_parser(
+        "run", help="run the control daemon",
+        description="The control daemon: subscribes to mocap over Zenoh, flies the vehicle over MAVLink, "
+        "publishes telemetry, answers `asfm ctl`. Runs until SIGTERM/Ctrl-C. Without --config it uses "
+        "the built-in defaults (loopback Zenoh on tcp/127.0.0.1:7450, MAVLink udpin:127.0.0.1:14540).",
+        epilog="""examples:
+  asfm run --config /etc/asfm/asfm.toml        what deploy/asfm.service starts
+  asfm run --mavlink-url udpin:0.0.0.0:14540   a SITL or a radio bridge on UDP
+  asfm run --mavlink-url /dev/ttyUSB0,921600   a serial telemetry radio
+""")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="daemon TOML config, e.g. deploy/asfm.toml (default: built-in defaults)")
     p.add_argument("--zenoh-endpoint", default=None, metavar="EP", help="override zenoh.endpoint")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="override zenoh.config_file (a full Zenoh JSON5 config, e.g. a site's daemon.json5)")
     p.add_argument("--mavlink-url", default=None, metavar="URL", help="override mavlink.url")
     p.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
                    help="override control.cpu_latency_us (PM QoS request; -1 none)")
-    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-level", default="INFO", type=str.upper,
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="daemon log level")
     p.set_defaults(func=_run)
 
 
@@ -27,6 +40,8 @@ def _run(args) -> int:
     over: dict = {}
     if args.zenoh_endpoint:
         over.setdefault("zenoh", {})["endpoint"] = args.zenoh_endpoint
+    if args.zenoh_config:
+        over.setdefault("zenoh", {})["config_file"] = args.zenoh_config
     if args.mavlink_url:
         over.setdefault("mavlink", {})["url"] = args.mavlink_url
     if args.cpu_latency_us is not None:
@@ -41,4 +56,6 @@ def _run(args) -> int:
     try:
         return asyncio.run(Daemon(cfg).run())
     except ZenohConfigError as exc:
-        raise CliError(str(exc)) from None
+        from .common import user_words
+
+        raise CliError(user_words(exc), detail=str(exc)) from None

@@ -6,7 +6,8 @@ from __future__ import annotations
 def register(sub) -> None:
     p = sub.add_parser("schemas", help="wire-schema tools")
     s = p.add_subparsers(dest="schemas_command", metavar="ACTION", required=True)
-    e = s.add_parser("export", help="write one JSON Schema file per wire message")
+    e = s.add_parser("export", help="write one JSON Schema file per wire message",
+                     epilog="examples:\n  asfm schemas export schemas-json/\n")
     e.add_argument("dir", help="output folder (created)")
     e.set_defaults(func=_export)
 

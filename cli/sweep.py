@@ -4,23 +4,44 @@ gains."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import sys
+
+FULL_EXPERIMENTS = 10000
+QUICK_EXPERIMENTS = 504  # 28 paired seeds per (method, density) cell: about a minute on 2 cores
+DEFAULT_OUT = "sweep-results"
+
+EXAMPLES = """examples:
+  asfm sweep --quick                      about a minute: 504 experiments, same table and plot
+  asfm sweep --experiments 60 --out /tmp/s  a smoke test (rounded up to 72, see --experiments)
+  asfm sweep                              the full 10,008-experiment evaluation (about 5-10 min on 2 cores)
+  asfm sweep --tune --out tuning          re-tune the ASFM and APF gains (tuning seeds)
+"""
 
 
 def register(sub) -> None:
     p = sub.add_parser(
         "sweep",
         help="evaluate asfm_pred / asfm / apf over pedestrian density (results.csv, summary.csv, plot)",
-        description="Run E experiments split evenly over methods and densities (paired seeds) and write "
-        "results.csv, summary.csv and performance_vs_density.png into --out.",
+        description="Run E experiments split evenly over methods and densities (paired seeds: every "
+        "method flies the same seeds) and write results.csv, summary.csv and "
+        "performance_vs_density.png into --out. E is rounded up to a whole number of seeds per "
+        "(method, density) cell: 3 methods x 6 densities = 18 cells, so 60 becomes 72 and "
+        "10000 becomes 10008.",
+        epilog=EXAMPLES,
     )
-    p.add_argument("--experiments", type=int, default=10000, help="total experiments (default 10000)")
-    p.add_argument("--out", required=True, help="output folder (created)")
+    p.add_argument("--experiments", type=int, default=None,
+                   help=f"total experiments, rounded up to a multiple of methods x densities "
+                   f"(default: {FULL_EXPERIMENTS}, or {QUICK_EXPERIMENTS} with --quick)")
+    p.add_argument("--quick", action="store_true",
+                   help=f"{QUICK_EXPERIMENTS} experiments (about a minute), unless --experiments is given")
+    p.add_argument("--out", default=DEFAULT_OUT, help="output folder (created) under the working folder")
     p.add_argument(
         "--workers",
         type=int,
         default=os.cpu_count() or 1,
-        help="local worker processes (default: CPU count); results do not depend on it",
+        help="local worker processes (default: CPU count, here %(default)s); results do not depend on it",
     )
     p.add_argument(
         "--dask",
@@ -28,29 +49,30 @@ def register(sub) -> None:
         default=None,
         help="run the batches on a dask.distributed scheduler (needs the 'dask' extra)",
     )
-    p.add_argument("--seed", type=int, default=0, help="sweep seed (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="sweep seed")
     p.add_argument(
         "--duration",
         type=float,
         default=None,
         help="simulated seconds per experiment (default: the scenario's, 60 s)",
     )
-    p.add_argument("--dt", type=float, default=0.05, help="simulation step [s] (default 0.05)")
+    p.add_argument("--dt", type=float, default=0.05, help="simulation step [s]")
     p.add_argument(
         "--densities",
         default=None,
         help="comma-separated pedestrian densities [1/m²] (default 0,0.07,0.14,0.21,0.28,0.35)",
     )
-    p.add_argument("--methods", default=None, help="comma-separated subset of asfm_pred,asfm,apf")
-    p.add_argument("--scenario", default="sweep", help="scenario name or TOML file (default: sweep)")
-    p.add_argument("--batch-size", type=int, default=128, help="experiments per batch (default 128)")
+    p.add_argument("--methods", default=None,
+                   help="comma-separated subset of asfm_pred,asfm,apf (default: all three)")
+    p.add_argument("--scenario", default="sweep", help="scenario name or TOML file")
+    p.add_argument("--batch-size", type=int, default=128, help="experiments per batch")
     p.add_argument(
         "--tune",
         action="store_true",
         help="instead of sweeping, run the tuning procedure for ASFM and APF (tuning seeds) and "
         "write tuning.csv",
     )
-    p.add_argument("--candidates", type=int, default=24, help="--tune: candidates per method (default 24)")
+    p.add_argument("--candidates", type=int, default=24, help="--tune: candidates per method")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
@@ -72,8 +94,19 @@ def _run(args) -> int:
     from asfm.sim import sweep as sw
     from asfm.sim.scenario import ScenarioError, load_scenario
 
+    explicit = args.experiments is not None
+    if not explicit:
+        args.experiments = QUICK_EXPERIMENTS if args.quick else FULL_EXPERIMENTS
     if args.experiments < 1:
         raise CliError("--experiments must be >= 1")
+    if args.duration is not None and not args.duration > 0:
+        raise CliError(f"--duration must be > 0 s, got {args.duration:g}")
+    if not args.dt > 0:
+        raise CliError(f"--dt must be > 0 s, got {args.dt:g}")
+    if args.batch_size < 1:
+        raise CliError("--batch-size must be >= 1")
+    if args.candidates < 1:
+        raise CliError("--candidates must be >= 1")
     if args.workers < 1:
         raise CliError("--workers must be >= 1")
     try:
@@ -93,8 +126,30 @@ def _run(args) -> int:
             raise CliError(f"--methods: unknown {', '.join(bad)} (expected {', '.join(sw.METHODS)})")
         kw["methods"] = methods
 
+    # Everything the run needs is checked before any work starts.
+    if importlib.util.find_spec("matplotlib") is None:
+        raise CliError("the sweep's figure needs matplotlib, which is not installed: pip install matplotlib")
+    if args.dask and importlib.util.find_spec("distributed") is None:
+        raise CliError("--dask needs the optional extra: pip install 'asfm[dask]'")
     if args.tune:
         return _tune(args, sw, scenario, kw)
+    n_m = len(kw.get("methods", sw.METHODS))
+    n_d = len(kw.get("densities", sw.DEFAULT_DENSITIES))
+    per = -(-args.experiments // (n_m * n_d))
+    total = per * n_m * n_d
+    how = "" if total == args.experiments else (
+        f" ({args.experiments} rounded up to a whole number of paired seeds per cell)")
+    print(f"sweep: {total} experiments = {n_m} methods x {n_d} densities x {per} seeds{how}, "
+          f"{args.workers} worker(s), writing to {args.out}/", file=sys.stderr, flush=True)
+    bars: list = []
+
+    def make_bar(n: int):
+        from .progress import Bar
+
+        bars.append(Bar(n, "experiments", enabled=not args.quiet).__enter__())
+        bars[-1].update = bars[-1].advance
+        return bars[-1]
+
     try:
         summary = sw.run_sweep(
             args.out,
@@ -102,13 +157,19 @@ def _run(args) -> int:
             workers=args.workers,
             dask_address=args.dask,
             seed=args.seed,
-            progress=not args.quiet,
+            progress=make_bar,
             **kw,
         )
-    except (ValueError, RuntimeError) as exc:
+    except (ValueError, RuntimeError, OSError) as exc:
         raise CliError(str(exc)) from exc
+    finally:
+        for b in bars:
+            b.__exit__(None, None, None)
     print(sw.format_summary(summary))
     print(f"wrote {os.path.join(args.out, 'results.csv')}, summary.csv, performance_vs_density.png")
+    if args.quick and not explicit:
+        print(f"(quick: {total} experiments; the full evaluation is `asfm sweep`, 10,008 experiments, "
+              "about 5-10 minutes on 2 cores)")
     return 0
 
 
@@ -118,10 +179,14 @@ def _tune(args, sw, scenario, kw) -> int:
     os.makedirs(args.out, exist_ok=True)
     rows = []
     wanted = [m for m in ("asfm_pred", "apf") if m in kw.get("methods", ("asfm_pred", "apf"))]
+    from .progress import Bar
+
     for method in wanted:
-        best, scored = sw.tune(
-            method, candidates=args.candidates, seed=args.seed, workers=args.workers, scenario=scenario
-        )
+        with Bar(args.candidates, "candidates", enabled=not args.quiet, label=f"tuning {method}") as bar:
+            best, scored = sw.tune(
+                method, candidates=args.candidates, seed=args.seed, workers=args.workers, scenario=scenario,
+                log=lambda _msg, bar=bar: bar.advance(1),  # every candidate's score goes to the CSV
+            )
         print(f"{method}: best " + " ".join(f"{k}={v:.4g}" for k, v in best.items()))
         for i, (score, pt) in enumerate(scored):
             rows.append(

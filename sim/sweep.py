@@ -207,7 +207,8 @@ def execute(
     """Run every batch (in this process, a process pool, or on a dask cluster) and return the
     rows sorted by (method, density, seed) — the same rows whatever the execution."""
     total = sum(len(s.seeds) for s in specs)
-    bar = _Progress(total, enabled=progress)
+    # progress: True/False for the built-in text bar, or a factory total -> object with update(n)
+    bar = progress(total) if callable(progress) else _Progress(total, enabled=progress)
     rows: list[dict] = []
     if dask_address:
         try:

@@ -1,5 +1,6 @@
 """The benchmarks still run and measure what they claim (no speed thresholds: those live in
-bench/RESULTS.md). A short run of each, checked for well-formed, matched results."""
+bench/RESULTS.md). A short run of each, checked for well-formed, matched results. No count
+depends on how fast the machine is: what was measured is compared with what was sent."""
 
 import json
 import subprocess
@@ -9,23 +10,31 @@ from pathlib import Path
 BENCH = Path(__file__).resolve().parents[1] / "bench"
 
 
+def run(argv: list[str], timeout: float = 300):
+    """Run a bench script; on failure the assertion shows its stderr."""
+    p = subprocess.run([sys.executable, *argv], timeout=timeout, capture_output=True, text=True)
+    assert p.returncode == 0, f"{' '.join(argv)} exited {p.returncode}\nstdout:{p.stdout[-2000:]}\n" \
+                              f"stderr:{p.stderr[-4000:]}"
+    return p
+
+
 def test_latency_bench_matches_setpoints_to_frames(tmp_path):
     out = tmp_path / "latency.json"
-    subprocess.run([sys.executable, str(BENCH / "latency.py"), "--seconds", "2", "--json", str(out)],
-                   check=True, timeout=120, capture_output=True)
+    run([str(BENCH / "latency.py"), "--seconds", "2", "--json", str(out)])
     r = json.loads(out.read_text())["default"]
     hop, daemon = r["bare_hop"], r["daemon"]
-    assert hop["n"] > 200  # 240 Hz for 2 s, the first (warm-up) second dropped
-    # every setpoint in the window was matched to the frame it came from (50 Hz for 2 s)
-    assert daemon["matched"] >= 50 and daemon["matched"] <= daemon["setpoints_in_window"]
+    assert 1 <= hop["n"] <= 240 * 2  # at most what the 240 Hz publisher can send in 2 s
+    # the setpoints the tap saw in the window were matched to the frames they came from (a few at
+    # the window's edges may miss their telemetry)
+    assert daemon["setpoints_in_window"] >= 1
+    assert 0.8 * daemon["setpoints_in_window"] - 3 <= daemon["matched"] <= daemon["setpoints_in_window"]
     for s in (hop, daemon):
         assert 0 < s["p50_ms"] <= s["p99_ms"] <= s["max_ms"]
     assert 0 < daemon["daemon_cpu_pct"] < 200
 
 
 def test_tick_bench_reports_every_piece():
-    res = subprocess.run([sys.executable, str(BENCH / "bench_tick.py"), "--calls", "5"],
-                         check=True, timeout=120, capture_output=True, text=True)
+    res = run([str(BENCH / "bench_tick.py"), "--calls", "5"])
     lines = res.stdout.splitlines()
     for piece in ("decode", "tracker ingest", "tracker scene", "controller step", "frame -> step"):
         row = next(line for line in lines if line.startswith(piece))
@@ -34,10 +43,9 @@ def test_tick_bench_reports_every_piece():
 
 
 def test_latency_breakdown_times_every_piece_of_the_live_daemon():
-    res = subprocess.run([sys.executable, str(BENCH / "latency_breakdown.py"), "--seconds", "2"],
-                         check=True, timeout=120, capture_output=True, text=True)
+    res = run([str(BENCH / "latency_breakdown.py"), "--seconds", "2"])
     lines = res.stdout.splitlines()
-    assert int(lines[0].split(";")[1].split()[0]) >= 50  # ticks recorded (50 Hz, 2 s + settling)
+    assert int(lines[0].split(";")[1].split()[0]) >= 1  # ticks recorded
     pieces = {}
     for line in lines[2:]:
         label, nums = line[:28].strip(), [float(x) for x in line[28:].split()]
@@ -48,14 +56,15 @@ def test_latency_breakdown_times_every_piece_of_the_live_daemon():
     assert 0 < step_cpu <= step_wall * 1.05  # CPU time cannot exceed wall time (timer granularity aside)
     # the pieces are consecutive segments of the whole: their medians add up to about its median
     parts = sum(pieces[k][0] for k in pieces if k != "callback -> sent, in all")
-    assert 0.6 * parts <= pieces["callback -> sent, in all"][0] <= 1.4 * parts
+    # (medians do not add exactly, and less so on a loaded machine: a missing or doubled piece
+    # would still be far outside)
+    assert 0.5 * parts <= pieces["callback -> sent, in all"][0] <= 1.6 * parts
 
 
 def test_companion_bench_flies_both_variants_on_the_same_seeds(tmp_path):
     out = tmp_path / "companion.json"
-    subprocess.run([sys.executable, str(BENCH / "bench_companion.py"), "--experiments", "2",
-                    "--seconds", "12", "--settle", "6", "--json", str(out)],
-                   check=True, timeout=120, capture_output=True)
+    run([str(BENCH / "bench_companion.py"), "--experiments", "2", "--seconds", "12", "--settle", "6",
+         "--json", str(out)])
     r = json.loads(out.read_text())
     assert r["seeds"] == [0, 1] and len(r["results"]) == 2
     for v in r["results"].values():

@@ -1,0 +1,173 @@
+"""``asfm doctor``: check this installation and say what to fix.
+
+Each check prints ``ok``, ``warn`` (works, with a limitation) or ``FAIL`` (a command of the
+README will not work) and, when not ok, the one thing to do. Exit status 1 when any check
+failed. Nothing is changed on the machine; the Zenoh check opens two sessions on a free
+loopback port and closes them.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import socket
+import time
+
+EXAMPLES = """examples:
+  asfm doctor          check the installation (about 2 s)
+"""
+
+# (module, why the README needs it, pip package)
+IMPORTS = [
+    ("zenoh", "every command talks Zenoh", "eclipse-zenoh"),
+    ("numpy", "the model and the simulator", "numpy"),
+    ("msgspec", "the wire messages", "msgspec"),
+    ("pymavlink", "the vehicle link", "pymavlink"),
+    ("scipy", "large crowds in the simulator", "scipy"),
+    ("matplotlib", "the figures of asfm sweep and asfm predict eval --plots", "matplotlib"),
+    ("rich", "progress bars", "rich"),
+]
+PACKAGES = ["asfm.schemas", "asfm.drivers", "asfm.daemon", "asfm.sim", "asfm.cli"]
+
+
+def register(sub) -> None:
+    p = sub.add_parser("doctor", help="check this installation and say what to fix",
+                       description="Check imports, the shipped predictor weights, a loopback Zenoh session, "
+                       "free ports, MAVLink serial support and PM QoS access.", epilog=EXAMPLES)
+    p.set_defaults(func=_doctor)
+
+
+def _check_imports() -> list[tuple[str, str, str]]:
+    out = []
+    for mod in PACKAGES:
+        try:
+            importlib.import_module(mod)
+        except Exception as exc:
+            out.append(("FAIL", f"import {mod}", f"{type(exc).__name__}: {exc}; reinstall: pip install ."))
+    missing = []
+    for mod, why, pkg in IMPORTS:
+        try:
+            importlib.import_module(mod)
+        except Exception:
+            missing.append((mod, why, pkg))
+    for mod, why, pkg in missing:
+        out.append(("FAIL", f"import {mod} ({why})", f"pip install {pkg}"))
+    if not out:
+        out.append(("ok", "imports", f"asfm packages and {', '.join(m for m, _, _ in IMPORTS)}"))
+    return out
+
+
+def _check_weights() -> tuple[str, str, str]:
+    try:
+        from asfm.daemon.model.predictor import load_predictor
+
+        m = load_predictor()
+        return "ok", "shipped predictor weights", f"{getattr(m, 'name', type(m).__name__)}, dt {m.dt_s} s"
+    except Exception as exc:
+        return "FAIL", "shipped predictor weights", f"{exc}; reinstall: pip install ."
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _check_zenoh() -> tuple[str, str, str]:
+    try:
+        from asfm.drivers.zenoh_io import make_config, open_session
+
+        ep = f"tcp/127.0.0.1:{_free_port()}"
+        got = []
+        with open_session(make_config("listen", endpoint=ep), what="doctor listener") as a:
+            a.declare_queryable("asfm/doctor/ping", lambda q: q.reply("asfm/doctor/ping", b"pong"))
+            with open_session(make_config("connect", endpoint=ep, connect_timeout_ms=3000),
+                              what="doctor client") as b:
+                deadline = time.monotonic() + 5.0
+                while not got and time.monotonic() < deadline:
+                    for r in b.get("asfm/doctor/ping", timeout=1.0):
+                        if r.ok is not None:
+                            got.append(r.ok.payload.to_bytes())
+                    if not got:
+                        time.sleep(0.1)
+        if got == [b"pong"]:
+            return "ok", "loopback Zenoh session", f"query and reply over {ep}"
+        return "FAIL", "loopback Zenoh session", "no reply over loopback within 5 s: is 127.0.0.1 firewalled?"
+    except Exception as exc:
+        from .demo_cmd import _RUST_PATH
+
+        return "FAIL", "loopback Zenoh session", _RUST_PATH.sub("", str(exc))
+
+
+def _check_ports() -> list[tuple[str, str, str]]:
+    from asfm.drivers.zenoh_io import default_endpoint
+
+    from .demo_cmd import port_is_free
+
+    out = []
+    try:
+        _free_port()
+        out.append(("ok", "free loopback port", "the demo picks its own ports"))
+    except OSError as exc:
+        out.append(("FAIL", "free loopback port", f"cannot bind 127.0.0.1: {exc}"))
+    ep = default_endpoint()
+    host_port = ep.rsplit("/", 1)[-1]
+    try:
+        port = int(host_port.rsplit(":", 1)[1])
+    except (IndexError, ValueError):
+        return out
+    if port_is_free(port):
+        out.append(("ok", f"default endpoint {ep}", "free: `asfm run` can listen there"))
+    else:
+        out.append(("warn", f"default endpoint {ep}", "in use (a running daemon? `asfm ctl status` asks it); "
+                    "asfm demo is not affected"))
+    return out
+
+
+def _check_serial() -> tuple[str, str, str]:
+    try:
+        import serial  # noqa: F401  (pyserial: what pymavlink opens /dev/tty* links with)
+
+        return "ok", "MAVLink serial links", "pyserial present (mavlink.url = /dev/ttyUSB0,921600 works)"
+    except Exception:
+        return "FAIL", "MAVLink serial links", "pyserial missing: pip install pyserial"
+
+
+def _check_pm_qos() -> tuple[str, str, str]:
+    from asfm.daemon.cpu_latency import DEVICE
+
+    if not os.path.exists(DEVICE):
+        return "warn", "PM QoS (CPU wake-up latency)", f"{DEVICE} absent: the daemon runs without the request"
+    if os.access(DEVICE, os.W_OK):
+        return "ok", "PM QoS (CPU wake-up latency)", f"{DEVICE} writable: control.cpu_latency_us can be held"
+    return ("warn", "PM QoS (CPU wake-up latency)",
+            f"{DEVICE} not writable by this user: install deploy/99-asfm-cpu-latency.rules (README, "
+            "Deploying) or the daemon runs without the request")
+
+
+def _doctor(args) -> int:
+    from .main import version
+
+    print(f"asfm {version()} doctor")
+    rows: list[tuple[str, str, str]] = []
+
+    def show(r):
+        rows.append(r)
+        status, what, note = r
+        print(f"  {status:<4}  {what}: {note}", flush=True)
+
+    for r in _check_imports():
+        show(r)
+    show(_check_weights())
+    show(_check_zenoh())
+    for r in _check_ports():
+        show(r)
+    show(_check_serial())
+    show(_check_pm_qos())
+    bad = [r for r in rows if r[0] == "FAIL"]
+    warn = [r for r in rows if r[0] == "warn"]
+    if bad:
+        print(f"{len(bad)} problem(s): fix the FAIL lines above")
+        return 1
+    print("installation ok" + (f" ({len(warn)} warning(s))" if warn else ""))
+    return 0
