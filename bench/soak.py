@@ -18,6 +18,7 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -28,7 +29,19 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from latency import Publisher, Tap, cpu_seconds, free_port, vehicle_main  # noqa: E402
+from latency import Publisher, Tap, cpu_seconds, free_port  # noqa: E402
+
+
+def vehicle_main(url: str, pose, stop) -> None:
+    """Child process: the simulated PX4 of bench/latency.py, with a battery that does not drain
+    (at its default 0.05 %/s the daemon lands on low battery after 27 minutes, as it should)."""
+    from asfm.sim.vehicle import SimVehicle
+
+    with SimVehicle(url, autopilot="px4", home_enu=(4.0, -1.2, 0.0), battery_drain_pct_per_s=0.0) as sim:
+        while not stop.is_set():
+            st = sim.true_state()
+            pose[:] = (*st.position, *st.orientation)
+            time.sleep(0.002)
 
 
 def rss_mib(pid: int) -> float:
@@ -78,6 +91,8 @@ def main() -> int:
     ap.add_argument("--sample-s", type=float, default=60.0, help="sample period [s] (default 60)")
     ap.add_argument("--json", default=None, metavar="PATH", help="write the samples here")
     args = ap.parse_args()
+    # SIGTERM (a stopped job) runs the finally blocks, so the daemon and the vehicle stop too.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
 
     import zenoh
 

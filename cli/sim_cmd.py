@@ -20,6 +20,11 @@ def register(sub) -> None:
                    help="shipped scenario (promenade, plaza, crowd, empty) or a TOML file")
     w.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4", help="simulated autopilot")
     w.add_argument("--mavlink-url", default="udpout:127.0.0.1:14540", help="where the daemon listens")
+    w.add_argument("--vehicle", default="sim", metavar="sim|none|URL",
+                   help="sim: the simulated vehicle on --mavlink-url; URL: a real vehicle (SITL) whose own "
+                        "pose is read over MAVLink (e.g. tcp:127.0.0.1:5762) and published as the drone; "
+                        "none: no vehicle, the drone is where the daemon's telemetry says (see "
+                        "deploy/AUTOPILOT.md)")
     w.add_argument("--rate", type=float, default=120.0, help="mocap frame rate [Hz]")
     w.add_argument("--fault", action="append", default=[], metavar="KIND@START[+DURATION]",
                    help="inject a mocap fault, timed from when the world starts walking "
@@ -61,7 +66,6 @@ def _world(args) -> int:
 
     scenario = scenario_from_arg(args.scenario)
     from asfm.sim.feed import MocapFeed
-    from asfm.sim.vehicle import SimVehicle
 
     if not args.rate > 0:
         raise CliError(f"--rate must be > 0, got {args.rate}")
@@ -92,8 +96,12 @@ def _world(args) -> int:
         sink = NatNetFeedSink(natnet)
     home = (start[0], start[1], 0.0)
     try:
-        with SimVehicle(args.mavlink_url, autopilot=args.autopilot, home_enu=home) as veh:
+        with _drone_source(args, home) as veh:
             with connect(args, wait_s=10.0, what="asfm sim world") as session:
+                if args.vehicle == "none":
+                    from asfm.sim.external_vehicle import TelemetryDroneSource
+
+                    veh = TelemetryDroneSource(session, Keys(args.site, args.drone))
                 feed = MocapFeed(scenario, session, Keys(args.site, args.drone), veh, rate_hz=args.rate,
                                  noise_m=args.noise, drone_name=args.drone,
                                  start_height_m=args.start_height,
@@ -104,3 +112,22 @@ def _world(args) -> int:
         if natnet is not None:
             natnet.close()
     return 0
+
+
+def _drone_source(args, home):
+    """The world's drone: the simulated vehicle, a real one over MAVLink, or none (a null context)."""
+    import contextlib
+
+    if args.vehicle == "sim":
+        from asfm.sim.vehicle import SimVehicle
+
+        return SimVehicle(args.mavlink_url, autopilot=args.autopilot, home_enu=home)
+    if args.vehicle == "none":
+        return contextlib.nullcontext()
+    from asfm.drivers.mavlink.vehicle import LocalFrame
+    from asfm.sim.external_vehicle import MavlinkDroneSource
+
+    try:  # the vehicle's local origin (its home) is the scenario's drone start
+        return MavlinkDroneSource(args.vehicle, frame=LocalFrame(origin_enu=home))
+    except ValueError as exc:
+        raise CliError(f"--vehicle {args.vehicle}: {exc}") from None

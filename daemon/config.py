@@ -36,6 +36,17 @@ class MavlinkSection:
     command_timeout_s: float = 1.0
     command_retries: int = 3
     vision_rate_hz: float = 50.0  # drone mocap pose → autopilot estimator; 0 disables
+    # Where the drone's pose comes from: "mocap" (the body bodies.drone) or "vehicle" (its own
+    # LOCAL_POSITION_NED: GPS, its own VIO, SITL), placed in the site's ENU by the local frame:
+    # p_site = local_origin_enu + Rz(local_yaw_rad)·p_local (deploy/AUTOPILOT.md).
+    drone_pose: str = "mocap"
+    local_origin_enu: tuple[float, float, float] = (0.0, 0.0, 0.0)  # m
+    local_yaw_rad: float = 0.0  # site east → the vehicle's local east, counter-clockwise, −π…π
+    pose_rate_hz: float = 50.0  # LOCAL_POSITION_NED + ATTITUDE asked for with drone_pose = "vehicle"
+    # SET_GPS_GLOBAL_ORIGIN (latitude °, longitude °, altitude m AMSL) on every connection, so an
+    # EKF fed only vision poses has an origin (ArduPilot needs one); off by default.
+    set_ekf_origin: bool = False
+    ekf_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -215,7 +226,8 @@ _NONNEG = {"alpha", "beta", "gamma", "delta", "k", "A", "B", "lam", "k_h", "c_h"
 _INF_OK_PREFIXES = ("max_",)
 _INF_OK = {"heading_rate_max_radps"}
 # Bounded rates [Hz]: the control tick and the streams it drives must stay schedulable.
-_RATE_MAX_HZ = {"rate_hz": 500.0, "vision_rate_hz": 500.0}
+_RATE_MAX_HZ = {"rate_hz": 500.0, "vision_rate_hz": 500.0, "pose_rate_hz": 500.0}
+DRONE_POSES = ("mocap", "vehicle")
 _INT_RANGES = {"command_retries": (0, 100), "max_seq_jump": (1, 10**9), "resync_frames": (1, 100),
                "prediction_steps": (1, 1000)}
 _MAVLINK_SCHEMES = ("udpin:", "udpout:", "udp:", "udpbcast:", "tcp:", "tcpin:")
@@ -264,6 +276,15 @@ def _check_ranges(obj: Any, prefix: str) -> None:
         err = mavlink_url_error(obj.url)
         if err:
             raise ConfigError(f"{prefix}.url: {err}")
+        if obj.drone_pose not in DRONE_POSES:
+            raise ConfigError(f"{prefix}.drone_pose: must be one of {', '.join(DRONE_POSES)}, "
+                              f"got {obj.drone_pose!r}")
+        if not -math.pi <= obj.local_yaw_rad <= math.pi:
+            raise ConfigError(f"{prefix}.local_yaw_rad: must be within −π…π, got {obj.local_yaw_rad:g}")
+        lat, lon, _ = obj.ekf_origin
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+            raise ConfigError(f"{prefix}.ekf_origin: latitude within ±90°, longitude within ±180°, "
+                              f"got {lat:g}, {lon:g}")
     if isinstance(obj, DaemonConfig):
         from asfm.schemas.keys import Keys
 

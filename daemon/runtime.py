@@ -31,6 +31,7 @@ import numpy as np
 
 from asfm.drivers.zenoh_io import BatchHandoff, make_config, open_session
 from asfm.schemas import (
+    Body,
     ControlReply,
     ControlRequest,
     DaemonStatus,
@@ -47,11 +48,11 @@ from asfm.schemas import (
 )
 
 from .config import DaemonConfig
-from .controller import ControllerState, people_with_human, step
+from .controller import ControllerState, hold_step, people_with_human, step
 from .cpu_latency import CpuLatencyRequest
-from .sinks import TelemetrySinks
-from .model.guards import geofence_clamp, nearest_person, separation_floor
+from .model.guards import nearest_person
 from .notify import Notifier
+from .sinks import TelemetrySinks
 from .supervisor import Facts, Supervisor
 from .tracker import Tracker
 
@@ -76,13 +77,17 @@ class Daemon:
             predictor = load_predictor(cfg.predictor.path or None)
         self.predictor = predictor
         if vehicle is None:
-            from asfm.drivers.mavlink.vehicle import Vehicle
+            from asfm.drivers.mavlink.vehicle import LocalFrame, Vehicle
 
             m = cfg.mavlink
+            from_vehicle = m.drone_pose == "vehicle"
             # stream_rate_hz: ArduPilot sends LOCAL_POSITION_NED & co. only when asked.
             vehicle = Vehicle(m.url, heartbeat_timeout_s=m.heartbeat_timeout_s,
                               command_timeout_s=m.command_timeout_s, command_retries=m.command_retries,
-                              vision_rate_hz=m.vision_rate_hz or None, stream_rate_hz=20.0)
+                              vision_rate_hz=(m.vision_rate_hz or None) if not from_vehicle else None,
+                              stream_rate_hz=20.0, pose_rate_hz=m.pose_rate_hz if from_vehicle else None,
+                              local_frame=LocalFrame(m.local_origin_enu, m.local_yaw_rad),
+                              ekf_origin=m.ekf_origin if m.set_ekf_origin else None)
         self.vehicle = vehicle
         self._zenoh_config = zenoh_config
         self.tracker = Tracker(
@@ -104,12 +109,14 @@ class Daemon:
         }
         self._ctrl: ControllerState | None = None
         self._period_s = 1.0 / cfg.control.rate_hz
+        self._drone_from_vehicle = cfg.mavlink.drone_pose == "vehicle"
         self._next_deadline = 0.0
         self._armed = False
         self._stopped = False
         self._fallback: asyncio.TimerHandle | None = None
         self._last_tick_frames = -1  # tracker.counters.accepted when the tick was armed
         self._airborne_reported = False
+        self._pose_seq = 0
         self._tick_times: deque[float] = deque(maxlen=64)
         self._sent_times: deque[float] = deque(maxlen=256)
         self._stream_in_takeoff = False
@@ -149,12 +156,14 @@ class Daemon:
             self._q_status = session.declare_queryable(
                 self.keys.status, lambda q: loop.call_soon_threadsafe(self._answer_status, q)
             )
-            self._q_control = session.declare_queryable(
-                self.keys.control, lambda q: loop.call_soon_threadsafe(self._answer_control, q)
+            self._q_control = session.declare_queryable(  # control/<operator>: see _answer_control
+                self.keys.control_all, lambda q: loop.call_soon_threadsafe(self._answer_control, q)
             )
             if self.sinks is not None:
                 await asyncio.to_thread(self.sinks.start)
             self.vehicle.on_event(self._on_vehicle_event)
+            if self.cfg.mavlink.drone_pose == "vehicle":
+                self.vehicle.on_pose(self._on_vehicle_pose)
             await self.vehicle.start()
             self.vehicle.set_gcs_healthy(True)
             self._spawn(self._vehicle_state_loop())
@@ -202,6 +211,9 @@ class Daemon:
         for recv_s, data in items:
             try:
                 frame = decode(MocapFrame, data)
+                if self._drone_from_vehicle and any(b.name == self.cfg.bodies.drone for b in frame.bodies):
+                    frame = msgspec.structs.replace(frame, bodies=[
+                        b for b in frame.bodies if b.name != self.cfg.bodies.drone])
             except SchemaError as exc:
                 n = self.tracker.counters.decode_errors = self.tracker.counters.decode_errors + 1
                 if n <= 5 or n % 1000 == 0:  # every bad frame is counted; the log is rate-limited
@@ -218,7 +230,7 @@ class Daemon:
 
     def _forward_vision(self, frame: MocapFrame, now_s: float) -> None:
         """The drone's mocap pose to the autopilot's estimator (the driver limits the rate)."""
-        if self.cfg.mavlink.vision_rate_hz <= 0:
+        if self.cfg.mavlink.vision_rate_hz <= 0 or self._drone_from_vehicle:
             return
         name = self.cfg.bodies.drone
         pos = self.tracker.position_of(name)
@@ -231,12 +243,26 @@ class Daemon:
             self.counters["send_errors"] += 1
             log.debug("vision pose not sent: %s", exc)
 
+    def _on_vehicle_pose(self, pose) -> None:
+        """drone_pose = "vehicle": the vehicle's own estimate is the drone's track (source
+        "vehicle", its own sequence); mocap frames' drone bodies are then left out."""
+        self._pose_seq += 1
+        frame = MocapFrame(seq=self._pose_seq, stamp_s=pose.stamp_s, source="vehicle", bodies=[
+            Body(name=self.cfg.bodies.drone, kind="drone", position=pose.position,
+                 orientation=pose.orientation or (0.0, 0.0, 0.0, 1.0))])
+        self.tracker.ingest(frame, time.monotonic())
+
     def _on_vehicle_event(self, ev) -> None:
         now = time.monotonic()
         kind = getattr(ev, "kind", str(ev))
         if kind == "link_lost":
             log.warning("vehicle link lost")
             self.supervisor.link_lost(now)
+        elif kind == "rebooted":
+            # It comes back disarmed on the ground with its streams forgotten (the driver asks again).
+            log.warning("vehicle rebooted (boot time %s → %s ms)", getattr(ev, "previous_boot_ms", "?"),
+                        getattr(ev, "boot_ms", "?"))
+            self.supervisor.link_lost(now, "vehicle rebooted")
         elif kind == "mode_changed" and getattr(ev, "pilot_takeover", False):
             log.warning("vehicle left guided mode: %s", getattr(ev, "mode", "?"))
             self.supervisor.pilot_takeover(getattr(ev, "mode", "?"), now)
@@ -362,10 +388,18 @@ class Daemon:
                     guards.append("geofence")
                 setpoint = Setpoint(velocity=_t3(v), yaw_rad=float(out.yaw))
             else:
-                self._ctrl = None
                 v = np.zeros(3)
-                if scene is not None:
-                    v, guards = self._hold_guards(scene, v)
+                if scene is not None:  # HOLD: brake to zero through the same guards as FOLLOW
+                    if self._ctrl is None:
+                        self._ctrl = ControllerState.initial(scene, self.cfg.model)
+                    held, self._ctrl = hold_step(scene, self._ctrl, self.cfg.model)
+                    v = held.velocity
+                    guards = [name for name, on in (("approach", held.approach_limited),
+                                                    ("separation_floor", held.floor_active),
+                                                    ("geofence", held.fence_clamped | held.fence_outside))
+                              if on]
+                else:
+                    self._ctrl = None
                 setpoint = Setpoint(velocity=_t3(v), yaw_rate_radps=0.0)
             sent_s = None
             try:
@@ -388,16 +422,6 @@ class Daemon:
         self.notifier.watchdog(now)
         if self.cfg.control.telemetry:
             self._publish_telemetry(now, sent_s, scene, out, setpoint, guards)
-
-    def _hold_guards(self, scene, v):
-        """HOLD still keeps the floor from people and the fence: zero velocity through the guards."""
-        m = self.cfg.model
-        people, mask = people_with_human(scene)
-        dist, away = nearest_person(scene.drone_pos, people, mask, m.person_height_m)
-        v, floor_on = separation_floor(v, dist, away, m.guards)
-        v, clamped, outside = geofence_clamp(scene.drone_pos, v, m.guards)
-        guards = (["separation_floor"] if floor_on else []) + (["geofence"] if clamped or outside else [])
-        return v, guards
 
     def _maybe_enter_guided(self, state: str, vs, now: float) -> None:
         """Re-enter OFFBOARD/GUIDED when following or holding in the air without it (after an
@@ -582,18 +606,30 @@ class Daemon:
             log.warning("status reply failed: %s", exc)
 
     def _answer_control(self, query) -> None:
+        """The operator is the control key's last chunk, never the request's ``operator`` field
+        (what the sender claims): a hardened site's access control lets each authenticated
+        session query only ``control/<its certificate name>`` (``drivers/zenoh_site.py``)."""
         now = time.monotonic()
+        key = str(query.key_expr)
+        operator = self.keys.operator_of(key)  # "" = the bare key (unsecured sites), None = not one name
+        who = operator or "?"
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             req = decode(ControlRequest, payload)
         except SchemaError as exc:
             self.counters["bad_queries"] += 1
-            reply = ControlReply(stamp_s=now, ok=False, state=self.supervisor.state, message=str(exc))
+            reply = ControlReply(stamp_s=now, ok=False, state=self.supervisor.state, message=str(exc),
+                                 operator=operator or "")
         else:
-            ok, msg = self.supervisor.request(req.command, self._facts(now))
-            log.info("operator %s %s: %s%s", req.operator or "?", req.command, "" if ok else "refused: ", msg)
-            reply = ControlReply(stamp_s=now, seq=req.seq, ok=ok, state=self.supervisor.state, message=msg)
+            if operator is None:
+                ok, msg = False, f"{key} names no operator (control/<one name>)"
+            else:
+                ok, msg = self.supervisor.request(req.command, self._facts(now))
+            claim = f" (claims {req.operator!r})" if req.operator and req.operator != operator else ""
+            log.info("operator %s%s %s: %s%s", who, claim, req.command, "" if ok else "refused: ", msg)
+            reply = ControlReply(stamp_s=now, seq=req.seq, ok=ok, state=self.supervisor.state, message=msg,
+                                 operator=operator or "")
         try:
-            query.reply(self.keys.control, encode(reply))
+            query.reply(query.key_expr, encode(reply))
         except Exception as exc:
             log.warning("control reply failed: %s", exc)

@@ -110,9 +110,9 @@ class Supervisor:
         if self.state == "LANDING":
             self._go("LANDED", "on the ground", now_s)
 
-    def link_lost(self, now_s: float) -> None:
+    def link_lost(self, now_s: float, why: str = "vehicle link lost") -> None:
         if self.state not in ("IDLE", "LANDED", "FAILSAFE"):
-            self._go("FAILSAFE", "vehicle link lost", now_s)
+            self._go("FAILSAFE", why, now_s)
 
     def tick_failed(self, why: str, now_s: float) -> None:
         """A control tick raised: hold (the runtime's HOLD path is the simplest that commands);

@@ -54,6 +54,9 @@ class _SinkPublisher:
         self.sink(frame)
 
 
+_FAR_M = 1e4  # where an unseen drone is put for the crowd (out of everyone's reach) [m]
+
+
 def _yaw_quat(yaw: float) -> tuple[float, float, float, float]:
     return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
 
@@ -107,10 +110,12 @@ class MocapFeed:
         ped = ped + self.rng.normal(0.0, n, ped.shape)
         bodies += [Body(name=f"ped{i}", kind="pedestrian", position=(float(p[0]), float(p[1]), 1.7))
                    for i, p in enumerate(ped)]
-        dp = np.asarray(truth.position) + self.rng.normal(0.0, n, 3)
-        bodies.append(Body(name=self.drone_name, kind="drone", position=(float(dp[0]), float(dp[1]),
-                                                                         float(dp[2])),
-                           orientation=tuple(truth.orientation)))
+        # A real vehicle's drone (asfm.sim.external_vehicle) may be unseen yet, or not ours to publish.
+        if truth is not None and getattr(self.vehicle, "publish_as_mocap", True):
+            dp = np.asarray(truth.position) + self.rng.normal(0.0, n, 3)
+            bodies.append(Body(name=self.drone_name, kind="drone", position=(float(dp[0]), float(dp[1]),
+                                                                             float(dp[2])),
+                               orientation=tuple(truth.orientation)))
         bodies += self._obstacles
         return MocapFrame(seq=self.seq, stamp_s=stamp_s, source="sim", bodies=bodies)
 
@@ -124,13 +129,17 @@ class MocapFeed:
     def tick(self, dt: float) -> None:
         truth = self.vehicle.true_state()
         ready = self._follow_seen.is_set() if self._wait_for_follow else True
-        if not self.started and ready and truth.position[2] >= self.start_height_m:
+        if not self.started and ready and truth is not None and truth.position[2] >= self.start_height_m:
             self.started = True
             log.info("drone at %.2f m%s: the world starts walking", truth.position[2],
                      " and following" if self._wait_for_follow else "")
         if self.started:
-            self.world.step(dt, drone_pos=np.asarray(truth.position, dtype=float)[None],
-                            drone_vel=np.asarray(truth.velocity, dtype=float)[None])
+            if truth is None:  # the real vehicle's drone lost: nobody reacts to it
+                pos, vel = np.full((1, 3), _FAR_M), np.zeros((1, 3))
+            else:
+                pos = np.asarray(truth.position, dtype=float)[None]
+                vel = np.asarray(truth.velocity, dtype=float)[None]
+            self.world.step(dt, drone_pos=pos, drone_vel=vel)
         self.seq += 1
         now = time.monotonic()
         if self.started and self._walk_t0 is None:

@@ -12,22 +12,20 @@ from __future__ import annotations
 import asyncio
 import math
 import socket
-import threading
 import time
 
 import numpy as np
 import pytest
+from daemon_rig import DaemonRig, free_port, run
 
 from asfm.cli.common import send_control
 from asfm.daemon.config import load_config
-from asfm.daemon.runtime import Daemon
 from asfm.drivers.zenoh_io import make_config, open_session
-from asfm.schemas import Keys, SchemaError, Telemetry, Transition, decode
+from asfm.schemas import Keys, Telemetry
 from asfm.sim.faults import Fault, FaultError, FaultInjector
 from asfm.sim.feed import MocapFeed
 from asfm.sim.scenario import load_scenario
 from asfm.sim.vehicle import SimVehicle
-from asfm.sim.world import default_predictor
 
 pytestmark = pytest.mark.integration
 
@@ -37,115 +35,34 @@ HUMAN_TIMEOUT_S = 0.5
 HUMAN_LAND_TIMEOUT_S = 4.0
 
 
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Flight:
+class Flight(DaemonRig):
     """Daemon + simulated vehicle + simulated world with faults + an operator session."""
 
-    def __init__(self, faults: list[str]) -> None:
+    def __init__(self, faults: list[str], *, mavlink: dict | None = None, feed_vehicle=None) -> None:
+        """``mavlink``: extra [mavlink] config; ``feed_vehicle(sim)``: what the feed takes the
+        drone's true pose from (default the simulated vehicle itself)."""
         self.scenario = load_scenario("empty")
         self.faults = [Fault.parse(f) for f in faults]
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         udp = free_port(socket.SOCK_DGRAM)
         lo, hi = self.scenario.fence
-        self.cfg = load_config(None, {
+        cfg = load_config(None, {
             "mavlink": {"url": f"udpin:127.0.0.1:{udp}", "heartbeat_timeout_s": 1.0,
-                        "command_timeout_s": 0.5},
+                        "command_timeout_s": 0.5, **(mavlink or {})},
             "control": {"takeoff_height_m": 1.5, "takeoff_timeout_s": 15.0, "land_timeout_s": 15.0},
             "supervisor": {"human_timeout_s": HUMAN_TIMEOUT_S, "human_land_timeout_s": HUMAN_LAND_TIMEOUT_S,
                            "drone_timeout_s": DRONE_TIMEOUT_S, "drone_land_timeout_s": DRONE_LAND_TIMEOUT_S},
             "model": {"guards": {"fence_min": list(lo), "fence_max": list(hi)}},
         })
-        self.keys = Keys(self.cfg.site, self.cfg.drone)
         start = self.scenario.drone_start
-        self.sim = SimVehicle(f"udpout:127.0.0.1:{udp}", autopilot="px4", heartbeat_rate_hz=5.0,
-                              status_rate_hz=5.0, takeoff_speed_mps=3.0, land_speed_mps=2.0,
-                              velocity_tau_s=0.1, home_enu=(start[0], start[1], 0.0))
-        self.lock = threading.Lock()
-        self.telemetry: list[tuple[float, Telemetry]] = []
-        self.events: list[Transition] = []
+        sim = SimVehicle(f"udpout:127.0.0.1:{udp}", autopilot="px4", heartbeat_rate_hz=5.0,
+                         status_rate_hz=5.0, takeoff_speed_mps=3.0, land_speed_mps=2.0,
+                         velocity_tau_s=0.1, home_enu=(start[0], start[1], 0.0))
+        super().__init__(cfg, sim)
+        self.feed_vehicle = feed_vehicle(sim) if feed_vehicle else sim
 
-    async def __aenter__(self) -> Flight:
-        self.sim.start()
-        self.daemon = Daemon(self.cfg, predictor=default_predictor(),
-                             zenoh_config=make_config("listen", endpoint=self.endpoint))
-        self.task = asyncio.ensure_future(self.daemon.run())
-        self.session = await self._connect()
-        self._subs = [self.session.declare_subscriber(self.keys.telemetry, self._on_tel),
-                      self.session.declare_subscriber(self.keys.events, self._on_evt)]
-        self.feed = MocapFeed(self.scenario, self.session, self.keys, self.sim, rate_hz=120.0,
+    def start_feed(self) -> None:
+        self.feed = MocapFeed(self.scenario, self.session, self.keys, self.feed_vehicle, rate_hz=120.0,
                               start_height_m=1.2, wait_for_follow=True, faults=self.faults).start()
-        await self.wait(lambda: self.daemon.vehicle.state().connected, 10, "the vehicle link")
-        await self.wait(lambda: (t := self.latest()) is not None and t.human_position is not None
-                        and t.drone_position is not None, 10, "telemetry with human and drone")
-        return self
-
-    async def __aexit__(self, *exc) -> None:
-        self.feed.stop()
-        self.daemon.stop()
-        try:
-            await asyncio.wait_for(self.task, 10.0)
-        finally:
-            for s in self._subs:
-                s.undeclare()
-            await asyncio.to_thread(self.session.close)
-            self.sim.stop()
-
-    async def _connect(self):
-        deadline = time.monotonic() + 10.0
-        while True:
-            if self.task.done():
-                self.task.result()
-            try:
-                conf = make_config("connect", endpoint=self.endpoint, connect_timeout_ms=500)
-                return await asyncio.to_thread(open_session, conf, what="test operator")
-            except Exception:
-                if time.monotonic() > deadline:
-                    raise
-                await asyncio.sleep(0.1)
-
-    def _on_tel(self, sample) -> None:
-        try:
-            t = decode(Telemetry, sample.payload.to_bytes())
-        except SchemaError:
-            return
-        with self.lock:
-            self.telemetry.append((time.monotonic(), t))
-
-    def _on_evt(self, sample) -> None:
-        try:
-            ev = decode(Transition, sample.payload.to_bytes())
-        except SchemaError:
-            return
-        with self.lock:
-            self.events.append(ev)
-
-    def latest(self) -> Telemetry | None:
-        with self.lock:
-            return self.telemetry[-1][1] if self.telemetry else None
-
-    def transitions(self) -> list[Transition]:
-        with self.lock:
-            return list(self.events)
-
-    async def wait(self, pred, timeout_s: float, what: str) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not pred():
-            if self.task.done():
-                self.task.result()
-            if time.monotonic() > deadline:
-                t = self.latest()
-                raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}; state "
-                                     f"{t.state if t else None!r}, transitions "
-                                     f"{[(e.to_state, e.reason) for e in self.transitions()]}")
-            await asyncio.sleep(0.02)
-
-    async def control(self, command: str):
-        return await asyncio.to_thread(send_control, self.session, self.keys, command)
 
     async def take_off(self) -> None:
         reply = await self.control("takeoff")
@@ -164,10 +81,6 @@ class Flight:
         t0 = self.feed._walk_t0
         with self.lock:
             return [t for r, t in self.telemetry if t0 + a_s <= r < t0 + b_s]
-
-
-def run(coro, timeout_s: float = 120.0) -> None:
-    asyncio.run(asyncio.wait_for(coro, timeout_s))
 
 
 def test_fault_specs_parse_and_bad_ones_name_the_problem():
@@ -226,7 +139,7 @@ def test_mocap_faults_that_must_not_interrupt_following():
             assert max(speeds) < 2.5, f"velocity estimate jumped to {max(speeds):.2f} m/s"
             assert all(t.state == "FOLLOW" for t in fl.window(1.0, 16.0))
 
-    run(scenario())
+    run(scenario(), 120.0)
 
 
 def test_mocap_faults_that_must_hold_then_recover_and_then_land():
@@ -253,7 +166,7 @@ def test_mocap_faults_that_must_hold_then_recover_and_then_land():
             assert last.reason.startswith("drone pose stale for 3 s (body 'drone1' missing"), last.reason
             await fl.wait(lambda: fl.latest().state == "LANDED", 20.0, "LANDED")
 
-    run(scenario())
+    run(scenario(), 120.0)
 
 
 def test_the_human_lost_for_good_lands():
@@ -267,7 +180,7 @@ def test_the_human_lost_for_good_lands():
             assert want in reasons, reasons
             await fl.wait(lambda: fl.latest().state == "LANDED", 20.0, "LANDED")
 
-    run(scenario())
+    run(scenario(), 120.0)
 
 
 def test_a_tick_that_raises_holds_and_the_loop_goes_on(monkeypatch):
@@ -302,7 +215,7 @@ def test_a_tick_that_raises_holds_and_the_loop_goes_on(monkeypatch):
             await fl.wait(lambda: fl.latest().state == "FOLLOW", 10.0, "FOLLOW once the step works again")
             assert fl.latest().counters["tick_errors"] >= 5
 
-    run(scenario())
+    run(scenario(), 120.0)
 
 
 def test_the_human_walking_out_of_the_fence_leaves_the_drone_inside(tmp_path):
@@ -364,7 +277,7 @@ def test_a_control_loop_starved_for_a_while_skips_its_missed_ticks_and_does_not_
             assert fl.latest().state in ("FOLLOW", "HOLD")
             await fl.wait(lambda: fl.latest().state == "FOLLOW", 5.0, "FOLLOW after the stall")
 
-    run(scenario())
+    run(scenario(), 120.0)
 
 
 def test_the_daemon_killed_in_flight_and_restarted_does_not_rearm_and_says_the_vehicle_is_up(tmp_path):
@@ -469,3 +382,89 @@ fence_max = {list(hi)}
                 d.terminate()
                 d.wait(10)
         sim.stop()
+
+
+def test_drone_pose_from_the_vehicle_flies_and_mocap_drone_bodies_are_ignored():
+    """mavlink.drone_pose = "vehicle": the drone's track is the autopilot's own estimate (here
+    the simulated PX4's own position estimate); the feed's drone body is published 3 m off
+    and must be ignored."""
+
+    class Offset:
+        def __init__(self, sim):
+            self.sim = sim
+
+        def true_state(self):
+            import dataclasses as dc
+
+            st = self.sim.true_state()
+            return dc.replace(st, position=(st.position[0] + 3.0, st.position[1], st.position[2]))
+
+    async def scenario():
+        async with Flight([], mavlink={"drone_pose": "vehicle"}, feed_vehicle=Offset) as fl:
+            fl.sim.set_own_position_estimate(True)
+            await fl.take_off()
+            await asyncio.sleep(1.0)
+            t = fl.latest()
+            true = np.array(fl.sim.true_state().position)
+            assert np.linalg.norm(np.array(t.drone_position) - true) < 0.3, (t.drone_position, true)
+            assert t.counters["sources"] == 2  # the world's mocap and the vehicle
+
+    run(scenario(), 120.0)
+
+
+@pytest.mark.parametrize("fault", ["deny", "ignore"])
+def test_arming_denied_or_never_acknowledged_ends_the_takeoff_with_the_reason(fault):
+    """Bounded retries, then a clear failure: TAKEOFF → IDLE with the arm command's result."""
+    from pymavlink import mavutil
+
+    async def scenario():
+        async with Flight([]) as fl:
+            fl.sim.set_command_fault(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, fault)
+            reply = await fl.control("takeoff")
+            assert reply.ok and "outcome" in reply.message
+            await fl.wait(lambda: fl.latest().state == "IDLE" and len(fl.transitions()) >= 2, 20.0,
+                          "the take-off to fail")
+            why = fl.transitions()[-1].reason
+            assert why.startswith("take-off failed:") and ("DENIED" in why.upper() or "TIMEOUT" in why.upper()
+                                                           or "no ack" in why.lower()), why
+            assert not fl.sim.armed and fl.sim.true_state().on_ground
+
+    run(scenario(), 120.0)
+
+
+def test_heartbeats_lost_and_back_do_not_reengage_by_themselves():
+    async def scenario():
+        async with Flight([]) as fl:
+            await fl.take_off()
+            fl.sim.set_heartbeats(False)
+            await fl.wait(lambda: fl.latest().state == "FAILSAFE", 10.0, "FAILSAFE on heartbeat loss")
+            fl.sim.set_heartbeats(True)
+            await fl.wait(lambda: fl.daemon.vehicle.state().connected, 10.0, "the link back")
+            await asyncio.sleep(1.5)
+            assert fl.latest().state == "FAILSAFE", "re-engaged without an operator"
+            reply = await fl.control("resume")
+            assert reply.ok, reply.message
+            await fl.wait(lambda: fl.latest().state == "FOLLOW", 15.0, "FOLLOW after resume")
+
+    run(scenario(), 120.0)
+
+
+def test_ctl_takeoff_wait_reports_the_outcome(capsys):
+    """`asfm ctl takeoff --wait`: the reply says a take-off started; the outcome follows — a
+    refused arming is reported as a failure with its reason (exit 1), a good one as done."""
+    from pymavlink import mavutil
+
+    from asfm.cli.main import main
+
+    async def scenario():
+        async with Flight([]) as fl:
+            ctl = ["ctl", "--zenoh-endpoint", fl.endpoint, "--wait", "30"]
+            fl.sim.set_command_fault(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, "deny")
+            assert await asyncio.to_thread(main, [*ctl[:1], "takeoff", *ctl[1:]]) == 1
+            out = capsys.readouterr().out
+            assert "ok: taking off" in out and "takeoff: failed, IDLE (take-off failed:" in out, out
+            fl.sim.set_command_fault(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, None)
+            assert await asyncio.to_thread(main, [*ctl[:1], "takeoff", *ctl[1:]]) == 0
+            assert "takeoff: done, FOLLOW (take-off complete)" in capsys.readouterr().out
+
+    run(scenario(), 120.0)
