@@ -44,6 +44,7 @@ MIN_DURATION_S = 15.0  # take-off, a few seconds of following, landing
 LAND_BEFORE_END_S = 8.0  # the land request goes out this long before --duration ends
 FLOOR_M = 0.5  # the controller's separation floor (daemon/model/guards), for the verdict's wording
 START_TIMEOUT_S = 45.0  # generous: a busy 2-core machine takes seconds to import and bind
+CONFIRM_TIMEOUT_S = 5.0  # the demo's daemon must answer a status query within this before a command
 READY_TIMEOUT_S = 60.0
 
 EXAMPLES = """examples:
@@ -412,7 +413,13 @@ def _demo(args) -> int:
                 return st
 
             def confirmed(what: str):
-                st = ours()
+                """Our daemon's status before a command; a busy machine may take a few tries, a
+                foreign daemon's reply or none for CONFIRM_TIMEOUT_S ends the demo, nothing sent."""
+                deadline = time.monotonic() + CONFIRM_TIMEOUT_S
+                n_foreign = len(foreign)
+                while (st := ours()) is None and len(foreign) == n_foreign and time.monotonic() < deadline:
+                    kids.check()
+                    time.sleep(0.1)
                 if st is None:
                     kids.check()
                     who = f"another asfm daemon (instance {foreign[-1]})" if foreign else "nobody"
