@@ -18,6 +18,7 @@ import time
 
 import pytest
 import zenoh
+from daemon_rig import free_port
 
 from asfm.cli.demo_cmd import VERDICT_RE
 from asfm.drivers.zenoh_io import make_config
@@ -30,12 +31,6 @@ FLOOR_M = 0.5
 # simulated vehicle is calibrated to be as hard to fly as a real ArduCopter (SITL: median 0.54 m
 # with the daemon's defaults; the simulated one 0.45-0.50 m on the 60 s promenade).
 FOLLOW_ERROR_BOUND_M = 0.8
-
-
-def free_port(kind=socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Listener:

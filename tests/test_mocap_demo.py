@@ -13,23 +13,12 @@ import threading
 import time
 
 import pytest
+from daemon_rig import free_port
+from test_demo import FLOOR_M, FOLLOW_ERROR_BOUND_M  # the default demo's floors
 
 from asfm.schemas import Keys, MocapFrame, SchemaError, decode
 
 pytestmark = pytest.mark.integration
-
-FLOOR_M = 0.5
-# "It accompanies the person", not a performance figure (those are in bench/RESULTS.md): the
-# simulated vehicle is calibrated to be as hard to fly as a real ArduCopter (SITL: median 0.54 m
-# with the daemon's defaults; the simulated one 0.45-0.50 m on the 60 s promenade).
-FOLLOW_ERROR_BOUND_M = 0.8
-
-
-def free_port(kind=socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 class MocapTap:
     """A Zenoh client on the daemon's endpoint (routed by it: sees the bridge's frames)."""
