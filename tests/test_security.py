@@ -86,11 +86,12 @@ class Output:
         raise AssertionError(f"{needle!r} not in the output within {timeout_s:g} s:\n{self.text()}")
 
 
-def stop(p: subprocess.Popen) -> None:
+def stop(p: subprocess.Popen, wait_s: float = 30.0) -> None:
+    """SIGTERM, then SIGKILL after ``wait_s`` (generous: at load 4 a router took over 10 s)."""
     if p.poll() is None:
         p.terminate()
         try:
-            p.wait(10)
+            p.wait(wait_s)
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
