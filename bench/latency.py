@@ -259,15 +259,31 @@ class Tap(threading.Thread):
                             self.setpoints.append((now, key))
 
 
-def vehicle_main(url: str, pose, stop) -> None:
-    """Child process: the simulated PX4, its true pose written to shared memory at 500 Hz."""
+def vehicle_main(url: str, pose, stop, battery_drain_pct_per_s: float | None = None) -> None:
+    """Child process: the simulated PX4, its true pose written to shared memory at 500 Hz.
+    ``battery_drain_pct_per_s`` (None: the simulator's default) for runs longer than its battery."""
     from asfm.sim.vehicle import SimVehicle
 
-    with SimVehicle(url, autopilot="px4", home_enu=(4.0, -1.2, 0.0)) as sim:
+    kw = {} if battery_drain_pct_per_s is None else {"battery_drain_pct_per_s": battery_drain_pct_per_s}
+    with SimVehicle(url, autopilot="px4", home_enu=(4.0, -1.2, 0.0), **kw) as sim:
         while not stop.is_set():
             st = sim.true_state()
             pose[:] = (*st.position, *st.orientation)
             time.sleep(0.002)
+
+
+def take_off_to_follow(session, keys, operator: str, state) -> None:
+    """Ask the daemon to take off; wait up to 30 s until ``state()`` (its telemetry) is FOLLOW."""
+    from asfm.schemas import ControlRequest, encode
+
+    req = encode(ControlRequest(command="takeoff", operator=operator))
+    for r in session.get(keys.control, payload=req, timeout=3.0):
+        print("takeoff:", r.ok.payload.to_bytes() if r.ok else r.err, file=sys.stderr)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and state() != "FOLLOW":
+        time.sleep(0.1)
+    if state() != "FOLLOW":
+        raise SystemExit(f"daemon never reached FOLLOW (state {state() or '?'})")
 
 
 def measure_daemon(seconds: float, cpu_latency_us: int = -1, daemon_cmd: list[str] | None = None) -> dict:
@@ -276,7 +292,7 @@ def measure_daemon(seconds: float, cpu_latency_us: int = -1, daemon_cmd: list[st
     import zenoh
 
     from asfm.drivers.zenoh_io import make_config
-    from asfm.schemas import ControlRequest, Keys, Telemetry, decode, encode
+    from asfm.schemas import Keys, Telemetry, decode
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     dport = free_port(socket.SOCK_DGRAM)
@@ -304,14 +320,7 @@ def measure_daemon(seconds: float, cpu_latency_us: int = -1, daemon_cmd: list[st
                     decode(Telemetry, smp.payload.to_bytes())))
                 pub.start()
                 time.sleep(2.0)
-                req = encode(ControlRequest(command="takeoff", operator="bench"))
-                for r in s.get(keys.control, payload=req, timeout=3.0):
-                    print("takeoff:", r.ok.payload.to_bytes() if r.ok else r.err, file=sys.stderr)
-                deadline = time.monotonic() + 30
-                while time.monotonic() < deadline and not (tel and tel[-1].state == "FOLLOW"):
-                    time.sleep(0.1)
-                if not tel or tel[-1].state != "FOLLOW":
-                    raise SystemExit(f"daemon never reached FOLLOW (state {tel[-1].state if tel else '?'})")
+                take_off_to_follow(s, keys, "bench", lambda: tel[-1].state if tel else "")
                 time.sleep(2.0)  # settle
                 n0, sp0 = len(tel), len(tap.setpoints)
                 c0, w0 = cpu_seconds(daemon.pid), time.monotonic()

@@ -29,19 +29,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from latency import Publisher, Tap, cpu_seconds, free_port  # noqa: E402
-
-
-def vehicle_main(url: str, pose, stop) -> None:
-    """Child process: the simulated PX4 of bench/latency.py, with a battery that does not drain
-    (at its default 0.05 %/s the daemon lands on low battery after 27 minutes, as it should)."""
-    from asfm.sim.vehicle import SimVehicle
-
-    with SimVehicle(url, autopilot="px4", home_enu=(4.0, -1.2, 0.0), battery_drain_pct_per_s=0.0) as sim:
-        while not stop.is_set():
-            st = sim.true_state()
-            pose[:] = (*st.position, *st.orientation)
-            time.sleep(0.002)
+from latency import Publisher, Tap, cpu_seconds, free_port, take_off_to_follow, vehicle_main  # noqa: E402
 
 
 def rss_mib(pid: int) -> float:
@@ -97,7 +85,7 @@ def main() -> int:
     import zenoh
 
     from asfm.drivers.zenoh_io import make_config
-    from asfm.schemas import ControlRequest, Keys, encode
+    from asfm.schemas import Keys
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     dport = free_port(socket.SOCK_DGRAM)
@@ -111,7 +99,10 @@ def main() -> int:
     try:
         ctx = mp.get_context("spawn")
         pose, stop = ctx.Array("d", [4.0, -1.2, 0.0, 0.0, 0.0, 0.0, 1.0]), ctx.Event()
-        sim = ctx.Process(target=vehicle_main, args=(f"udpout:127.0.0.1:{tap.port}", pose, stop), daemon=True)
+        # a battery that does not drain: at the default 0.05 %/s the daemon lands on low battery
+        # after 27 minutes, as it should
+        sim = ctx.Process(target=vehicle_main, args=(f"udpout:127.0.0.1:{tap.port}", pose, stop, 0.0),
+                          daemon=True)
         sim.start()
         try:
             time.sleep(2.5)
@@ -124,14 +115,7 @@ def main() -> int:
                 _sub = s.declare_subscriber(keys.telemetry, tel.on_sample)
                 pub.start()
                 time.sleep(2.0)
-                req = encode(ControlRequest(command="takeoff", operator="soak"))
-                for r in s.get(keys.control, payload=req, timeout=3.0):
-                    print("takeoff:", r.ok.payload.to_bytes() if r.ok else r.err, file=sys.stderr)
-                deadline = time.monotonic() + 30
-                while time.monotonic() < deadline and tel.state != "FOLLOW":
-                    time.sleep(0.1)
-                if tel.state != "FOLLOW":
-                    raise SystemExit(f"daemon never reached FOLLOW (state {tel.state or '?'})")
+                take_off_to_follow(s, keys, "soak", lambda: tel.state)
                 time.sleep(2.0)
                 tel.take()
                 sp_i = len(tap.setpoints)
