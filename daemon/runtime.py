@@ -366,7 +366,7 @@ class Daemon:
         sup = self.supervisor
         state = sup.update(facts)
         scene = self.tracker.scene(now)
-        out = None
+        out = held_nearest = None
         setpoint = None
         guards: list[str] = []
         # Nothing commands a disarmed vehicle (the supervisor leaves FOLLOW/HOLD for it too).
@@ -393,7 +393,7 @@ class Daemon:
                     if self._ctrl is None:
                         self._ctrl = ControllerState.initial(scene, self.cfg.model)
                     held, self._ctrl = hold_step(scene, self._ctrl, self.cfg.model)
-                    v = held.velocity
+                    v, held_nearest = held.velocity, held.nearest_person_m
                     guards = [name for name, on in (("approach", held.approach_limited),
                                                     ("separation_floor", held.floor_active),
                                                     ("geofence", held.fence_clamped | held.fence_outside))
@@ -421,7 +421,7 @@ class Daemon:
         # after the setpoint is out: none of this is on its latency path
         self.notifier.watchdog(now)
         if self.cfg.control.telemetry:
-            self._publish_telemetry(now, sent_s, scene, out, setpoint, guards)
+            self._publish_telemetry(now, sent_s, scene, out, setpoint, guards, held_nearest)
 
     def _maybe_enter_guided(self, state: str, vs, now: float) -> None:
         """Re-enter OFFBOARD/GUIDED when following or holding in the air without it (after an
@@ -450,7 +450,7 @@ class Daemon:
             n += 1
         return float(n)
 
-    def _publish_telemetry(self, now, sent_s, scene, out, setpoint, guards) -> None:
+    def _publish_telemetry(self, now, sent_s, scene, out, setpoint, guards, held_nearest=None) -> None:
         tr = self.tracker
         forces = pred = None
         comp = comp_pred = None
@@ -473,6 +473,8 @@ class Daemon:
             d_human = float(np.linalg.norm(scene.human_pos[:2] - scene.drone_pos[:2]))
             if out is not None:
                 nearest = float(out.nearest_person_m)
+            elif held_nearest is not None:  # HOLD computed it already
+                nearest = float(held_nearest)
             else:
                 people, mask = people_with_human(scene)
                 h = self.cfg.model.person_height_m

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from hypothesis import HealthCheck, assume, settings
+from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 
 from asfm.daemon.config import ConfigError, DaemonConfig, load_config
@@ -208,6 +208,6 @@ def fuzz_settings(n: int):
     return settings(max_examples=n, **SETTINGS)
 
 
-__all__ = ["assume", "check_config_file", "check_config_overrides", "check_decoders", "check_step",
+__all__ = ["check_config_file", "check_config_overrides", "check_decoders", "check_step",
            "check_tracker", "config_overrides", "frame_sequences", "fuzz_settings", "hostile_bytes",
            "scenes"]
