@@ -6,9 +6,9 @@ offline, many seeds at once, with and without giving way to head-on walkers, in 
 
 The batched world of ``asfm.sim.world`` (the social-force crowd, the accompanied person walking
 the scenario's route) with the drone flown by the daemon's controller step at the daemon's
-50 Hz and default ``ControllerParams``, through an ideal first-order vehicle (τ 0.1 s): the
-live demo's loop without Zenoh, MAVLink or the simulated vehicle's acceleration limits, so the
-seeds are many and the result is deterministic. The same seeds are flown with
+50 Hz and default ``ControllerParams``, through the simulated vehicle's response (the
+world's default, the ArduCopter preset of ``asfm.daemon.model.response``): the live demo's loop
+without Zenoh or MAVLink, so the seeds are many and the result is deterministic. The same seeds are flown with
 ``guards.give_way_gain`` 0 (braking only) and at its default.
 
 Per variant: the median over experiments of each experiment's median companion error (after

@@ -123,7 +123,8 @@ def daemon_argv(args, endpoint: str, port: int) -> list[str]:
     """``asfm run`` arguments of the demo's daemon (options that change the daemon add here)."""
     site = getattr(args, "secure_site", None)
     secure = ["--zenoh-config", str(site / "daemon.json5")] if site else []
-    return ["run", "--zenoh-endpoint", endpoint, "--mavlink-url", f"udpin:127.0.0.1:{port}", *secure]
+    return ["run", "--zenoh-endpoint", endpoint, "--mavlink-url", f"udpin:127.0.0.1:{port}",
+            "--vehicle-model", args.autopilot, *secure]
 
 
 def world_argv(args, endpoint: str, port: int) -> list[str]:

@@ -24,6 +24,9 @@ def register(sub) -> None:
     p.add_argument("--mavlink-url", default=None, metavar="URL", help="override mavlink.url")
     p.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
                    help="override control.cpu_latency_us (PM QoS request; -1 none)")
+    p.add_argument("--vehicle-model", default=None, choices=["ardupilot", "px4"],
+                   help="override model.anticipation.response: the vehicle response the controller "
+                   "anticipates (the autopilot's preset)")
     p.add_argument("--log-level", default="INFO", type=str.upper,
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="daemon log level")
     p.set_defaults(func=_run)
@@ -46,6 +49,8 @@ def _run(args) -> int:
         over.setdefault("mavlink", {})["url"] = args.mavlink_url
     if args.cpu_latency_us is not None:
         over.setdefault("control", {})["cpu_latency_us"] = args.cpu_latency_us
+    if args.vehicle_model:
+        over.setdefault("model", {}).setdefault("anticipation", {})["response"] = args.vehicle_model
     try:
         cfg = load_config(args.config, over)
     except ConfigError as exc:

@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .model.params import PRESETS, ControllerParams, SocialParams
+from .model.params import PRESETS, AnticipationParams, ControllerParams, SocialParams
+from .model.response import RESPONSES, VehicleResponse
 
 
 class ConfigError(ValueError):
@@ -150,6 +151,9 @@ class DaemonConfig:
     model: ControllerParams = field(default_factory=ControllerParams)
     foxglove: FoxgloveSection = field(default_factory=FoxgloveSection)
     record: RecordSection = field(default_factory=RecordSection)
+    # A parameter file (what `asfm fit` writes): its [model] tables join this file's [model]; a
+    # key set in both with different values is an error. Relative paths: from this file's folder.
+    model_file: str = ""
 
 
 def _convert(tp: Any, value: Any, key: str) -> Any:
@@ -159,6 +163,10 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
             if value not in PRESETS:
                 raise ConfigError(f"{key}: unknown preset {value!r} (one of {', '.join(sorted(PRESETS))})")
             return PRESETS[value]
+        if tp is VehicleResponse and isinstance(value, str):
+            if value not in RESPONSES:
+                raise ConfigError(f"{key}: unknown preset {value!r} (one of {', '.join(sorted(RESPONSES))})")
+            return RESPONSES[value]
         if not isinstance(value, dict):
             raise ConfigError(f"{key}: expected a table, got {type(value).__name__}")
         return build(tp, value, key)
@@ -209,7 +217,12 @@ def build(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
         where = prefix or "config"
         raise ConfigError(f"{where}: missing {', '.join(missing)} (a table here needs all of: "
                           f"{', '.join(required)})")
-    obj = cls(**kwargs)
+    try:
+        obj = cls(**kwargs)
+    except ConfigError:
+        raise
+    except ValueError as exc:  # a model dataclass's own check (e.g. VehicleResponse)
+        raise ConfigError(f"{prefix or 'config'}: {exc}") from None
     _check_ranges(obj, prefix)
     return obj
 
@@ -285,6 +298,8 @@ def _check_ranges(obj: Any, prefix: str) -> None:
         if not (-90 <= lat <= 90 and -180 <= lon <= 180):
             raise ConfigError(f"{prefix}.ekf_origin: latitude within ±90°, longitude within ±180°, "
                               f"got {lat:g}, {lon:g}")
+    if isinstance(obj, AnticipationParams) and not 0.0 <= obj.lead_gain <= 1.0:
+        raise ConfigError(f"{prefix}.lead_gain: must be within 0…1, got {obj.lead_gain:g}")
     if isinstance(obj, DaemonConfig):
         from asfm.schemas.keys import Keys
 
@@ -373,6 +388,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
             raise ConfigError(f"{p}: not valid TOML: {exc}") from None
     if overrides:
         data = _merge(data, overrides)
+    data = _with_model_file(data, Path(path).parent if path is not None else Path.cwd())
     cfg = build(DaemonConfig, data)
     if abs(cfg.model.dt_s - 1.0 / cfg.control.rate_hz) > 1e-9:
         # One source of truth for the tick: the control rate sets the model's dt.
@@ -385,3 +401,83 @@ def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
     for k, v in b.items():
         out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
+
+
+# -- parameter files (asfm fit) ----------------------------------------------------------------
+
+
+def _as_table(obj: Any) -> Any:
+    """A dataclass as the TOML table that builds it again (tuples as lists)."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _as_table(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple):
+        return [_as_table(v) for v in obj]
+    return obj
+
+
+def model_from_table(table: dict[str, Any], base: ControllerParams | None = None,
+                     prefix: str = "model") -> ControllerParams:
+    """ControllerParams from a ``[model]`` table applied on top of ``base`` (default: the
+    defaults), through the config's own builder: a bad key or value is named."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{prefix}: expected a table, got {type(table).__name__}")
+    if base is None:
+        return build(ControllerParams, table, prefix)
+    return build(ControllerParams, _merge(_as_table(base), table), prefix)
+
+
+def read_model_file(path: str | Path) -> dict[str, Any]:
+    """The ``[model]`` table of a parameter file, checked by :func:`build` (errors name the file
+    and the key). An ``[apf]`` table (the sweep's APF baseline) is allowed and not the daemon's
+    business; any other top-level key is an error."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"model_file {p} does not exist") from None
+    except (IsADirectoryError, PermissionError) as exc:
+        raise ConfigError(f"model_file {p}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}: {exc.reason})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    extra = sorted(set(data) - {"model", "apf"})
+    if extra:
+        raise ConfigError(f"{p}: {extra[0]}: unknown key (a parameter file holds [model], and [apf] "
+                          "for the sweep)")
+    table = data.get("model", {})
+    try:
+        model_from_table(table)
+    except ConfigError as exc:
+        raise ConfigError(f"{p}: {exc}") from None
+    return table
+
+
+def _conflicts(a: dict[str, Any], b: dict[str, Any], prefix: str) -> list[tuple[str, Any, Any]]:
+    out = []
+    for k in a.keys() & b.keys():
+        if isinstance(a[k], dict) and isinstance(b[k], dict):
+            out += _conflicts(a[k], b[k], f"{prefix}.{k}")
+        elif a[k] != b[k]:
+            out.append((f"{prefix}.{k}", a[k], b[k]))
+    return sorted(out)
+
+
+def _with_model_file(data: dict[str, Any], base_dir: Path) -> dict[str, Any]:
+    """``data`` with its ``model_file``'s [model] merged into its own [model] (see DaemonConfig)."""
+    mf = data.get("model_file", "")
+    if mf == "":
+        return data
+    if not isinstance(mf, str):
+        raise ConfigError(f"model_file: expected a string (a path), got {mf!r}")
+    p = Path(mf).expanduser()
+    p = p if p.is_absolute() else base_dir / p
+    table = read_model_file(p)
+    own = data.get("model", {})
+    if not isinstance(own, dict):
+        return data  # build() names the bad [model]
+    clash = _conflicts(own, table, "model")
+    if clash:
+        key, here, there = clash[0]
+        raise ConfigError(f"{key}: set to {here!r} here and to {there!r} in model_file {p}: keep one")
+    return {**data, "model": _merge(table, own), "model_file": str(p)}

@@ -21,6 +21,7 @@ feed the vehicle's own dynamics back into the damping terms.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -30,6 +31,7 @@ from .model import forces as fm
 from .model.companion import companion_point, update_heading
 from .model.guards import approach_limit, escape_direction, geofence_clamp, nearest_of, separation_floor
 from .model.params import ControllerParams
+from .model.response import ResponseModel, model_step
 from .model.shaping import ShapingState, limit_velocity, lowpass
 
 
@@ -74,10 +76,12 @@ class Scene:
 
 @dataclass(frozen=True)
 class ControllerState:
-    """Carried from tick to tick: the shaping state and the held human heading θ_h [rad]."""
+    """Carried from tick to tick: the shaping state, the held human heading θ_h [rad] and the
+    model of the vehicle's response to the commands sent (its lead, :class:`AnticipationParams`)."""
 
     shaping: ShapingState
     heading: np.ndarray
+    vehicle: ResponseModel
 
     @classmethod
     def initial(cls, scene: Scene, params: ControllerParams) -> ControllerState:
@@ -87,7 +91,19 @@ class ControllerState:
         rel = scene.drone_pos[..., :2] - scene.human_pos[..., :2]
         side = np.arctan2(rel[..., 1], rel[..., 0]) - params.companion.angle_rad
         heading = update_heading(scene.human_vel[..., :2], side, params.companion.heading_deadband_mps)
-        return cls(ShapingState.initial(scene.drone_vel, params.shaping), heading)
+        shaping = ShapingState.initial(scene.drone_vel, params.shaping)
+        vehicle = ResponseModel.at_rest_with(shaping.vel, params.anticipation.response, params.dt_s)
+        return cls(shaping, heading, vehicle)
+
+    def after(self, guarded: Guarded, params: ControllerParams, force_lp: np.ndarray | None = None,
+              heading: np.ndarray | None = None) -> ControllerState:
+        """The next state once ``guarded.velocity`` is sent: the shaper's, the vehicle model's."""
+        return ControllerState(
+            ShapingState(force_lp=self.shaping.force_lp if force_lp is None else force_lp,
+                         vel=guarded.shaper_vel, acc=guarded.shaper_acc),
+            self.heading if heading is None else heading,
+            model_step(self.vehicle, guarded.velocity, params.dt_s, params.anticipation.response),
+        )
 
 
 @dataclass(frozen=True)
@@ -129,31 +145,50 @@ def _others(people_mask: np.ndarray) -> np.ndarray:
     return m
 
 
+def _forecast_at(now_xy: np.ndarray, pred: np.ndarray, dt_p: float, t_s: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The forecast floor position (..., 2) at ``t_s`` > 0 ahead, linear between the forecast's
+    points (now, dt_p, 2·dt_p, …), and the velocity (..., 2) of the segment that ends there."""
+    pts = np.concatenate([now_xy[..., None, :], pred], axis=-2)
+    q = t_s / dt_p
+    q = round(q) if abs(q - round(q)) < 1e-9 else q  # a whole number of steps lands on a point
+    i = min(max(math.ceil(q) - 1, 0), pts.shape[-2] - 2)
+    w = q - i
+    a, b = pts[..., i, :], pts[..., i + 1, :]
+    return a + (b - a) * w, (b - a) / dt_p
+
+
 def companion_targets(
-    scene: Scene, held_heading: np.ndarray, params: ControllerParams, predictor: Predictor
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    scene: Scene, held_heading: np.ndarray, params: ControllerParams, predictor: Predictor,
+    lead_s: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The goals of one tick, shared by every method flown (ASFM here, the APF baseline in
     ``asfm.sim.apf``): (heading θ_h (...), companion point now (..., 3), forecast (..., S, 2),
-    predicted companion point (..., 3)).
+    predicted companion point (..., 3), the goal ``lead_s`` ahead (..., 3)).
 
     The predicted point is the companion point of the forecast human position at
-    ``prediction_horizon_s``, its heading from the forecast's own displacement there; both
-    headings turn at most ``heading_rate_max_radps`` (the predicted one relative to now, over the
-    horizon)."""
+    ``lead_s`` + ``prediction_horizon_s`` (the horizon rounded to whole predictor steps), its
+    heading from the forecast's own displacement there; the lead goal is the companion point of
+    the forecast at ``lead_s`` (the point now when ``lead_s`` = 0). Every heading turns at most
+    ``heading_rate_max_radps`` (the forecast ones relative to now, over their time ahead)."""
     cp = params.companion
     turn = cp.heading_rate_max_radps * params.dt_s
     heading = update_heading(scene.human_vel[..., :2], held_heading, cp.heading_deadband_mps, turn)
     g_now = companion_point(scene.human_pos[..., :2], heading, cp)
-    k = max(int(round(params.prediction_horizon_s / predictor.dt_s)), 1) - 1  # horizon index
-    steps = max(params.prediction_steps, k + 1)  # forecast at least as far as the horizon
+    dt_p = float(predictor.dt_s)
+    horizon_s = max(int(round(params.prediction_horizon_s / dt_p)), 1) * dt_p
+    steps = max(params.prediction_steps, math.ceil((lead_s + horizon_s) / dt_p - 1e-9))
     pred = predictor.predict(scene.human_history, steps)
-    prev_pt = pred[..., k - 1, :] if k > 0 else scene.human_history[..., -1, :]
-    pred_vel = (pred[..., k, :] - prev_pt) / predictor.dt_s
-    horizon_s = (k + 1) * predictor.dt_s
-    heading_pred = update_heading(pred_vel, heading, cp.heading_deadband_mps,
-                                  cp.heading_rate_max_radps * horizon_s)
-    g_pred = companion_point(pred[..., k, :], heading_pred, cp)
-    return heading, g_now, pred, g_pred
+    now_xy = scene.human_history[..., -1, :]
+
+    def goal_at(t_s: float) -> np.ndarray:
+        xy, vel = _forecast_at(now_xy, pred, dt_p, t_s)
+        h = update_heading(vel, heading, cp.heading_deadband_mps, cp.heading_rate_max_radps * t_s)
+        return companion_point(xy, h, cp)
+
+    g_pred = goal_at(lead_s + horizon_s)
+    g_lead = goal_at(lead_s) if lead_s > 0 else g_now
+    return heading, g_now, pred, g_pred, g_lead
 
 
 def step(
@@ -163,13 +198,18 @@ def step(
     dt = params.dt_s
     cp = params.companion
 
-    heading, g_now, pred, g_pred = companion_targets(scene, state.heading, params, predictor)
+    an = params.anticipation
+    heading, g_now, pred, g_pred, g_lead = companion_targets(scene, state.heading, params, predictor,
+                                                             an.lead_s)
 
     # Forces on the drone (unweighted components), thesis ASFM total with height compensation.
+    # The goals pull from where the lagging vehicle is going to be, towards where they will be
+    # then (AnticipationParams).
     r, v_model = scene.drone_pos, state.shaping.vel
+    r_lead = r + an.lead_gain * state.vehicle.lead
     v0, rs, kk = params.desired_speed_mps, params.slow_radius_m, params.drone_person.k
-    f_goal = fm.goal_force(r, v_model, g_now, kk, v0, rs)
-    f_goal_pred = fm.goal_force(r, v_model, g_pred, kk, v0, rs)
+    f_goal = fm.goal_force(r_lead, v_model, g_lead, kk, v0, rs)
+    f_goal_pred = fm.goal_force(r_lead, v_model, g_pred, kk, v0, rs)
     people, people_mask = people_with_human(scene)
     geometry = fm.pair_geometry(r[..., None, :], 0.0, people, params.person_height_m, v_model[..., None, :])
     f_people = fm.person_force_sum(
@@ -181,7 +221,8 @@ def step(
         cylinders=scene.cylinders, cylinders_mask=scene.cylinders_mask,
         boxes=scene.boxes, boxes_mask=scene.boxes_mask,
     )[..., 0, :]
-    f_height = fm.height_force(r[..., 2], v_model[..., 2], cp.height_m, params.height.k_h, params.height.c_h)
+    f_height = fm.height_force(r_lead[..., 2], v_model[..., 2], cp.height_m, params.height.k_h,
+                               params.height.c_h)
     f_total = fm.asfm_total(f_goal_pred, f_goal, f_people, f_obst, f_height, params)
 
     # Shaping.
@@ -189,7 +230,8 @@ def step(
     f_lp = lowpass(state.shaping.force_lp, f_total, dt, sp.force_tau_s)
     raw = fm.clip_speed(v_model + f_lp * dt, sp.max_speed_h_mps, sp.max_speed_v_mps)
     n_people, d_people = geometry[0][..., 0, :, :], geometry[1][..., 0, :]
-    g = shape_and_guard(raw, scene, state.shaping, params, n_people, d_people, people_mask)
+    g = shape_and_guard(raw, scene, state.shaping, params, n_people, d_people, people_mask,
+                        lead=an.lead_gain * state.vehicle.lead)
 
     to_human = scene.human_pos[..., :2] - r[..., :2]
     yaw = np.arctan2(to_human[..., 1], to_human[..., 0])
@@ -202,8 +244,7 @@ def step(
         approach_limited=g.approach_limited, floor_active=g.floor_active, fence_clamped=g.fence_clamped,
         fence_outside=g.fence_outside,
     )
-    new_state = ControllerState(ShapingState(force_lp=f_lp, vel=g.shaper_vel, acc=g.shaper_acc), heading)
-    return out, new_state
+    return out, state.after(g, params, force_lp=f_lp, heading=heading)
 
 
 @dataclass(frozen=True)
@@ -223,6 +264,7 @@ class Guarded:
 def shape_and_guard(
     target: np.ndarray, scene: Scene, shaping: ShapingState, params: ControllerParams,
     n_people: np.ndarray, d_people: np.ndarray, people_mask: np.ndarray, *, guards: bool = True,
+    lead: np.ndarray | None = None,
 ) -> Guarded:
     """The one path from a method's velocity target (..., 3) [m/s] to the command sent.
 
@@ -230,7 +272,9 @@ def shape_and_guard(
     (``asfm.daemon.model.guards``, ``asfm.daemon.model.shaping``). People are the accompanied
     human first, then the others (:func:`people_with_human`), with their body geometry
     n̂ (..., P, 3) and distance r (..., P) from the drone. ``guards=False`` shapes only (the
-    APF baseline measured as a method on its own).
+    APF baseline measured as a method on its own). ``lead`` (..., 3) [m]: how far ahead the
+    vehicle is going to be (:class:`ControllerState`'s model, times ``lead_gain``); the geofence
+    brakes from there.
     """
     sp, gp, r = params.shaping, params.guards, scene.drone_pos
     no = np.zeros(r.shape[:-1], dtype=bool)
@@ -251,7 +295,7 @@ def shape_and_guard(
     # Guards: safety beats smoothness.
     away = escape_direction(n_people, d_people, people_mask, dist, away, gp)
     v_cmd, floor_on = separation_floor(v_shaped, dist, away, gp)
-    v_cmd, fenced, outside = geofence_clamp(r, v_cmd, gp)
+    v_cmd, fenced, outside = geofence_clamp(r, v_cmd, gp, None if lead is None else r + lead)
     overridden = floor_on | fenced | outside
     # An override breaks the shaper's continuity: restart it from the command actually sent,
     # at rest acceleration (which keeps its invariant).
@@ -272,10 +316,9 @@ def hold_step(
     n_people, d_people = fm.pair_geometry(r[..., None, :], 0.0, people, params.person_height_m,
                                           state.shaping.vel[..., None, :])
     n_people, d_people = n_people[..., 0, :, :], d_people[..., 0, :]
-    g = shape_and_guard(np.zeros_like(r), scene, state.shaping, params, n_people, d_people, people_mask)
-    new_state = ControllerState(ShapingState(force_lp=state.shaping.force_lp, vel=g.shaper_vel,
-                                             acc=g.shaper_acc), state.heading)
-    return g, new_state
+    g = shape_and_guard(np.zeros_like(r), scene, state.shaping, params, n_people, d_people, people_mask,
+                        lead=params.anticipation.lead_gain * state.vehicle.lead)
+    return g, state.after(g, params)
 
 
 def empty_scene_arrays(batch: tuple[int, ...] = ()) -> dict[str, np.ndarray]:

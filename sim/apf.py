@@ -32,7 +32,7 @@ from asfm.daemon.controller import (
 )
 from asfm.daemon.model import forces as fm
 from asfm.daemon.model.params import ControllerParams
-from asfm.daemon.model.shaping import ShapingState, lowpass
+from asfm.daemon.model.shaping import lowpass
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,7 @@ def step(
 ) -> tuple[StepOutput, ControllerState]:
     """One APF tick, the same contract as :func:`asfm.daemon.controller.step` (pure, batched)."""
     dt = params.dt_s
-    heading, g_now, pred, g_pred = companion_targets(scene, state.heading, params, predictor)
+    heading, g_now, pred, g_pred, _ = companion_targets(scene, state.heading, params, predictor)
 
     r = scene.drone_pos
     a_now = attraction(r, g_now, apf.xi, apf.saturation_m)
@@ -109,7 +109,8 @@ def step(
     f_lp = lowpass(state.shaping.force_lp, total, dt, sp.force_tau_s)
     raw = fm.clip_speed(f_lp, sp.max_speed_h_mps, sp.max_speed_v_mps)
     # The daemon's one safety path (the same envelope, give-way, floor and fence as the ASFM's).
-    g = shape_and_guard(raw, scene, state.shaping, params, n_p, rho_p, people_mask, guards=apf.guards)
+    g = shape_and_guard(raw, scene, state.shaping, params, n_p, rho_p, people_mask, guards=apf.guards,
+                        lead=params.anticipation.lead_gain * state.vehicle.lead)
     to_human = scene.human_pos[..., :2] - r[..., :2]
     out = StepOutput(
         velocity=g.velocity,
@@ -131,4 +132,4 @@ def step(
         fence_clamped=g.fence_clamped,
         fence_outside=g.fence_outside,
     )
-    return out, ControllerState(ShapingState(force_lp=f_lp, vel=g.shaper_vel, acc=g.shaper_acc), heading)
+    return out, state.after(g, params, force_lp=f_lp, heading=heading)

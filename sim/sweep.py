@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from asfm.daemon.model.params import ControllerParams, HeightParams
+from asfm.daemon.model.response import ARDUCOPTER_RESPONSE, VehicleResponse
 
 from .apf import ApfParams
 from .metrics import MetricAccumulator, MetricParams
@@ -86,6 +87,7 @@ class BatchSpec:
     controller: ControllerParams = field(default_factory=ControllerParams)
     apf: ApfParams = field(default_factory=ApfParams)
     metric: MetricParams = field(default_factory=MetricParams)
+    vehicle: VehicleResponse = ARDUCOPTER_RESPONSE  # the internal vehicle's velocity response
 
 
 _PREDICTOR = None
@@ -110,6 +112,7 @@ def run_batch(spec: BatchSpec, predictor=None) -> list[dict]:
         controller_params=spec.controller,
         apf_params=spec.apf,
         predictor=predictor if predictor is not None else _predictor(),
+        vehicle=spec.vehicle,
     )
     acc = MetricAccumulator(world.E, scn.fence, world.params.companion.angle_rad, spec.metric)
     for _ in range(int(round(spec.duration_s / spec.dt_s))):
@@ -240,6 +243,28 @@ def execute(
     m_order = {m: i for i, m in enumerate(METHODS)}
     rows.sort(key=lambda r: (m_order[r["method"]], r["density"], r["seed"]))
     return rows
+
+
+def execute_batches(
+    specs: list[BatchSpec], *, workers: int = 1, dask_address: str | None = None
+) -> list[list[dict]]:
+    """Like :func:`execute`, but the rows of each batch apart, in the order of ``specs`` (the
+    fit flies many parameter sets on the same seeds, and rows do not say which set they came
+    from)."""
+    if dask_address:
+        try:
+            from distributed import Client
+        except ImportError as exc:
+            raise RuntimeError("--dask needs the optional extra: pip install 'asfm[dask]'") from exc
+        with Client(dask_address) as client:
+            return client.gather(client.map(run_batch, specs, pure=False))
+    if workers <= 1 or len(specs) <= 1:
+        return [run_batch(s) for s in specs]
+    import multiprocessing as mp
+
+    _predictor()  # loaded once here, inherited by the forked workers
+    with mp.get_context("fork").Pool(min(workers, len(specs)), initializer=_init_worker) as pool:
+        return pool.map(run_batch, specs, chunksize=1)
 
 
 def summarize(rows: Iterable[dict]) -> list[dict]:

@@ -25,11 +25,9 @@ Close enough to exercise every driver path, and as hard to fly as the real autop
   > ``offboard_stream_min_s``; leaves OFFBOARD for AUTO.LOITER when they stop for
   ``offboard_loss_timeout_s`` (COM_OF_LOSS_T). ArduCopter: stops after ``guided_timeout_s``
   without a setpoint (GUID_TIMEOUT).
-- Velocity response (:class:`VehicleResponse`): the wanted velocity reaches the controller
-  ``delay_s`` late, then is shaped like ArduCopter's AC_PosControl / PX4's velocity controller:
-  ``a_target = clamp(K_v (v_wanted − v), a_max)``, ``a`` moves towards ``a_target`` at most
-  ``j_max`` per second, ``v += a dt`` (horizontal and vertical limits apart). Ground contact;
-  auto-disarm after landing.
+- Velocity response: :mod:`asfm.daemon.model.response` (the one model the sweep's vehicle and
+  the controller's anticipation use too), the wanted velocity reaching it ``delay_s`` late on
+  this vehicle's own clock. Ground contact; auto-disarm after landing.
 - LOCAL_POSITION_NED and ATTITUDE at ``telemetry_rate_hz``; SYS_STATUS (draining battery),
   EXTENDED_SYS_STATE, GLOBAL_POSITION_INT, HOME_POSITION, SYSTEM_TIME at ``status_rate_hz``.
 
@@ -57,6 +55,14 @@ from typing import Any, Literal
 
 import numpy as np
 
+from asfm.daemon.model.response import (  # noqa: F401  (re-exported: the sim vehicle's presets)
+    ARDUCOPTER_RESPONSE,
+    PX4_RESPONSE,
+    RESPONSES,
+    VehicleResponse,
+    first_order,
+    response_step,
+)
 from asfm.drivers.mavlink import dialect as dl
 from asfm.drivers.mavlink import frames
 from asfm.drivers.mavlink.link import mavutil, open_connection
@@ -123,65 +129,6 @@ DATA_STREAM_GROUPS: dict[int, tuple[int, ...]] = {
 DATA_STREAM_GROUPS[_M.MAV_DATA_STREAM_ALL] = tuple(i for g in list(DATA_STREAM_GROUPS.values()) for i in g)
 
 CommandFault = Literal["deny", "ignore"]
-
-
-@dataclass(frozen=True, slots=True)
-class VehicleResponse:
-    """How the simulated vehicle's velocity follows the wanted one (ENU, m, s).
-
-    ``v_w(t)``: the wanted velocity (setpoint, or the mode's own), seen by the controller
-    ``delay_s`` late (the estimator, attitude loop and motor lag together, as one dead time).
-    Per step: ``a_t = clamp(K_v (v_w − v), a_max)``, ``a ← a + clamp(a_t − a, j_max dt)``,
-    ``v ← v + a dt``; horizontal (norm) and vertical limits apart. ``K_v = 1 / tau_s``.
-
-    Presets (sources: the autopilots' parameter defaults):
-
-    - :data:`ARDUCOPTER_RESPONSE`: AC_PosControl input shaping in GUIDED velocity control,
-      PSC_JERK_XY = 5 m/s³, WPNAV_ACCEL = 250 cm/s² (a_max horizontal), PSC_JERK_Z = 5 m/s³,
-      PILOT_ACCEL_Z = 250 cm/s²; the shaping gain K_v = j_max / a_max = 2 /s (AC_PosControl's
-      kinematic shaping); dead time 0.15 s, calibrated so that the daemon's following error on
-      it matches the real ArduCopter 4.7 SITL's (bench/sim_vehicle_calibration.py, RESULTS.md).
-    - :data:`PX4_RESPONSE`: mc_pos_control in OFFBOARD velocity: MPC_XY_VEL_P_ACC = 1.8 /s,
-      MPC_ACC_HOR = 3 m/s², MPC_JERK_MAX = 8 m/s³, MPC_ACC_UP_MAX = 4 m/s², MPC_Z_VEL_P_ACC
-      = 4 /s; dead time 0.10 s, calibrated against the same ArduCopter figures (no PX4 SITL
-      reference was measured).
-    - :func:`first_order`: no dead time, no jerk limit (the fast response unit tests use).
-    """
-
-    delay_s: float = 0.0
-    tau_s: float = 0.5
-    max_accel_h_mps2: float = 2.5
-    max_jerk_h_mps3: float = 5.0
-    tau_z_s: float = 0.5
-    max_accel_z_mps2: float = 2.5
-    max_jerk_z_mps3: float = 5.0
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.delay_s) and 0.0 <= self.delay_s <= 2.0):
-            raise ValueError(f"VehicleResponse.delay_s must be in [0, 2] s, got {self.delay_s}")
-        for name in ("tau_s", "max_accel_h_mps2", "max_jerk_h_mps3", "tau_z_s", "max_accel_z_mps2",
-                     "max_jerk_z_mps3"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"VehicleResponse.{name} must be > 0, got {getattr(self, name)}")
-
-
-ARDUCOPTER_RESPONSE = VehicleResponse(delay_s=0.15, tau_s=0.5, max_accel_h_mps2=2.5, max_jerk_h_mps3=5.0,
-                                      tau_z_s=0.5, max_accel_z_mps2=2.5, max_jerk_z_mps3=5.0)
-PX4_RESPONSE = VehicleResponse(delay_s=0.10, tau_s=1 / 1.8, max_accel_h_mps2=3.0, max_jerk_h_mps3=8.0,
-                               tau_z_s=0.25, max_accel_z_mps2=4.0, max_jerk_z_mps3=8.0)
-RESPONSES: dict[str, VehicleResponse] = {"ardupilot": ARDUCOPTER_RESPONSE, "px4": PX4_RESPONSE}
-
-
-def first_order(tau_s: float, max_accel_mps2: float) -> VehicleResponse:
-    """A plain first-order, acceleration-limited response: no dead time, no jerk limit."""
-    return VehicleResponse(delay_s=0.0, tau_s=tau_s, max_accel_h_mps2=max_accel_mps2,
-                           max_jerk_h_mps3=math.inf, tau_z_s=tau_s, max_accel_z_mps2=max_accel_mps2,
-                           max_jerk_z_mps3=math.inf)
-
-
-def _clamp_norm(v: np.ndarray, limit: float) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    return v * (limit / n) if n > limit else v
 
 
 class _UdpTransport:
@@ -1107,22 +1054,7 @@ class SimVehicle:
         if speed > self.max_speed_mps:
             v_des = v_des * (self.max_speed_mps / speed)
         v_des = self._delayed(now, v_des)
-        r = self.response
-        err = v_des - self._v
-        a_prev = self._a
-        a = np.empty(3)
-        # Horizontal (norm-limited) and vertical apart, as both autopilots' position controllers.
-        for sl, tau, a_max, j_max in ((slice(0, 2), r.tau_s, r.max_accel_h_mps2, r.max_jerk_h_mps3),
-                                      (slice(2, 3), r.tau_z_s, r.max_accel_z_mps2, r.max_jerk_z_mps3)):
-            a_t = _clamp_norm(err[sl] / tau, a_max)
-            a_s = a_prev[sl] + _clamp_norm(a_t - a_prev[sl], j_max * dt)
-            # Never overshoot the target within one step.
-            e = float(np.linalg.norm(err[sl]))
-            if float(np.linalg.norm(a_s)) * dt > e and float(np.dot(a_s, err[sl])) > 0:
-                a_s = err[sl] / dt
-            a[sl] = a_s
-        self._a = a
-        self._v = self._v + a * dt
+        self._v, self._a = response_step(self._v, self._a, v_des, dt, self.response)
         self._p = self._p + self._v * dt
         self._yaw_rate = float(np.clip(yaw_rate, -self.max_yaw_rate_radps, self.max_yaw_rate_radps))
         self._yaw = float(frames.wrap_angle(self._yaw + self._yaw_rate * dt))

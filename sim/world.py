@@ -7,9 +7,9 @@ each other, to the obstacles and to the drone (:mod:`asfm.sim.crowd`, the daemon
 The drone is either
 
 - ``drone="internal"``: flown by the daemon's controller step (:func:`asfm.daemon.controller.step`,
-  batched over E; or the APF baseline of :mod:`asfm.sim.apf` with ``method="apf"``), through an
-  ideal first-order vehicle  v ← v + (1 − e^(−dt/τ)) (v_cmd − v),  r ← r + v·dt  (τ =
-  ``vehicle_tau_s``, floor at z = 0); or
+  batched over E; or the APF baseline of :mod:`asfm.sim.apf` with ``method="apf"``), through the
+  simulated MAVLink vehicle's velocity response (:mod:`asfm.daemon.model.response`, batched:
+  dead time, velocity gain, acceleration and jerk limits), r ← r + v·dt, floor at z = 0; or
 - ``drone="external"``: the caller (a simulated MAVLink vehicle) passes the drone's true position
   and velocity to every :meth:`World.step`.
 
@@ -45,6 +45,7 @@ import numpy as np
 from asfm.daemon import controller as ctl
 from asfm.daemon.model.companion import companion_point, update_heading
 from asfm.daemon.model.params import ControllerParams
+from asfm.daemon.model.response import ARDUCOPTER_RESPONSE, ResponseModel, VehicleResponse, model_step
 
 from .crowd import Crowd, CrowdParams
 from .scenario import Scenario, load_scenario
@@ -238,8 +239,9 @@ class World:
     (the controller runs at it in internal mode); ``method`` ``asfm_pred`` | ``asfm`` | ``apf``;
     ``controller_params`` (default :class:`ControllerParams`; its ``dt_s`` and geofence are set
     from this world); ``apf_params`` (:class:`asfm.sim.apf.ApfParams`); ``predictor`` (default
-    :func:`default_predictor`); ``crowd_params``; ``vehicle_tau_s`` the internal vehicle's
-    velocity time constant [s]; ``destinations`` pre-drawn destinations per pedestrian (cycled).
+    :func:`default_predictor`); ``crowd_params``; ``vehicle`` the internal vehicle's velocity
+    response (default the ArduCopter preset the simulated vehicle flies); ``destinations``
+    pre-drawn destinations per pedestrian (cycled).
     """
 
     def __init__(
@@ -255,7 +257,7 @@ class World:
         apf_params=None,
         predictor=None,
         crowd_params: CrowdParams | None = None,
-        vehicle_tau_s: float = 0.1,
+        vehicle: VehicleResponse = ARDUCOPTER_RESPONSE,
         destinations: int = 32,
         arrive_radius_m: float = 0.5,
     ) -> None:
@@ -278,7 +280,7 @@ class World:
             raise ValueError(f"need one seed per experiment ({E}), got {self.seeds.shape[0]}")
         self.crowd_params = crowd_params or CrowdParams()
         self.arrive_radius_m = arrive_radius_m
-        self.vehicle_tau_s = vehicle_tau_s
+        self.vehicle = vehicle
         self.method = method
         base = controller_params or ControllerParams()
         lo, hi = scenario.fence
@@ -341,6 +343,7 @@ class World:
             self.drone_pos[:, :2] = np.stack([d["drone_xy"] for d in draws])
             self.drone_pos[:, 2] = cp.height_m
         self.drone_vel = np.zeros((E, 3))
+        self._vehicle = ResponseModel.at_rest_with(self.drone_vel, vehicle, self.dt_s)
         self.t = 0.0
         self.steps = 0
 
@@ -466,14 +469,13 @@ class World:
         self._update_goals()
 
         if out is not None:
-            a = 1.0 - math.exp(-dt / self.vehicle_tau_s) if self.vehicle_tau_s > 0 else 1.0
-            self.drone_vel = self.drone_vel + a * (out.velocity - self.drone_vel)
-            self.drone_pos = self.drone_pos + self.drone_vel * dt
+            m = model_step(self._vehicle, out.velocity, dt, self.vehicle)
+            self.drone_pos = self.drone_pos + m.vel * dt
             below = self.drone_pos[:, 2] < 0.0
             self.drone_pos[:, 2] = np.maximum(self.drone_pos[:, 2], 0.0)
-            self.drone_vel[:, 2] = np.where(
-                below, np.maximum(self.drone_vel[:, 2], 0.0), self.drone_vel[:, 2]
-            )
+            m.vel[:, 2] = np.where(below, np.maximum(m.vel[:, 2], 0.0), m.vel[:, 2])
+            self._vehicle = m
+            self.drone_vel = m.vel.copy()
 
         self.human_heading = update_heading(
             self.human_vel[:, :2], self.human_heading, self.params.companion.heading_deadband_mps

@@ -10,7 +10,11 @@ import numpy as np
 
 from asfm.daemon.controller import ControllerState, Scene, empty_scene_arrays, step
 from asfm.daemon.model.companion import companion_point, update_heading
-from asfm.daemon.model.params import CompanionParams, ControllerParams, GuardParams
+from asfm.daemon.model.params import AnticipationParams, CompanionParams, ControllerParams, GuardParams
+
+# The closed loops here fly an ideal (or first-order) vehicle: nothing to anticipate
+# (tests/test_anticipation.py covers the lead).
+BASE = ControllerParams(anticipation=AnticipationParams(lead_gain=0.0))
 
 H_P = 1.8
 DT_PRED = 0.4  # the stub predictor's step
@@ -137,7 +141,7 @@ def test_heading_is_held_below_the_deadband():
 
 
 def test_predicted_companion_point_is_at_the_horizon():
-    p = ControllerParams()
+    p = BASE
     at, vel = _walker(1.2, start=(1.0, 2.0), heading=0.5)
     scene = _scene([1.0, 3.0, 1.8], [0, 0, 0], at, vel(0.0), 0.0)
     out, _ = step(scene, ControllerState.initial(scene, p), p, ConstantVelocity())
@@ -151,7 +155,7 @@ def test_predicted_companion_point_is_at_the_horizon():
 
 
 def test_first_companion_point_of_a_standing_human_is_on_the_drone_side():
-    p = ControllerParams()
+    p = BASE
     at, vel = _walker(0.0, start=(1.0, 1.0))
     for bearing in (0.0, 2.0, -2.5):
         drone = [1.0 + 3.0 * math.cos(bearing), 1.0 + 3.0 * math.sin(bearing), 1.0]
@@ -177,7 +181,7 @@ def _push_out(p) -> float:
 
 
 def test_drone_converges_beside_a_walking_human():
-    p = ControllerParams()
+    p = BASE
     u = 1.0
     at, vel = _walker(u, heading=0.3)
     # start 1.5 m behind and 0.8 m below the companion point, at rest
@@ -201,8 +205,8 @@ def test_drone_converges_beside_a_walking_human():
 def test_steady_lag_without_prediction_is_larger():
     # "ASFM without prediction" (α = 0) trails by u·r_slow/v0: prediction is what closes the gap.
     u = 1.2
-    p0 = dataclasses.replace(ControllerParams(), alpha=0.0, beta=1.0)
-    p1 = ControllerParams()
+    p0 = dataclasses.replace(BASE, alpha=0.0, beta=1.0)
+    p1 = BASE
     at, vel = _walker(u)
     lags = []
     for p in (p0, p1):
@@ -215,7 +219,7 @@ def test_steady_lag_without_prediction_is_larger():
 
 
 def test_drone_settles_at_the_companion_point_when_the_human_stops():
-    p = ControllerParams()
+    p = BASE
     at, vel = _walker(1.0, stop_at=4.0)
     outs, track = _fly(p, [-1.0, 1.5, 1.2], at, vel, 16.0)
     g = outs[-1].companion
@@ -229,7 +233,7 @@ def test_alpha_zero_makes_the_prediction_irrelevant():
     scene = _scene([0.3, 0.5, 1.5], [0.2, 0.1, 0.0], at, vel(0.0), 0.0, people=[[1.5, 1.5, 1.7]])
     totals = {}
     for alpha in (0.0, 0.4):
-        p = dataclasses.replace(ControllerParams(), alpha=alpha, beta=1.0 - alpha)
+        p = dataclasses.replace(BASE, alpha=alpha, beta=1.0 - alpha)
         s0 = ControllerState.initial(scene, p)
         a, _ = step(scene, s0, p, ConstantVelocity())
         b, _ = step(scene, s0, p, FarOff())
@@ -243,7 +247,7 @@ def test_alpha_zero_makes_the_prediction_irrelevant():
 
 
 def test_total_force_is_the_weighted_sum_of_the_reported_components():
-    p = dataclasses.replace(ControllerParams(), alpha=0.3, beta=0.5, gamma=1.3, delta=0.7)
+    p = dataclasses.replace(BASE, alpha=0.3, beta=0.5, gamma=1.3, delta=0.7)
     at, vel = _walker(0.9)
     scene = _scene([0.2, 0.9, 1.4], [0.1, 0.0, 0.2], at, vel(0.0), 0.0,
                    people=[[1.0, 1.8, 1.7]], cylinders=[[0.5, 1.8, 0.3, 2.0]])
@@ -277,7 +281,7 @@ def _check_limits_on_ordinary_ticks(outs, p, v_start):
 
 
 def test_commands_respect_the_shaping_limits_in_a_crowd():
-    p = ControllerParams()
+    p = BASE
     at, vel = _walker(1.3, heading=0.2)
     rng = np.random.default_rng(5)
     starts = rng.uniform([-2, -4], [12, 6], (8, 2))
@@ -300,7 +304,7 @@ def test_commands_respect_the_shaping_limits_in_a_crowd():
 
 
 def test_coincident_drone_and_human_is_finite_and_escapes_upwards():
-    p = ControllerParams()
+    p = BASE
     at, vel = _walker(0.0)
     scene = _scene([0.0, 0.0, 1.7], [0.0, 0.0, 0.0], at, vel(0.0), 0.0)
     out, state = step(scene, ControllerState.initial(scene, p), p, ConstantVelocity())
@@ -324,7 +328,7 @@ def _pad(rows, n, width):
 
 def test_batched_step_equals_single_steps():
     fence = GuardParams(fence_min=(-6.0, -6.0, 0.3), fence_max=(6.0, 6.0, 3.0))
-    p = dataclasses.replace(ControllerParams(), guards=fence)
+    p = dataclasses.replace(BASE, guards=fence)
     worlds = [
         # (drone start, walker, people, cylinders, boxes)
         ([-1.0, 1.0, 1.0], _walker(1.0, heading=0.0), [[2.0, 0.8, 1.7], [3.0, -1.0, 1.6]],
@@ -400,7 +404,7 @@ def _head_on(give_way_gain: float, seconds: float = 10.0):
     who does not swerve walks south at 1.2 m/s straight down the drone's line. Closed loop with
     a first-order vehicle (τ 0.1 s). Returns companion errors, the drone's distance to the
     pedestrian and where the drone was (x) when it passed them."""
-    base = ControllerParams()
+    base = BASE
     p = dataclasses.replace(base, guards=dataclasses.replace(base.guards, give_way_gain=give_way_gain))
     at, vel = _walker(1.1, heading=math.pi / 2)
     ped0, ped_v = np.array([-1.2, 8.0, 0.0]), np.array([0.0, -1.2, 0.0])

@@ -145,20 +145,23 @@ def separation_floor(
 
 
 def geofence_clamp(
-    pos: np.ndarray, vel_cmd: np.ndarray, params: GuardParams
+    pos: np.ndarray, vel_cmd: np.ndarray, params: GuardParams, pos_ahead: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Keep the drone in the box [fence_min, fence_max].
 
     Per axis, the component of the command towards a wall is limited to the braking curve
     v_out ≤ √(2 · a_b · max(0, s − m)), s [m] the distance to that wall, m the margin, a_b
     ``fence_brake_mps2``: it fades to zero at the margin, so the component that would leave
-    the box is removed before the wall. Outside the box the command on that axis is
-    ``return_speed_mps`` inward. Returns (command, clamped (...), outside (...)).
+    the box is removed before the wall. s is measured from ``pos_ahead`` where given: where a
+    lagging vehicle is going to be (the controller's lead), so it brakes in time. Outside the box
+    (``pos``) the command on that axis is ``return_speed_mps`` inward. Returns (command,
+    clamped (...), outside (...)).
     """
     lo, hi = params.fence_min_array, params.fence_max_array
     a_b, m = params.fence_brake_mps2, params.fence_margin_m
-    v_hi = np.sqrt(2 * a_b * np.maximum(0.0, hi - pos - m))
-    v_lo = -np.sqrt(2 * a_b * np.maximum(0.0, pos - lo - m))
+    ahead = pos if pos_ahead is None else pos_ahead
+    v_hi = np.sqrt(2 * a_b * np.maximum(0.0, hi - ahead - m))
+    v_lo = -np.sqrt(2 * a_b * np.maximum(0.0, ahead - lo - m))
     v = np.minimum(np.maximum(vel_cmd, v_lo), v_hi)
     below, above = pos < lo, pos > hi
     out_any = below | above

@@ -12,6 +12,8 @@ from functools import cached_property
 
 import numpy as np
 
+from .response import ARDUCOPTER_RESPONSE, VehicleResponse
+
 
 def _frozen_array(values) -> np.ndarray:
     a = np.array(values, dtype=float)
@@ -144,6 +146,29 @@ class GuardParams:
 
 
 @dataclass(frozen=True)
+class AnticipationParams:
+    """The controller's model of its own vehicle (Smith predictor).
+
+    ``response`` is how the vehicle's velocity follows the command
+    (:mod:`asfm.daemon.model.response`; a preset ``"ardupilot"`` / ``"px4"`` in the config).
+    The step feeds each command it sends through that model and keeps the lead
+    ℓ = ∫ (v_cmd − v̂) dt [m] — how far an ideal vehicle that flew every command at once would be
+    ahead of the lagging one — and computes the goal and height forces at r + lead_gain·ℓ, where
+    the drone is going to be, towards the companion points forecast ``lead_s`` = lead_gain ·
+    (delay_s + tau_s) ahead, where they will be then. lead_gain [-] in [0, 1]: 0 (the default)
+    turns it off; bench/RESULTS.md has what it does in the batched world and in the demo.
+    """
+
+    response: VehicleResponse = ARDUCOPTER_RESPONSE
+    lead_gain: float = 0.0
+
+    @property
+    def lead_s(self) -> float:
+        """How far ahead [s] the goals are taken: lead_gain · (delay_s + tau_s)."""
+        return self.lead_gain * (self.response.delay_s + self.response.tau_s)
+
+
+@dataclass(frozen=True)
 class ControllerParams:
     """Everything the pure controller step needs besides the scene and the predictor.
 
@@ -167,4 +192,5 @@ class ControllerParams:
     height: HeightParams = field(default_factory=HeightParams)
     shaping: ShapingParams = field(default_factory=ShapingParams)
     guards: GuardParams = field(default_factory=GuardParams)
+    anticipation: AnticipationParams = field(default_factory=AnticipationParams)
     still_speed_mps: float = 0.05  # below it the anisotropy angle is taken as 0

@@ -1,0 +1,152 @@
+"""The vehicle response model shared by the simulated vehicle, the sweep's world and the
+controller's anticipation of its own vehicle (daemon/model/response.py, AnticipationParams)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from asfm.daemon.config import ConfigError, load_config
+from asfm.daemon.controller import step
+from asfm.daemon.model.guards import geofence_clamp
+from asfm.daemon.model.params import AnticipationParams, ControllerParams, GuardParams
+from asfm.daemon.model.response import (
+    ARDUCOPTER_RESPONSE,
+    PX4_RESPONSE,
+    ResponseModel,
+    delay_steps,
+    first_order,
+    model_step,
+    response_step,
+)
+from asfm.sim.world import World
+
+
+def _no_lead(p: ControllerParams) -> ControllerParams:
+    return dataclasses.replace(p, anticipation=dataclasses.replace(p.anticipation, lead_gain=0.0))
+
+
+# The anticipation is off by default (bench/RESULTS.md): these tests turn it on, with the guards
+# of the A/B's candidate (slower escape, gentler approach braking).
+LEAD = ControllerParams(anticipation=AnticipationParams(response=ARDUCOPTER_RESPONSE, lead_gain=1.0),
+                        guards=GuardParams(escape_speed_mps=0.8, approach_brake_mps2=0.8))
+
+
+def test_batched_response_equals_one_experiment_at_a_time():
+    rng = np.random.default_rng(3)
+    v, a = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
+    want = rng.normal(size=(5, 3)) * 2
+    vb, ab = response_step(v, a, want, 0.02, ARDUCOPTER_RESPONSE)
+    for e in range(5):
+        v1, a1 = response_step(v[e], a[e], want[e], 0.02, ARDUCOPTER_RESPONSE)
+        np.testing.assert_allclose(vb[e], v1, atol=1e-12)
+        np.testing.assert_allclose(ab[e], a1, atol=1e-12)
+
+
+@pytest.mark.parametrize("r", [ARDUCOPTER_RESPONSE, PX4_RESPONSE], ids=["arducopter", "px4"])
+def test_response_respects_its_limits_and_dead_time(r):
+    dt = 0.02
+    m = ResponseModel.at_rest_with(np.zeros(3), r, dt)
+    assert m.pending.shape == (delay_steps(r, dt), 3)
+    vs, accs = [], []
+    for _ in range(400):
+        m = model_step(m, np.array([2.0, 0.0, 1.0]), dt, r)
+        vs.append(m.vel.copy())
+        accs.append(m.acc.copy())
+    vs, accs = np.array(vs), np.array(accs)
+    n = delay_steps(r, dt)
+    assert np.all(vs[:n] == 0.0)  # nothing moves before the dead time is over
+    assert vs[n, 0] > 0.0
+    assert np.abs(accs[:, 0]).max() <= r.max_accel_h_mps2 + 1e-9
+    assert np.abs(np.diff(accs[:, 0])).max() / dt <= r.max_jerk_h_mps3 + 1e-6
+    np.testing.assert_allclose(vs[-1], [2.0, 0.0, 1.0], atol=1e-2)  # it gets there, no overshoot
+    assert vs[:, 0].max() <= 2.0 + 1e-9
+    # the lead: steady-state, an ideal vehicle is (dead time + velocity lag) · v ahead
+    assert 0.5 * (r.delay_s + r.tau_s) * 2.0 < m.lead[0] < 2.0 * (r.delay_s + r.tau_s) * 2.0
+
+
+def test_lead_is_the_gap_between_the_commands_and_the_vehicle_when_the_model_is_right():
+    """The world's vehicle and the controller's model are the same response: the lead is exactly
+    how far the integral of the commands sent is ahead of the vehicle."""
+    w = World("promenade", 2, seeds=[1, 2], dt_s=0.02, vehicle=ARDUCOPTER_RESPONSE, controller_params=LEAD)
+    ideal = w.drone_pos.copy()
+    for _ in range(500):
+        out = w.step()
+        ideal = ideal + out.velocity * 0.02
+    gap = ideal - w.drone_pos
+    assert np.linalg.norm(gap, axis=-1).max() > 0.3  # the vehicle does lag
+    # floor contact aside (the drone never touches it here), the two agree to rounding
+    np.testing.assert_allclose(w.ctrl_state.vehicle.lead, gap, atol=1e-9)
+
+
+def test_lead_gain_zero_is_the_step_without_anticipation():
+    w = World("promenade", 1, seeds=[4], dt_s=0.02, controller_params=LEAD)
+    for _ in range(100):
+        w.step()
+    scene, state = w.scene(), w.ctrl_state
+    assert np.linalg.norm(state.vehicle.lead) > 0.1
+    p0 = _no_lead(w.params)
+    assert p0.anticipation.lead_s == 0.0
+    other = dataclasses.replace(state, vehicle=dataclasses.replace(state.vehicle, lead=np.full((1, 3), 7.0)))
+    a, _ = step(scene, state, p0, w.predictor)
+    b, _ = step(scene, other, p0, w.predictor)
+    np.testing.assert_array_equal(a.velocity, b.velocity)  # gain 0: the lead does not count
+    np.testing.assert_array_equal(a.f_total, b.f_total)
+    c, _ = step(scene, state, w.params, w.predictor)
+    np.testing.assert_allclose(a.companion, c.companion)  # telemetry's point is the point now
+    assert not np.allclose(a.f_goal, c.f_goal)  # the lead changes the pull
+    assert not np.allclose(a.companion_pred, c.companion_pred)  # and the forecast point
+
+
+def test_geofence_brakes_from_where_the_vehicle_is_going_to_be():
+    g = GuardParams(fence_min=(-5.0, -5.0, 0.3), fence_max=(5.0, 5.0, 4.0))
+    pos = np.array([3.0, 0.0, 1.8])
+    cmd = np.array([2.0, 0.0, 0.0])
+    now, _, _ = geofence_clamp(pos, cmd, g)
+    ahead, clamped, outside = geofence_clamp(pos, cmd, g, pos + np.array([1.2, 0.0, 0.0]))
+    assert now[0] == pytest.approx(2.0)  # 1.7 m of room: not limited yet
+    assert ahead[0] < now[0] and clamped and not outside  # 0.5 m of room ahead: braking
+
+
+def test_anticipation_follows_a_lagging_vehicle_closer():
+    """The promenade on the ArduCopter response, 4 seeds, 40 s: companion error with and without
+    the lead (8 seeds, 60 s, in bench/RESULTS.md: the median and the p90 fall; on these 4 seeds
+    only the median is clearly lower)."""
+    seeds = [0, 1, 2, 3]
+
+    def errors(p):
+        w = World("promenade", len(seeds), seeds=seeds, dt_s=0.02, controller_params=p,
+                  vehicle=ARDUCOPTER_RESPONSE)
+        e = []
+        for i in range(2000):
+            w.step()
+            if i >= 400:
+                e.append(np.linalg.norm(w.drone_pos - w.companion_point(), axis=-1))
+        return np.array(e)
+
+    with_lead = errors(LEAD)
+    without = errors(_no_lead(LEAD))
+    assert np.median(with_lead) < 0.9 * np.median(without)
+
+
+def test_config_names_the_vehicle_preset_or_takes_a_table():
+    assert load_config(None, {"model": {"anticipation": {"response": "px4"}}}).model.anticipation.response \
+        == PX4_RESPONSE
+    table = {"delay_s": 0.2, "tau_s": 0.4, "max_accel_h_mps2": 2.0, "max_jerk_h_mps3": 4.0}
+    got = load_config(None, {"model": {"anticipation": {"response": table}}}).model.anticipation.response
+    assert got.delay_s == 0.2 and got.tau_s == 0.4
+    for bad, words in [({"response": "betaflight"}, "model.anticipation.response: unknown preset"),
+                       ({"response": {"delay_s": 5.0}},
+                        "model.anticipation.response: VehicleResponse.delay_s"),
+                       ({"lead_gain": 1.5}, "model.anticipation.lead_gain: must be within 0…1")]:
+        with pytest.raises(ConfigError, match=words):
+            load_config(None, {"model": {"anticipation": bad}})
+
+
+def test_first_order_has_no_dead_time_or_jerk_limit():
+    r = first_order(0.1, 100.0)
+    assert r.delay_s == 0.0 and np.isinf(r.max_jerk_h_mps3)
+    v, _ = response_step(np.zeros(3), np.zeros(3), np.array([1.0, 0, 0]), 0.02, r)
+    assert v[0] == pytest.approx(0.2)  # (1/τ)·Δv·dt, no ramp-up
