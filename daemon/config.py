@@ -434,9 +434,9 @@ def read_model_file(path: str | Path) -> dict[str, Any]:
     try:
         data = tomllib.loads(p.read_bytes().decode("utf-8"))
     except FileNotFoundError:
-        raise ConfigError(f"model_file {p} does not exist") from None
+        raise ConfigError(f"model_file: {p} does not exist") from None
     except (IsADirectoryError, PermissionError) as exc:
-        raise ConfigError(f"model_file {p}: {exc.strerror}") from None
+        raise ConfigError(f"model_file: {p}: {exc.strerror}") from None
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}: {exc.reason})") from None
     except tomllib.TOMLDecodeError as exc:
@@ -472,7 +472,11 @@ def _with_model_file(data: dict[str, Any], base_dir: Path) -> dict[str, Any]:
         raise ConfigError(f"model_file: expected a string (a path), got {mf!r}")
     p = Path(mf).expanduser()
     p = p if p.is_absolute() else base_dir / p
-    table = read_model_file(p)
+    try:
+        table = read_model_file(p)
+    except ConfigError as exc:  # named by this file's key, like every other error here
+        msg = str(exc)
+        raise ConfigError(msg if msg.startswith("model_file") else f"model_file: {msg}") from None
     own = data.get("model", {})
     if not isinstance(own, dict):
         return data  # build() names the bad [model]

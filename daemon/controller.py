@@ -274,7 +274,7 @@ def shape_and_guard(
     n̂ (..., P, 3) and distance r (..., P) from the drone. ``guards=False`` shapes only (the
     APF baseline measured as a method on its own). ``lead`` (..., 3) [m]: how far ahead the
     vehicle is going to be (:class:`ControllerState`'s model, times ``lead_gain``); the geofence
-    brakes from there.
+    brakes from there, and allows for the rest of the vehicle's lag as a reaction time.
     """
     sp, gp, r = params.shaping, params.guards, scene.drone_pos
     no = np.zeros(r.shape[:-1], dtype=bool)
@@ -295,7 +295,10 @@ def shape_and_guard(
     # Guards: safety beats smoothness.
     away = escape_direction(n_people, d_people, people_mask, dist, away, gp)
     v_cmd, floor_on = separation_floor(v_shaped, dist, away, gp)
-    v_cmd, fenced, outside = geofence_clamp(r, v_cmd, gp, None if lead is None else r + lead)
+    # The fence brakes for the vehicle's lag: the part the lead does not already cover.
+    an = params.anticipation
+    reaction_s = (1.0 - an.lead_gain) * (an.response.delay_s + an.response.tau_s)
+    v_cmd, fenced, outside = geofence_clamp(r, v_cmd, gp, None if lead is None else r + lead, reaction_s)
     overridden = floor_on | fenced | outside
     # An override breaks the shaper's continuity: restart it from the command actually sent,
     # at rest acceleration (which keeps its invariant).

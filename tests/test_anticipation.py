@@ -150,3 +150,19 @@ def test_first_order_has_no_dead_time_or_jerk_limit():
     assert r.delay_s == 0.0 and np.isinf(r.max_jerk_h_mps3)
     v, _ = response_step(np.zeros(3), np.zeros(3), np.array([1.0, 0, 0]), 0.02, r)
     assert v[0] == pytest.approx(0.2)  # (1/τ)·Δv·dt, no ramp-up
+
+
+def test_fence_stopping_speed_allows_for_the_vehicle_lag():
+    from asfm.daemon.model.guards import _stopping_speed
+
+    room = np.array([0.0, 0.5, 2.0, 8.0])
+    for T in (0.0, 0.65):
+        v = _stopping_speed(room, 2.0, T)
+        np.testing.assert_allclose(v * T + v**2 / (2 * 2.0), room, atol=1e-12)  # stops in the room
+    assert np.all(_stopping_speed(room[1:], 2.0, 0.65) < _stopping_speed(room[1:], 2.0, 0.0))
+    # the controller uses the vehicle's lag the lead does not cover: the fence brakes earlier
+    g = GuardParams(fence_min=(-5.0, -5.0, 0.3), fence_max=(5.0, 5.0, 4.0))
+    pos, cmd = np.array([3.0, 0.0, 1.8]), np.array([2.0, 0.0, 0.0])
+    ideal, _, _ = geofence_clamp(pos, cmd, g)
+    lagging, clamped, _ = geofence_clamp(pos, cmd, g, reaction_s=0.65)
+    assert lagging[0] < ideal[0] and clamped

@@ -144,24 +144,37 @@ def separation_floor(
     return np.where(active[..., None], escape, vel_cmd), active
 
 
+def _stopping_speed(room: np.ndarray, a_b: float, reaction_s: float) -> np.ndarray:
+    """The highest speed [m/s] that stops within ``room`` [m] at ``a_b`` [m/s²] after
+    ``reaction_s`` [s] at full speed: v·T + v²/(2 a_b) = room, v = −a_b T + √((a_b T)² + 2 a_b room)."""
+    room = np.maximum(0.0, room)
+    if reaction_s <= 0:
+        return np.sqrt(2 * a_b * room)
+    aT = a_b * reaction_s
+    return np.sqrt(aT * aT + 2 * a_b * room) - aT
+
+
 def geofence_clamp(
     pos: np.ndarray, vel_cmd: np.ndarray, params: GuardParams, pos_ahead: np.ndarray | None = None,
+    reaction_s: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Keep the drone in the box [fence_min, fence_max].
 
-    Per axis, the component of the command towards a wall is limited to the braking curve
-    v_out ≤ √(2 · a_b · max(0, s − m)), s [m] the distance to that wall, m the margin, a_b
-    ``fence_brake_mps2``: it fades to zero at the margin, so the component that would leave
-    the box is removed before the wall. s is measured from ``pos_ahead`` where given: where a
-    lagging vehicle is going to be (the controller's lead), so it brakes in time. Outside the box
-    (``pos``) the command on that axis is ``return_speed_mps`` inward. Returns (command,
-    clamped (...), outside (...)).
+    Per axis, the component of the command towards a wall is limited to the stopping speed
+    v_out ≤ −a_b T + √((a_b T)² + 2 · a_b · max(0, s − m)) (v·T + v²/(2 a_b) = s − m), s [m] the
+    distance to that wall, m the margin, a_b ``fence_brake_mps2``, T ``reaction_s`` [s] the
+    vehicle's lag before it brakes (its dead time and velocity time constant; 0: an ideal
+    vehicle, v_out ≤ √(2 a_b (s − m))): it fades to zero at the margin, so the component that
+    would leave the box is removed before the wall. s is measured from ``pos_ahead`` where given:
+    where a lagging vehicle is going to be (the controller's lead). Outside the box (``pos``)
+    the command on that axis is ``return_speed_mps`` inward. Returns (command, clamped (...),
+    outside (...)).
     """
     lo, hi = params.fence_min_array, params.fence_max_array
     a_b, m = params.fence_brake_mps2, params.fence_margin_m
     ahead = pos if pos_ahead is None else pos_ahead
-    v_hi = np.sqrt(2 * a_b * np.maximum(0.0, hi - ahead - m))
-    v_lo = -np.sqrt(2 * a_b * np.maximum(0.0, ahead - lo - m))
+    v_hi = _stopping_speed(hi - ahead - m, a_b, reaction_s)
+    v_lo = -_stopping_speed(ahead - lo - m, a_b, reaction_s)
     v = np.minimum(np.maximum(vel_cmd, v_lo), v_hi)
     below, above = pos < lo, pos > hi
     out_any = below | above
