@@ -390,12 +390,23 @@ def test_operator_flight_and_losing_the_human():
             rig.feed.human = None
             hidden = time.monotonic()
             await rig.wait_state("HOLD", 3.0)
-            await rig.settle(0.5)
-            held = [t for t in rig.since(hidden) if t.state == "HOLD" and t.setpoint is not None]
+
+            def held_ticks():
+                return [t for t in rig.since(hidden) if t.state == "HOLD" and t.setpoint is not None]
+
+            # Braking is counted in ticks (one telemetry message each), not seconds: a busy machine
+            # skips late ticks, and the shaper steps once per tick. From v0 at the accel and jerk
+            # limits it needs about v0/a + a/j seconds of ticks.
+            await rig.wait(lambda: len(held_ticks()) >= 3, 3.0, "HOLD setpoints")
+            lim = rig.daemon.cfg.model.shaping
+            v0 = math.dist(held_ticks()[0].setpoint.velocity, (0, 0, 0))
+            brake_s = v0 / lim.max_accel_mps2 + lim.max_accel_mps2 / lim.max_jerk_mps3
+            n_brake = math.ceil(brake_s / rig.daemon.cfg.model.dt_s) + 3
+            await rig.wait(lambda: len(held_ticks()) >= n_brake + 5, 10.0, f"{n_brake + 5} HOLD ticks")
+            held = held_ticks()
             speeds = [math.dist(t.setpoint.velocity, (0, 0, 0)) for t in held]
             assert held and all(b <= a + 1e-9 for a, b in zip(speeds, speeds[1:], strict=False)), speeds
-            t_hold = held[0].stamp_s
-            late = [t for t in held if t.stamp_s - t_hold >= 0.3]
+            late = held[n_brake:]
             assert late and all(math.dist(t.setpoint.velocity, (0, 0, 0)) < 1e-6 for t in late), [
                 (t.setpoint, t.guards, t.drone_position, t.nearest_person_m) for t in late[:5]]
             sp = sim.last_setpoint()
