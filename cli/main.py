@@ -26,6 +26,7 @@ GROUPS = [
     "export_cmd",  # asfm export IN.mcap --csv DIR
     "plot_cmd",  # asfm plot IN.mcap --out DIR
     "sweep",  # asfm sweep (10,000-experiment evaluation, tuning)
+    "fit_cmd",  # asfm fit --recordings FILE... | --metric (learn the force parameters, Table 6.1)
     "doctor_cmd",  # asfm doctor (check the installation)
     "site_cmd",  # asfm site init DIR | router (hardened sites: certificates, access control)
 ]

@@ -16,7 +16,8 @@ EXAMPLES = """examples:
   asfm sweep --quick                      about a minute: 504 experiments, same table and plot
   asfm sweep --experiments 60 --out /tmp/s  a smoke test (rounded up to 72, see --experiments)
   asfm sweep                              the full 10,008-experiment evaluation (about 5-10 min on 2 cores)
-  asfm sweep --tune --out tuning          re-tune the ASFM and APF gains (tuning seeds)
+  asfm sweep --tune --out tuning          re-tune the ASFM and APF gains (asfm fit --metric, tuning seeds)
+  asfm sweep --quick --params fit-results/params.toml   sweep a fitted parameter file
 """
 
 
@@ -66,13 +67,17 @@ def register(sub) -> None:
                    help="comma-separated subset of asfm_pred,asfm,apf (default: all three)")
     p.add_argument("--scenario", default="sweep", help="scenario name or TOML file")
     p.add_argument("--batch-size", type=int, default=128, help="experiments per batch")
+    p.add_argument("--params", default=None, metavar="FILE",
+                   help="parameter file (what `asfm fit` writes: [model], [apf]) applied on top of the "
+                   "sweep's shipped weights")
     p.add_argument(
         "--tune",
         action="store_true",
-        help="instead of sweeping, run the tuning procedure for ASFM and APF (tuning seeds) and "
-        "write tuning.csv",
+        help="instead of sweeping, fit the ASFM and APF gains to the metric on tuning seeds "
+        "(`asfm fit --metric` for each method, into --out/<method>/)",
     )
-    p.add_argument("--candidates", type=int, default=24, help="--tune: candidates per method")
+    p.add_argument("--candidates", type=int, default=12, help="--tune: population per generation")
+    p.add_argument("--generations", type=int, default=4, help="--tune: generation limit")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
@@ -105,8 +110,11 @@ def _run(args) -> int:
         raise CliError(f"--dt must be > 0 s, got {args.dt:g}")
     if args.batch_size < 1:
         raise CliError("--batch-size must be >= 1")
-    if args.candidates < 1:
-        raise CliError("--candidates must be >= 1")
+    if args.candidates < 5:
+        raise CliError("--candidates must be >= 5 (the fit's population: differential evolution mixes "
+                       "three others)")
+    if args.generations < 1:
+        raise CliError("--generations must be >= 1")
     if args.workers < 1:
         raise CliError("--workers must be >= 1")
     try:
@@ -114,6 +122,15 @@ def _run(args) -> int:
     except ScenarioError as exc:
         raise CliError(str(exc)) from exc
     kw = {"scenario": scenario, "duration_s": args.duration, "dt_s": args.dt, "batch_size": args.batch_size}
+    if args.params:
+        from asfm.sim.apf import ApfParams
+        from asfm.sim.fit import FitError, load_params
+
+        try:
+            kw["controller"], kw["apf"] = load_params(args.params, base=sw.asfm_params(**sw.TUNED_ASFM),
+                                                      apf=ApfParams(**sw.TUNED_APF))
+        except FitError as exc:
+            raise CliError(str(exc)) from None
     if args.densities:
         dens = _floats(args.densities, "densities")
         if any(d < 0 for d in dens):
@@ -174,34 +191,26 @@ def _run(args) -> int:
 
 
 def _tune(args, sw, scenario, kw) -> int:
-    import csv
+    """The gains of both methods by the metric fit (``asfm fit --metric``, differential evolution
+    on tuning seeds), the same procedure and budget for each."""
+    import argparse
 
-    os.makedirs(args.out, exist_ok=True)
-    rows = []
+    from .fit_cmd import run_metric
+    from .main import CliError
+
     wanted = [m for m in ("asfm_pred", "apf") if m in kw.get("methods", ("asfm_pred", "apf"))]
-    from .progress import Bar
+    if not wanted:
+        raise CliError("--tune fits asfm_pred and apf: --methods names neither")
+    fit_args = argparse.Namespace(
+        scenario=[args.scenario], densities=(0.07, 0.21, 0.35), experiments=48,
+        duration=args.duration or 30.0, seed=args.seed, workers=args.workers, dask=args.dask,
+        popsize=args.candidates, generations=args.generations, free=None, params=args.params,
+        max_breaches=None, max_exits=None, quiet=args.quiet, out=args.out)
+    from asfm.sim.fit import FitError
 
     for method in wanted:
-        with Bar(args.candidates, "candidates", enabled=not args.quiet, label=f"tuning {method}") as bar:
-            best, scored = sw.tune(
-                method, candidates=args.candidates, seed=args.seed, workers=args.workers, scenario=scenario,
-                log=lambda _msg, bar=bar: bar.advance(1),  # every candidate's score goes to the CSV
-            )
-        print(f"{method}: best " + " ".join(f"{k}={v:.4g}" for k, v in best.items()))
-        for i, (score, pt) in enumerate(scored):
-            rows.append(
-                {
-                    "method": method,
-                    "candidate": i,
-                    "score": score,
-                    "params": " ".join(f"{k}={v:.6g}" for k, v in pt.items()),
-                    "chosen": pt is best,
-                }
-            )
-    path = os.path.join(args.out, f"tuning_{'_'.join(wanted)}.csv")
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
-        w.writeheader()
-        w.writerows(rows)
-    print(f"wrote {path}")
+        try:
+            run_metric(fit_args, method=method, out_dir=os.path.join(args.out, method))
+        except FitError as exc:
+            raise CliError(str(exc)) from None
     return 0
