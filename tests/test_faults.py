@@ -10,6 +10,7 @@ never about how fast the machine was. The README's reliability table points here
 from __future__ import annotations
 
 import asyncio
+import collections
 import math
 import socket
 import time
@@ -123,7 +124,9 @@ def test_mocap_faults_that_must_not_interrupt_following():
             assert after == [], f"following interrupted: {[(e.to_state, e.reason) for e in after]}"
             c = fl.latest().counters
             d = {k: c[k] - start.get(k, 0) for k in c}
-            n = fl.feed.faults.counts  # frames the feed altered, by fault: the counts to expect
+            # frames the feed altered, by fault: the counts to expect (a fault whose window a busy
+            # machine skipped altered none and has no entry)
+            n = collections.Counter(fl.feed.faults.counts)
             expect_old = n["duplicate"] + n["out_of_order"] // 2 + 2  # + 2 frames before the re-lock
             assert expect_old <= d["dropped_old"] <= expect_old + 2, (d, n)  # a reset costs 2, not uptime
             assert d["resyncs"] == 1, d
