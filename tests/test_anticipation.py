@@ -14,6 +14,7 @@ from asfm.daemon.model.guards import geofence_clamp
 from asfm.daemon.model.params import AnticipationParams, ControllerParams, GuardParams
 from asfm.daemon.model.response import (
     ARDUCOPTER_RESPONSE,
+    LEAD_SLACK_M,
     PX4_RESPONSE,
     ResponseModel,
     delay_steps,
@@ -67,18 +68,40 @@ def test_response_respects_its_limits_and_dead_time(r):
     assert 0.5 * (r.delay_s + r.tau_s) * 2.0 < m.lead[0] < 2.0 * (r.delay_s + r.tau_s) * 2.0
 
 
-def test_lead_is_the_gap_between_the_commands_and_the_vehicle_when_the_model_is_right():
-    """The world's vehicle and the controller's model are the same response: the lead is exactly
-    how far the integral of the commands sent is ahead of the vehicle."""
+def test_lead_is_the_gap_between_the_commands_and_the_vehicle_within_its_bound():
+    """The world's vehicle and the controller's model are the same response: the lead is how far
+    the integral of the commands sent is ahead of the vehicle, as long as it stays within its
+    bound (delay + tau) · speed + slack; it never leaves the bound."""
     w = World("promenade", 2, seeds=[1, 2], dt_s=0.02, vehicle=ARDUCOPTER_RESPONSE, controller_params=LEAD)
-    ideal = w.drone_pos.copy()
+    r = ARDUCOPTER_RESPONSE
+    ideal, clamped, exact = w.drone_pos.copy(), False, 0
     for _ in range(500):
         out = w.step()
         ideal = ideal + out.velocity * 0.02
-    gap = ideal - w.drone_pos
+        m = w.ctrl_state.vehicle
+        gap = ideal - w.drone_pos
+        lim = (r.delay_s + r.tau_s) * np.maximum(np.linalg.norm(out.velocity[:, :2], axis=-1),
+                                                  np.linalg.norm(m.vel[:, :2], axis=-1)) + LEAD_SLACK_M
+        assert np.all(np.linalg.norm(m.lead[:, :2], axis=-1) <= lim + 1e-9)
+        if not clamped and np.allclose(m.lead, gap, atol=1e-9):
+            exact += 1
+            continue
+        clamped = True  # once the bound has acted, the lead is the bounded one
+    assert exact >= 50  # the first second at least: the model's lead is the true gap
     assert np.linalg.norm(gap, axis=-1).max() > 0.3  # the vehicle does lag
-    # floor contact aside (the drone never touches it here), the two agree to rounding
-    np.testing.assert_allclose(w.ctrl_state.vehicle.lead, gap, atol=1e-9)
+
+
+def test_a_mismatch_does_not_stay_in_the_lead():
+    """Commands the model saw but a real vehicle might have ignored (a take-off it flew on its
+    own): once the commands and the model are back at rest, what is left is at most the slack."""
+    r, dt = ARDUCOPTER_RESPONSE, 0.02
+    m = ResponseModel.at_rest_with(np.zeros(3), r, dt)
+    for _ in range(100):
+        m = model_step(m, np.array([0.0, 0.0, -0.8]), dt, r)  # 2 s of descent commanded
+    assert abs(m.lead[2]) > 0.3
+    for _ in range(400):
+        m = model_step(m, np.zeros(3), dt, r)
+    assert np.linalg.norm(m.lead) <= LEAD_SLACK_M + 1e-9
 
 
 def test_lead_gain_zero_is_the_step_without_anticipation():

@@ -112,7 +112,8 @@ class ResponseModel:
     seen ``pending`` (..., n, 3), oldest first (n = :func:`delay_steps`), the model's velocity
     ``vel`` and acceleration ``acc`` (..., 3), and ``lead`` (..., 3) [m]: how far an ideal
     vehicle that flew every command at once would be ahead of this one,
-    lead = ∫ (v_cmd − v) dt (Smith predictor)."""
+    lead = ∫ (v_cmd − v) dt (Smith predictor), bounded by (delay_s + tau_s) · max(|v_cmd|, |v|)
+    + ``LEAD_SLACK_M`` (horizontal and vertical apart) so a mismatch cannot stay in it."""
 
     pending: np.ndarray
     vel: np.ndarray
@@ -137,4 +138,24 @@ def model_step(m: ResponseModel, v_cmd: np.ndarray, dt: float, r: VehicleRespons
         seen, pending = v_cmd, m.pending
     vel, acc = response_step(m.vel, m.acc, seen, dt, r)
     lead = m.lead + (v_cmd - vel) * dt
+    # The lead is the model's alone: whatever the real vehicle did that the model did not (a
+    # take-off it flew on its own, a command it ignored) would stay in it for good. Bound it by
+    # what a lag of delay + tau can hold at the speeds in play (+ LEAD_SLACK_M), per axis group.
+    lim_h = (r.delay_s + r.tau_s) * _speed(v_cmd[..., :2], vel[..., :2]) + LEAD_SLACK_M
+    lim_z = (r.delay_s + r.tau_z_s) * _speed(v_cmd[..., 2:], vel[..., 2:]) + LEAD_SLACK_M
+    lead = np.concatenate([_clamp_each(lead[..., :2], lim_h), _clamp_each(lead[..., 2:], lim_z)], axis=-1)
     return ResponseModel(pending=pending, vel=vel, acc=acc, lead=lead)
+
+
+LEAD_SLACK_M = 0.05  # [m] the lead allowed at standstill
+
+
+def _speed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """max(|a|, |b|) along the last axis, keeping it (..., 1)."""
+    na = np.sqrt(np.sum(a * a, axis=-1, keepdims=True))
+    return np.maximum(na, np.sqrt(np.sum(b * b, axis=-1, keepdims=True)))
+
+
+def _clamp_each(v: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    n = np.sqrt(np.sum(v * v, axis=-1, keepdims=True))
+    return v * (limit / np.maximum(n, limit))
