@@ -31,7 +31,7 @@ from asfm.sim.world import default_predictor  # noqa: E402
 
 def targets(n: int, tmp: Path):
     pred = default_predictor()
-    s = ft.fuzz_settings(n)
+    s = ft.fuzz_settings(n, derandomize=False)
     yield "decoders", s(given(ft.hostile_bytes())(ft.check_decoders))
     yield "config", s(given(ft.config_overrides)(ft.check_config_overrides))
     yield "config_file", s(given(st.binary(max_size=200) | st.text(max_size=200).map(str.encode))(

@@ -21,7 +21,14 @@ from .model.response import RESPONSES, VehicleResponse
 
 
 class ConfigError(ValueError):
-    """A bad configuration value; the message starts with the dotted key."""
+    """A bad configuration value; the message starts with the dotted key.
+
+    It is always one line: a control character a value carries into the message (a path
+    with a newline in it) is shown escaped, as ``repr`` would show it.
+    """
+
+    def __init__(self, message: str) -> None:
+        super().__init__("".join(c if c.isprintable() else repr(c)[1:-1] for c in str(message)))
 
 
 @dataclass(frozen=True)
@@ -382,10 +389,14 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
             raise ConfigError(f"config file {p} is a directory") from None
         except PermissionError:
             raise ConfigError(f"config file {p}: permission denied") from None
+        except OSError as exc:  # a name too long, a device that fails to read, …
+            raise ConfigError(f"config file {p}: {exc.strerror or exc}") from None
         except UnicodeDecodeError as exc:
             raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}: {exc.reason})") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+        except ValueError as exc:  # a path with a NUL byte in it
+            raise ConfigError(f"config file {p}: {exc}") from None
     if overrides:
         data = _merge(data, overrides)
     data = _with_model_file(data, Path(path).parent if path is not None else Path.cwd())
@@ -435,12 +446,14 @@ def read_model_file(path: str | Path) -> dict[str, Any]:
         data = tomllib.loads(p.read_bytes().decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"model_file: {p} does not exist") from None
-    except (IsADirectoryError, PermissionError) as exc:
-        raise ConfigError(f"model_file: {p}: {exc.strerror}") from None
+    except OSError as exc:  # a directory, no permission, a name too long, …
+        raise ConfigError(f"model_file: {p}: {exc.strerror or exc}") from None
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}: {exc.reason})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    except ValueError as exc:  # a path with a NUL byte in it
+        raise ConfigError(f"model_file: {p}: {exc}") from None
     extra = sorted(set(data) - {"model", "apf"})
     if extra:
         raise ConfigError(f"{p}: {extra[0]}: unknown key (a parameter file holds [model], and [apf] "
@@ -470,7 +483,10 @@ def _with_model_file(data: dict[str, Any], base_dir: Path) -> dict[str, Any]:
         return data
     if not isinstance(mf, str):
         raise ConfigError(f"model_file: expected a string (a path), got {mf!r}")
-    p = Path(mf).expanduser()
+    try:
+        p = Path(mf).expanduser()
+    except RuntimeError as exc:  # ~user that does not exist
+        raise ConfigError(f"model_file: {mf}: {exc}") from None
     p = p if p.is_absolute() else base_dir / p
     try:
         table = read_model_file(p)

@@ -204,8 +204,10 @@ def check_step(case, predictor) -> None:
         scene = Scene(**{**scene.__dict__, "drone_pos": scene.drone_pos + v * p.dt_s, "drone_vel": v})
 
 
-def fuzz_settings(n: int):
-    return settings(max_examples=n, **SETTINGS)
+def fuzz_settings(n: int, *, derandomize: bool = True):
+    """The suite's settings: the same cases on every run (a CI run must not pass or fail by
+    draw), so exploring new cases is ``bench/fuzz.py``'s job (``derandomize=False``)."""
+    return settings(max_examples=n, derandomize=derandomize, **SETTINGS)
 
 
 __all__ = ["check_config_file", "check_config_overrides", "check_decoders", "check_step",

@@ -16,7 +16,7 @@ from fuzz_targets import (
     hostile_bytes,
     scenes,
 )
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from asfm.sim.world import default_predictor
@@ -33,6 +33,9 @@ def test_any_bytes_decode_to_a_message_or_one_schema_error(data):
 
 @fuzz_settings(N)
 @given(config_overrides)
+@example({"model_file": "\n"})  # a control character in a path once broke the one-line rule
+@example({"model_file": "a\x00b"})  # and a NUL byte raised ValueError out of the loader
+@example({"model_file": "~no-such-user-asfm/p.toml"})
 def test_any_config_table_loads_or_names_its_key(over):
     check_config_overrides(over)
 
