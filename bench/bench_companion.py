@@ -22,16 +22,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from asfm.daemon.model.params import ControllerParams  # noqa: E402
-from asfm.sim.world import World  # noqa: E402
+from asfm.daemon.model.params import ControllerParams
+from asfm.sim.world import World
 
 
 def fly(params: ControllerParams, scenario: str, seeds: list[int], seconds: float,

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from asfm.daemon.model.params import DRONE_PERSON, ControllerParams, SocialParams
+from asfm.daemon.model.params import DRONE_PERSON, WEIGHT_SETS, ControllerParams, SocialParams, with_weights
 from asfm.sim import fit as F
 from asfm.sim import sweep as sw
 
@@ -105,14 +105,13 @@ def recordings_part(out: Path, args) -> list[str]:
 
 def metric_part(out: Path, args) -> list[str]:
     t0, c0 = time.perf_counter(), cpu_s()
-    shipped = sw.asfm_params(**sw.TUNED_ASFM)
-    daemon = F.with_values(shipped, {k: v for k, v in F.values_of(ControllerParams()).items()
-                                     if k in F.WEIGHTS})[0]
+    shipped = ControllerParams()  # the daemon's: WEIGHT_SETS["shipped"]
+    other = with_weights(shipped, WEIGHT_SETS["random_search_30s"])
     log_lines: list[str] = []
     obj = F.MetricObjective(F.METRIC_FREE, base=shipped, experiments=args.tune_experiments,
                             duration_s=args.tune_duration, workers=1, log=log_lines.append)
     res = F.evolve(obj, F.METRIC_FREE, seed=0, popsize=args.popsize, generations=args.generations,
-                   init_points=[F.values_of(shipped), F.values_of(daemon)])
+                   init_points=[F.values_of(shipped), F.values_of(other)])
     t_fit, c_fit = time.perf_counter() - t0, cpu_s() - c0
     best = min(obj.evals, key=lambda e: e.fitness)
     fitted = F.with_values(shipped, best.values)[0]
@@ -128,7 +127,7 @@ def metric_part(out: Path, args) -> list[str]:
     # held out: the sweep's own seeds (seed 0 plan), every density
     t1, c1 = time.perf_counter(), cpu_s()
     held = {}
-    for name, ctrl in (("fitted", fitted), ("shipped (TUNED_ASFM)", shipped), ("daemon defaults", daemon)):
+    for name, ctrl in (("fitted", fitted), ("shipped", shipped), ("random_search_30s", other)):
         specs = sw.plan(args.heldout * len(sw.DEFAULT_DENSITIES), methods=("asfm_pred",), controller=ctrl,
                         batch_size=32)
         rows = [r for part in sw.execute_batches(specs) for r in part]
@@ -141,7 +140,7 @@ def metric_part(out: Path, args) -> list[str]:
     lines = ["### From the metric", "",
              f"Tuning: {obj.reference.experiments} experiments (scenario `sweep`, 0.07/0.21/0.35 /m², "
              f"{args.tune_duration:g} s, seeds from `TUNING_SEED_BASE`), population {args.popsize} "
-             f"seeded with the shipped weights and the daemon's defaults, {args.generations} generations: "
+             f"seeded with the shipped weights and random_search_30s, {args.generations} generations: "
              f"{len(obj.evals) + 1} candidates, {t_fit:.0f} s ({c_fit:.0f} CPU s). Constraint: breaches ≤ "
              f"{obj.max_breaches}, exits ≤ {obj.max_exits} (the shipped weights' on these seeds).", "",
              "| set | " + " | ".join(names) + " | ρ̄ tuning | breaches | exits |",
@@ -152,9 +151,10 @@ def metric_part(out: Path, args) -> list[str]:
                      + f" | {ev.performance:.4f} | {ev.breaches} | {ev.exits} |")
     lines += ["", f"Held out: the sweep's own seeds (`plan`, seed 0), {args.heldout} per density, 60 s, "
               f"`asfm_pred`; {t_held:.0f} s ({c_held:.0f} CPU s) for the three sets.", "",
-              "| density /m² | fitted ρ | shipped ρ | daemon defaults ρ | fitted − shipped (paired, 95 %) | "
-              "breaches fitted / shipped / defaults |", "|---|---|---|---|---|---|"]
-    fr, sr, dr = (held[k][1] for k in ("fitted", "shipped (TUNED_ASFM)", "daemon defaults"))
+              "| density /m² | fitted ρ | shipped ρ | random_search_30s ρ | fitted − shipped (paired, 95 %) "
+              "| "
+              "breaches fitted / shipped / random_search_30s |", "|---|---|---|---|---|---|"]
+    fr, sr, dr = (held[k][1] for k in ("fitted", "shipped", "random_search_30s"))
     for dens in sw.DEFAULT_DENSITIES:
         pick = [[r for r in rows if r["density"] == dens] for rows in (fr, sr, dr)]
         perf = [np.array([r["performance"] for r in p]) for p in pick]
@@ -170,7 +170,7 @@ def metric_part(out: Path, args) -> list[str]:
                  + " / ".join(str(sum(r["floor_breaches"] for r in rows)) for rows in (fr, sr, dr))
                  + " |")
     exits = [sum(r["geofence_exits"] for r in rows) for rows in (fr, sr, dr)]
-    lines += ["", "Geofence exits held out (fitted / shipped / defaults): "
+    lines += ["", "Geofence exits held out (fitted / shipped / random_search_30s): "
               f"{exits[0]} / {exits[1]} / {exits[2]}.", ""]
     return lines
 

@@ -1,24 +1,93 @@
-"""Shared CLI plumbing: Zenoh options, logging, operator queries."""
+"""Shared CLI plumbing: the user-facing error, the parser that shows defaults and examples,
+the version, logging, Zenoh options, operator queries.
+
+Only the standard library and ``asfm.schemas`` are imported here at load time, so that
+``asfm --help`` and every command group can rely on this module whatever optional package is
+missing; Zenoh is imported by the functions that open sessions."""
 
 from __future__ import annotations
 
+import argparse
 import logging
 import re
 import sys
 import time
 
-from asfm.drivers.zenoh_io import ZenohConfigError, default_endpoint, make_config, open_session
-from asfm.schemas import ControlReply, ControlRequest, DaemonStatus, SchemaError, decode, encode
+from asfm.schemas import ControlReply, ControlRequest, DaemonStatus, SchemaError, decode, defaults, encode
 
-from .main import CliError
+
+class CliError(Exception):
+    """A user-facing error: printed as one line, exit status 2. ``detail`` (the library's own
+    words) is shown only with ``--debug``."""
+
+    def __init__(self, message: str, detail: str | None = None) -> None:
+        super().__init__(message)
+        self.detail = detail
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every option's help ends with its default (unless it has none, is a flag, or says it
+    already); a description or epilog with line breaks (the examples) is kept as written,
+    one without is wrapped."""
+
+    def _fill_text(self, text, width, indent):
+        if "\n" in text:
+            return "".join(indent + line for line in text.splitlines(keepends=True))
+        return super()._fill_text(text, width, indent)
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        d = action.default
+        if (
+            "%(default)" in h
+            or "default" in h.lower()
+            or d is None
+            or d is False
+            or d is argparse.SUPPRESS
+            or (not action.option_strings and action.nargs not in (argparse.OPTIONAL, argparse.ZERO_OR_MORE))
+        ):
+            return h
+        if isinstance(d, list | tuple):
+            return h + " (default: " + " ".join(str(x) for x in d) + ")"
+        return h + " (default: %(default)s)"
+
+
+class Parser(argparse.ArgumentParser):
+    """ArgumentParser whose help shows defaults and examples; sub-parsers inherit it."""
+
+    def __init__(self, *args, **kw) -> None:
+        kw.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kw)
+
+
+def version() -> str:
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as _v
+
+    try:
+        return _v("asfm")
+    except PackageNotFoundError:  # running from a source tree that was never installed
+        return "unknown (not installed)"
+
+
+def default_endpoint() -> str:
+    """``ASFM_ZENOH_ENDPOINT``, else the loopback default (what ``asfm.drivers.zenoh_io`` uses)."""
+    from asfm.drivers.zenoh_io import default_endpoint as _default
+
+    return _default()
 
 
 def add_zenoh_args(p) -> None:
     p.add_argument("--zenoh-endpoint", default=None, metavar="EP",
-                   help=f"daemon's Zenoh endpoint (default ASFM_ZENOH_ENDPOINT or {default_endpoint()})")
+                   help=f"daemon's Zenoh endpoint (default ASFM_ZENOH_ENDPOINT or {defaults.ZENOH_ENDPOINT})")
     p.add_argument("--zenoh-config", default=None, metavar="FILE", help="full Zenoh JSON5 config file")
-    p.add_argument("--site", default="lab", help="site key chunk (default lab)")
-    p.add_argument("--drone", default="drone1", help="drone key chunk (default drone1)")
+    add_key_args(p)
+
+
+def add_key_args(p, drone_help: str = "drone key chunk") -> None:
+    """``--site`` and ``--drone``, defaulting to ``asfm.schemas.defaults``."""
+    p.add_argument("--site", default=defaults.SITE, help="site key chunk")
+    p.add_argument("--drone", default=defaults.DRONE, help=drone_help)
 
 
 def setup_logging(level: str = "INFO") -> None:
@@ -42,6 +111,8 @@ def connect(args, *, wait_s: float = 0.0, what: str = "asfm tool", role: str = "
 
     ``role="client"`` for viewers and recorders: routed by that peer, they see everyone's traffic.
     """
+    from asfm.drivers.zenoh_io import ZenohConfigError, make_config, open_session
+
     deadline = time.monotonic() + wait_s
     ep = args.zenoh_endpoint or default_endpoint()
     while True:
@@ -92,7 +163,7 @@ def operator_name(args) -> str:
     login name. An unsecured site takes the name on trust."""
     import getpass
 
-    from asfm.drivers.zenoh_io import config_identity
+    from asfm.drivers.zenoh_io import ZenohConfigError, config_identity, make_config
 
     cfg = getattr(args, "zenoh_config", None)
     if cfg:

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from asfm.schemas import Keys, to_builtins
+from asfm.schemas import Keys, defaults, to_builtins
 
-from .common import add_zenoh_args, connect, operator_name, query_status, send_control
-from .main import CliError
+from .common import CliError, add_zenoh_args, connect, operator_name, query_status, send_control
 
 VERBS = ("status", "takeoff", "follow", "hold", "land", "resume")
 
@@ -15,7 +14,7 @@ def register(sub) -> None:
         "ctl", help="query or command a running daemon",
         description="Send one operator command to a running daemon and print its reply. The daemon "
         "answers what will really happen: ok, or refused with the reason (exit status 1).",
-        epilog="""verbs:
+        epilog=f"""verbs:
   status    print the daemon's state, links, PM QoS request and counters (JSON)
   takeoff   arm, climb to control.takeoff_height_m, then follow the human
   follow    follow the human again (after hold)
@@ -30,7 +29,7 @@ succeeded within S seconds.
 examples:
   asfm ctl status
   asfm ctl takeoff --wait 30
-  asfm ctl land --zenoh-endpoint tcp/127.0.0.1:7450
+  asfm ctl land --zenoh-endpoint {defaults.ZENOH_ENDPOINT}
 """)
     p.add_argument("command", metavar="VERB", choices=list(VERBS),
                    help="one of " + ", ".join(VERBS) + " (see below)")

@@ -8,10 +8,11 @@ Every message crosses real Zenoh and real MAVLink. The report is computed from t
 telemetry as any subscriber sees it.
 
 Isolation: by default the demo's daemon listens on a free loopback TCP port and a free UDP
-port, so a daemon already running on the machine (the service on ``tcp/127.0.0.1:7450``,
-MAVLink 14540) is never touched. The demo gives its daemon a random nonce (``ASFM_INSTANCE``)
-and checks that every status reply carries it before it starts the world and before each
-command it sends, so no frame, vehicle or command of the demo reaches another daemon.
+port, so a daemon already running on the machine (the service, on the default Zenoh endpoint
+and MAVLink port of ``asfm.schemas.defaults``) is never touched. The demo gives its daemon a
+random nonce (``ASFM_INSTANCE``) and checks that every status reply carries it before it
+starts the world and before each command it sends, so no frame, vehicle or command of the demo
+reaches another daemon.
 
 Output: one line per phase from the first second, a live summary, and a verdict line
 (``PASS  took off, followed 54 s, ...`` or ``FAIL  ...``); the JSON report only with --report.
@@ -33,16 +34,14 @@ import threading
 import time
 from pathlib import Path
 
-from asfm.schemas import Keys, SchemaError, Telemetry, Transition, decode
+from asfm.schemas import Keys, SchemaError, Telemetry, Transition, decode, defaults
 
-from .common import connect, query_status, send_control
-from .main import CliError
+from .common import CliError, connect, query_status, send_control, user_words
 
 DROP_COUNTERS = ("dropped_old", "dropped_nonfinite", "decode_errors")
 SETTLE_S = 5.0  # companion error is scored after this long in FOLLOW
 MIN_DURATION_S = 15.0  # take-off, a few seconds of following, landing
 LAND_BEFORE_END_S = 8.0  # the land request goes out this long before --duration ends
-FLOOR_M = 0.5  # the controller's separation floor (daemon/model/guards), for the verdict's wording
 START_TIMEOUT_S = 45.0  # generous: a busy 2-core machine takes seconds to import and bind
 CONFIRM_TIMEOUT_S = 5.0  # the demo's daemon must answer a status query within this before a command
 READY_TIMEOUT_S = 60.0
@@ -115,7 +114,7 @@ def register(sub) -> None:
     p.add_argument("--secure", action="store_true",
                    help="a hardened site: generate one (asfm site init) in the log folder and run every "
                    "process with its role's config (mutual TLS, user/password, access control)")
-    p.set_defaults(func=_demo, zenoh_config=None, site="lab", drone="drone1")
+    p.set_defaults(func=_demo, zenoh_config=None, site=defaults.SITE, drone=defaults.DRONE)
 
 
 # ============================================================================ what it starts
@@ -249,6 +248,9 @@ def build_report(rec: _Recorder, started: float, ended: float) -> dict:
 def verdict(report: dict) -> str:
     """One line read at a glance: PASS when the drone took off, followed and landed, and the
     demo's daemon exited cleanly; FAIL otherwise, with what was missing first."""
+    from asfm.daemon.model.params import GuardParams
+
+    floor_m = GuardParams.separation_floor_m  # the controller's separation floor, for the wording
     clean_exit = report.get("daemon_exit", 0) in (0, -signal.SIGTERM)
     ok = bool(report["took_off"] and report["landed"] and clean_exit)
     parts = ["took off" if report["took_off"] else "did NOT take off"]
@@ -258,7 +260,7 @@ def verdict(report: dict) -> str:
         parts.append(f"median error {report['median_companion_error_m']:.2f} m")
     sep = report["min_separation_m"]
     if sep is not None:
-        inside = f" (inside the {FLOOR_M:g} m floor)" if sep < FLOOR_M else ""
+        inside = f" (inside the {floor_m:g} m floor)" if sep < floor_m else ""
         parts.append(f"closest person {sep:.2f} m{inside}")
     parts.append("landed" if report["landed"] else "did NOT land")
     if not clean_exit:
@@ -276,7 +278,6 @@ VERDICT_RE = re.compile(
 
 
 # ============================================================================ processes
-_RUST_PATH = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
 
 
 def _cause(log_path: Path) -> str:
@@ -291,7 +292,7 @@ def _cause(log_path: Path) -> str:
     pick = next((ln for ln in reversed(lines) if ln.startswith("asfm: error:")), None)
     if pick is None:
         pick = next((ln for ln in reversed(lines) if "Error" in ln or "ERROR" in ln), lines[-1])
-    return _RUST_PATH.sub("", pick.removeprefix("asfm: error: "))
+    return user_words(pick.removeprefix("asfm: error: "))
 
 
 class _Children:

@@ -57,6 +57,17 @@ def _check_imports() -> list[tuple[str, str, str]]:
     return out
 
 
+def _check_groups() -> list[tuple[str, str, str]]:
+    """Every command group of ``asfm --help`` loads (a group that does not is a placeholder)."""
+    from .main import build_parser
+
+    unavailable = build_parser().unavailable
+    if not unavailable:
+        return [("ok", "command groups", "every asfm command loads")]
+    return [("FAIL", f"asfm {cmd}", f"{exc}; pip install . (or the package named)")
+            for cmd, exc in unavailable.items()]
+
+
 def _check_weights() -> tuple[str, str, str]:
     try:
         from asfm.daemon.model.predictor import load_predictor
@@ -94,9 +105,9 @@ def _check_zenoh() -> tuple[str, str, str]:
             return "ok", "loopback Zenoh session", f"query and reply over {ep}"
         return "FAIL", "loopback Zenoh session", "no reply over loopback within 5 s: is 127.0.0.1 firewalled?"
     except Exception as exc:
-        from .demo_cmd import _RUST_PATH
+        from .common import user_words
 
-        return "FAIL", "loopback Zenoh session", _RUST_PATH.sub("", str(exc))
+        return "FAIL", "loopback Zenoh session", user_words(exc)
 
 
 def _check_ports() -> list[tuple[str, str, str]]:
@@ -146,7 +157,7 @@ def _check_pm_qos() -> tuple[str, str, str]:
 
 
 def _doctor(args) -> int:
-    from .main import version
+    from .common import version
 
     print(f"asfm {version()} doctor")
     rows: list[tuple[str, str, str]] = []
@@ -157,6 +168,8 @@ def _doctor(args) -> int:
         print(f"  {status:<4}  {what}: {note}", flush=True)
 
     for r in _check_imports():
+        show(r)
+    for r in _check_groups():
         show(r)
     show(_check_weights())
     show(_check_zenoh())

@@ -19,7 +19,7 @@ from typing import Any
 
 from asfm.drivers.mcap_io import McapReadError, ReadResult, key_filter, read_messages
 
-from .main import CliError
+from .common import CliError
 
 _AXES = {2: "xy", 3: "xyz", 4: "xyzw"}
 

@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from .main import CliError
+from .common import CliError
 
 DEFAULT_OUT = "fit-results"
 SOCIAL_HEAD = ["set", "k [1/s]", "A [m/s²]", "B [m]", "d [m]", "λ"]
@@ -255,7 +255,7 @@ def run_metric(args, method: str | None = None, out_dir: str | Path | None = Non
     except ScenarioError as exc:
         raise CliError(str(exc)) from None
     dens = _densities(args.densities) if isinstance(args.densities, str) else tuple(args.densities)
-    base, apf = sw.asfm_params(**sw.TUNED_ASFM), ApfParams(**sw.TUNED_APF)
+    base, apf = ControllerParams(), ApfParams(**sw.TUNED_APF)
     if args.params:
         base, apf2 = F.load_params(args.params, base=base, apf=apf)
         apf = apf2 or apf

@@ -15,10 +15,9 @@ import time
 from pathlib import Path
 
 from asfm.drivers.mcap_io import message_type_for_key
-from asfm.schemas import MocapFrame, SchemaError, Telemetry, decode
+from asfm.schemas import MocapFrame, SchemaError, Telemetry, decode, defaults
 
-from .common import add_zenoh_args, connect
-from .main import CliError
+from .common import CliError, add_zenoh_args, connect
 from .record_cmd import Collector
 
 
@@ -26,8 +25,8 @@ def register(sub) -> None:
     p = sub.add_parser("foxglove", help="serve the live 3D scene of forces and plot channels to Foxglove")
     p.epilog = "examples:\n" + "".join(f"  {x}\n" for x in (
         'asfm foxglove',
-        'asfm foxglove --port 8765 --zenoh-endpoint tcp/127.0.0.1:7450',
-        'asfm foxglove --write-layout deploy/foxglove-layout.json --drone drone1',
+        f'asfm foxglove --port 8765 --zenoh-endpoint {defaults.ZENOH_ENDPOINT}',
+        f'asfm foxglove --write-layout deploy/foxglove-layout.json --drone {defaults.DRONE}',
     ))
     p.add_argument("--host", default="127.0.0.1", help="address the WebSocket server binds")
     p.add_argument("--port", type=int, default=8765, help="WebSocket port (0 = any free port)")
@@ -71,7 +70,7 @@ def _foxglove(args) -> int:
     bad = 0
     with connect(args, wait_s=args.wait_s, what="asfm foxglove", role="client") as session:
         subs = [session.declare_subscriber(keys.mocap, col.on_sample),
-                session.declare_subscriber(f"asfm/{keys.site}/*/telemetry", col.on_sample)]
+                session.declare_subscriber(keys.all_drones_telemetry, col.on_sample)]
         try:
             view.serve(args.host, args.port)
         except Exception as exc:

@@ -1,6 +1,12 @@
-"""The one ``asfm`` command. Each command group lives in its own module with a
-``register(subparsers)`` function; modules are imported only when listed here so that
-``asfm --help`` stays fast and a broken optional group cannot break the others."""
+"""The one ``asfm`` command. Each command group lives in its own module (listed in ``GROUPS``)
+with a ``register(subparsers)`` function; the modules import their heavy dependencies inside
+the commands, so ``asfm --help`` stays fast.
+
+A broken optional group cannot break the others: a group whose module cannot be imported (a
+package it needs is missing or broken) is registered as a placeholder that ``asfm --help``
+lists as unavailable, with the reason, while every other command works; running it, or
+running a command whose optional package is imported only when it runs (foxglove-sdk,
+motioncapture, dask), prints one line naming the missing module and exits with status 2."""
 
 from __future__ import annotations
 
@@ -9,7 +15,9 @@ import importlib
 import sys
 import traceback
 
-# (module under asfm.cli, what it registers)
+from .common import CliError, HelpFormatter, Parser, version  # noqa: F401  (asfm.cli.main's public names)
+
+# Modules under asfm.cli; each registers the command named by the module without "_cmd".
 GROUPS = [
     "schemas_cmd",  # asfm schemas export DIR
     "forces_cmd",  # asfm forces (print the forces of an example scene)
@@ -32,60 +40,6 @@ GROUPS = [
 ]
 
 
-class CliError(Exception):
-    """A user-facing error: printed as one line, exit status 2. ``detail`` (the library's own
-    words) is shown only with ``--debug``."""
-
-    def __init__(self, message: str, detail: str | None = None) -> None:
-        super().__init__(message)
-        self.detail = detail
-
-
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Every option's help ends with its default (unless it has none, is a flag, or says it
-    already); a description or epilog with line breaks (the examples) is kept as written,
-    one without is wrapped."""
-
-    def _fill_text(self, text, width, indent):
-        if "\n" in text:
-            return "".join(indent + line for line in text.splitlines(keepends=True))
-        return super()._fill_text(text, width, indent)
-
-    def _get_help_string(self, action):
-        h = action.help or ""
-        d = action.default
-        if (
-            "%(default)" in h
-            or "default" in h.lower()
-            or d is None
-            or d is False
-            or d is argparse.SUPPRESS
-            or (not action.option_strings and action.nargs not in (argparse.OPTIONAL, argparse.ZERO_OR_MORE))
-        ):
-            return h
-        if isinstance(d, list | tuple):
-            return h + " (default: " + " ".join(str(x) for x in d) + ")"
-        return h + " (default: %(default)s)"
-
-
-class Parser(argparse.ArgumentParser):
-    """ArgumentParser whose help shows defaults and examples; sub-parsers inherit it."""
-
-    def __init__(self, *args, **kw) -> None:
-        kw.setdefault("formatter_class", HelpFormatter)
-        super().__init__(*args, **kw)
-
-
-def version() -> str:
-    from importlib.metadata import PackageNotFoundError
-    from importlib.metadata import version as _v
-
-    try:
-        return _v("asfm")
-    except PackageNotFoundError:  # running from a source tree that was never installed
-        return "unknown (not installed)"
-
-
 EXAMPLES = """examples:
   asfm demo                      closed-loop simulated demo (about 90 s)
   asfm doctor                    check this installation
@@ -104,9 +58,34 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true",
                         help="on an error, show the library's message and the traceback too")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    parser.unavailable = {}  # command → the ImportError that made it a placeholder
     for name in GROUPS:
-        importlib.import_module(f"asfm.cli.{name}").register(sub)
+        try:
+            module = importlib.import_module(f"asfm.cli.{name}")
+        except ImportError as exc:
+            command = name.removesuffix("_cmd")
+            parser.unavailable[command] = exc
+            _placeholder(sub, command, exc)
+            continue
+        module.register(sub)
     return parser
+
+
+def _missing(command: str, exc: ImportError) -> str:
+    """One line: the command, the module that does not import, and where to look next."""
+    what = f"module {exc.name.split('.')[0]!r} does not import" if exc.name else "an import fails"
+    return f"asfm {command} is unavailable: {what} ({exc}); asfm doctor checks the installation"
+
+
+def _placeholder(sub, command: str, exc: ImportError) -> None:
+    """``asfm COMMAND`` for a group that could not be imported: any arguments, one line."""
+
+    def run(args) -> int:
+        raise CliError(_missing(command, exc), detail=repr(exc)) from exc
+
+    p = sub.add_parser(command, help=f"unavailable: {exc}", description=_missing(command, exc),
+                       epilog="examples:\n  asfm doctor    check the installation\n")
+    p.set_defaults(func=run, any_arguments=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -117,7 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     if debug:
         argv = [a for a in argv[:cut] if a != "--debug"] + argv[cut:]
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra and not getattr(args, "any_arguments", False):  # what parse_args would say
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     args.debug = debug
     try:
         rc = args.func(args)
@@ -130,6 +111,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except ImportError as exc:  # an optional package the command imports when it runs
+        if debug:
+            traceback.print_exc()
+        print(f"asfm: error: {_missing(args.command, exc)}", file=sys.stderr)
+        return 2
     except Exception as exc:  # a bug or an unforeseen failure: one line, the traceback on request
         if debug:
             traceback.print_exc()

@@ -12,7 +12,7 @@ import signal
 import threading
 import time
 
-from .main import CliError
+from .common import CliError
 
 
 def _common(p) -> None:

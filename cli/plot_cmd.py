@@ -27,7 +27,7 @@ from asfm.drivers.viz_style import (
 )
 from asfm.schemas import MocapFrame, Telemetry, Transition
 
-from .main import CliError
+from .common import CliError
 
 FIGURES = ("topview.png", "distances.png", "forces.png")
 
@@ -211,10 +211,6 @@ def _save(fig, path: Path, plt) -> Path:
 
 
 def _plot(args) -> int:
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        raise CliError("asfm plot needs matplotlib: pip install matplotlib") from None
     if args.width_px < 200 or args.height_px < 200:
         raise CliError("--width-px and --height-px must be ≥ 200")
     try:

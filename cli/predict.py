@@ -81,7 +81,7 @@ class _Steps:
 
 
 def _eval(args) -> int:
-    from asfm.cli.main import CliError
+    from asfm.cli.common import CliError
     from asfm.sim import prediction as pr
 
     data = Path(args.data)
@@ -140,7 +140,7 @@ def _eval(args) -> int:
 
 
 def _train(args) -> int:
-    from asfm.cli.main import CliError
+    from asfm.cli.common import CliError
     from asfm.daemon.model.predictor import save_predictor
     from asfm.sim import prediction as pr
 

@@ -20,8 +20,7 @@ import msgspec
 from asfm.drivers.mcap_io import McapRecorder, key_filter, message_type_for_key
 from asfm.schemas import SchemaError, decode
 
-from .common import add_zenoh_args, connect
-from .main import CliError
+from .common import CliError, add_zenoh_args, connect
 
 
 def register(sub) -> None:
@@ -117,14 +116,12 @@ def _record(args) -> int:
     from asfm.schemas import Keys
 
     keys = Keys(args.site, args.drone)
-    site = keys.site
     if args.keys:
         try:
             key_filter(args.keys)  # a bad expression is one line here, before connecting
         except ValueError as exc:
             raise CliError(str(exc)) from None
-    exprs = [args.keys] if args.keys else [
-        keys.mocap, keys.sim_truth, *(f"asfm/{site}/*/{leaf}" for leaf in ("telemetry", "vehicle", "events"))]
+    exprs = [args.keys] if args.keys else [keys.mocap, keys.sim_truth, *keys.streams(every_drone=True)]
     if args.flush_s <= 0:
         raise CliError(f"--flush-s must be > 0, got {args.flush_s}")
     stop = threading.Event()

@@ -19,8 +19,7 @@ import msgspec
 from asfm.drivers.mcap_io import McapReadError, key_filter, read_messages
 from asfm.schemas import encode
 
-from .common import add_zenoh_args, connect
-from .main import CliError
+from .common import CliError, add_zenoh_args, connect
 
 
 def register(sub) -> None:

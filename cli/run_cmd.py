@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from .main import CliError
+from asfm.schemas import defaults
+
+from .common import CliError
 
 
 def register(sub) -> None:
@@ -10,10 +12,11 @@ def register(sub) -> None:
         "run", help="run the control daemon",
         description="The control daemon: subscribes to mocap over Zenoh, flies the vehicle over MAVLink, "
         "publishes telemetry, answers `asfm ctl`. Runs until SIGTERM/Ctrl-C. Without --config it uses "
-        "the built-in defaults (loopback Zenoh on tcp/127.0.0.1:7450, MAVLink udpin:127.0.0.1:14540).",
-        epilog="""examples:
+        f"the built-in defaults (loopback Zenoh on {defaults.ZENOH_ENDPOINT}, "
+        f"MAVLink {defaults.MAVLINK_URL}).",
+        epilog=f"""examples:
   asfm run --config /etc/asfm/asfm.toml        what deploy/asfm.service starts
-  asfm run --mavlink-url udpin:0.0.0.0:14540   a SITL or a radio bridge on UDP
+  asfm run --mavlink-url udpin:0.0.0.0:{defaults.MAVLINK_PORT}   a SITL or a radio bridge on UDP
   asfm run --mavlink-url /dev/ttyUSB0,921600   a serial telemetry radio
 """)
     p.add_argument("--config", default=None, metavar="FILE",

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .main import CliError
+from .common import CliError
 
 
 def scenario_from_arg(value: str):

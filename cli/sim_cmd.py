@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from .main import CliError
+from asfm.schemas import defaults
+
+from .common import CliError, add_key_args
 
 
 def register(sub) -> None:
@@ -19,7 +21,7 @@ def register(sub) -> None:
     w.add_argument("--scenario", default="promenade", metavar="NAME|FILE",
                    help="shipped scenario (promenade, plaza, crowd, empty) or a TOML file")
     w.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4", help="simulated autopilot")
-    w.add_argument("--mavlink-url", default="udpout:127.0.0.1:14540", help="where the daemon listens")
+    w.add_argument("--mavlink-url", default=defaults.SIM_MAVLINK_URL, help="where the daemon listens")
     w.add_argument("--vehicle", default="sim", metavar="sim|none|URL",
                    help="sim: the simulated vehicle on --mavlink-url; URL: a real vehicle (SITL) whose own "
                         "pose is read over MAVLink (e.g. tcp:127.0.0.1:5762) and published as the drone; "
@@ -36,10 +38,10 @@ def register(sub) -> None:
     w.add_argument("--wait-for-follow", action="store_true",
                    help="people wait until the daemon's telemetry reports FOLLOW (what the demo uses)")
     w.add_argument("--zenoh-endpoint", default=None, metavar="EP",
-                   help="the daemon's Zenoh endpoint (default: ASFM_ZENOH_ENDPOINT or tcp/127.0.0.1:7450)")
+                   help="the daemon's Zenoh endpoint "
+                   f"(default: ASFM_ZENOH_ENDPOINT or {defaults.ZENOH_ENDPOINT})")
     w.add_argument("--zenoh-config", default=None, metavar="FILE", help="full Zenoh JSON5 config file")
-    w.add_argument("--site", default="lab", help="site key chunk")
-    w.add_argument("--drone", default="drone1", help="drone key chunk and the drone's mocap body name")
+    add_key_args(w, drone_help="drone key chunk and the drone's mocap body name")
     w.add_argument("--mocap", choices=["zenoh", "natnet"], default="zenoh",
                    help="zenoh: publish MocapFrames; natnet: act as OptiTrack Motive (NatNet unicast, "
                         "Y-up) for asfm mocap natnet")
@@ -51,6 +53,28 @@ def register(sub) -> None:
     w.add_argument("--log-level", default="INFO", type=str.upper,
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="log level")
     w.set_defaults(func=_world)
+    c = s.add_parser("scenario", help="check a scenario file, or print every scenario key (--reference)",
+                     epilog="examples:\n  asfm sim scenario my_scene.toml\n  asfm sim scenario --reference\n")
+    c.add_argument("scenario", nargs="?", metavar="NAME|FILE", help="shipped scenario or TOML file to check")
+    c.add_argument("--reference", action="store_true",
+                   help="print the scenario keys (type, unit, default, range) as Markdown")
+    c.set_defaults(func=_scenario)
+
+
+def _scenario(args) -> int:
+    from asfm.sim.scenario import reference_markdown
+
+    from .scenario_arg import scenario_from_arg
+
+    if args.reference:
+        print(reference_markdown(), end="")
+        return 0
+    if args.scenario is None:
+        raise CliError("asfm sim scenario: name a scenario to check, or pass --reference")
+    s = scenario_from_arg(args.scenario)
+    print(f"{s.name}: ok (area {s.area_m2:g} m², pedestrians {s.pedestrians}, cylinders {len(s.cylinders)}, "
+          f"boxes {len(s.boxes)}, {s.duration_s:g} s)")
+    return 0
 
 
 def _world(args) -> int:

@@ -3,14 +3,17 @@ config); ``asfm site router``: a Zenoh router for members on other machines."""
 
 from __future__ import annotations
 
-from .main import CliError
+from asfm.schemas import defaults
+
+from .common import CliError, add_key_args
 
 # deploy/zenoh/secure/ is exactly `asfm site init deploy/zenoh/secure --template` with these
 # (tests/test_security.py checks it): a ground station on the LAN and a router for other machines.
 CLOSE_TIMEOUT_S = 5.0  # asfm site router: longest wait for its Zenoh session to close on SIGTERM
 SHIPPED_TEMPLATE_ARGS = (
     "--install-dir", "/etc/asfm/site",
-    "--daemon-endpoint", "tls/groundstation.local:7450", "--daemon-listen", "tls/0.0.0.0:7450",
+    "--daemon-endpoint", f"tls/groundstation.local:{defaults.ZENOH_PORT}",
+    "--daemon-listen", f"tls/0.0.0.0:{defaults.ZENOH_PORT}",
     "--router-endpoint", "tls/router.local:7451", "--router-listen", "tls/0.0.0.0:7451",
 )
 
@@ -35,12 +38,12 @@ then:  asfm run --zenoh-config DIR/daemon.json5
        asfm watch --zenoh-config DIR/wall.json5           (viewer)
 """)
     i.add_argument("dir", metavar="DIR", help="folder to create the site in (refused if it holds one)")
-    i.add_argument("--site", default="lab", help="site key chunk (default lab)")
-    i.add_argument("--drone", default="drone1", help="drone key chunk (default drone1)")
-    i.add_argument("--daemon-endpoint", default="tls/127.0.0.1:7450", metavar="EP",
-                   help="where sessions reach the daemon (default tls/127.0.0.1:7450)")
+    add_key_args(i)
+    i.add_argument("--daemon-endpoint", default=f"tls/127.0.0.1:{defaults.ZENOH_PORT}", metavar="EP",
+                   help="where sessions reach the daemon")
     i.add_argument("--daemon-listen", default="", metavar="EP",
-                   help="what the daemon listens on, if not --daemon-endpoint (e.g. tls/0.0.0.0:7450)")
+                   help="what the daemon listens on, if not --daemon-endpoint "
+                   f"(e.g. tls/0.0.0.0:{defaults.ZENOH_PORT})")
     i.add_argument("--host", action="append", default=[], metavar="NAME",
                    help="a name or address the daemon is reached by, for its certificate (repeatable; "
                    "localhost and 127.0.0.1 are always included)")

@@ -67,9 +67,15 @@ def register(sub) -> None:
                    help="comma-separated subset of asfm_pred,asfm,apf (default: all three)")
     p.add_argument("--scenario", default="sweep", help="scenario name or TOML file")
     p.add_argument("--batch-size", type=int, default=128, help="experiments per batch")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="fly this daemon config's [model] (and its model_file) instead of the daemon's "
+                   "defaults")
+    p.add_argument("--weights", default=None, metavar="NAME",
+                   help="fly a named weight set (asfm.daemon.model.params.WEIGHT_SETS; default: the "
+                   "daemon's, 'shipped')")
     p.add_argument("--params", default=None, metavar="FILE",
                    help="parameter file (what `asfm fit` writes: [model], [apf]) applied on top of the "
-                   "sweep's shipped weights")
+                   "daemon's parameters (or --config's, --weights')")
     p.add_argument(
         "--tune",
         action="store_true",
@@ -83,7 +89,7 @@ def register(sub) -> None:
 
 
 def _floats(text: str, what: str) -> tuple[float, ...]:
-    from asfm.cli.main import CliError
+    from asfm.cli.common import CliError
 
     try:
         vals = tuple(float(x) for x in text.split(",") if x.strip())
@@ -95,7 +101,7 @@ def _floats(text: str, what: str) -> tuple[float, ...]:
 
 
 def _run(args) -> int:
-    from asfm.cli.main import CliError
+    from asfm.cli.common import CliError
     from asfm.sim import sweep as sw
     from asfm.sim.scenario import ScenarioError, load_scenario
 
@@ -122,12 +128,13 @@ def _run(args) -> int:
     except ScenarioError as exc:
         raise CliError(str(exc)) from exc
     kw = {"scenario": scenario, "duration_s": args.duration, "dt_s": args.dt, "batch_size": args.batch_size}
+    kw["controller"] = _controller(args)
     if args.params:
         from asfm.sim.apf import ApfParams
         from asfm.sim.fit import FitError, load_params
 
         try:
-            kw["controller"], kw["apf"] = load_params(args.params, base=sw.asfm_params(**sw.TUNED_ASFM),
+            kw["controller"], kw["apf"] = load_params(args.params, base=kw["controller"],
                                                       apf=ApfParams(**sw.TUNED_APF))
         except FitError as exc:
             raise CliError(str(exc)) from None
@@ -195,8 +202,8 @@ def _tune(args, sw, scenario, kw) -> int:
     on tuning seeds), the same procedure and budget for each."""
     import argparse
 
+    from .common import CliError
     from .fit_cmd import run_metric
-    from .main import CliError
 
     wanted = [m for m in ("asfm_pred", "apf") if m in kw.get("methods", ("asfm_pred", "apf"))]
     if not wanted:
@@ -214,3 +221,23 @@ def _tune(args, sw, scenario, kw) -> int:
         except FitError as exc:
             raise CliError(str(exc)) from None
     return 0
+
+
+def _controller(args):
+    """The ASFM parameters the sweep flies: the daemon's defaults, a daemon config's [model]
+    (``--config``), then a named weight set on top (``--weights``)."""
+    from asfm.cli.common import CliError
+    from asfm.daemon.config import ConfigError, load_config
+    from asfm.daemon.model.params import WEIGHT_SETS, ControllerParams, with_weights
+
+    ctrl = ControllerParams()
+    if args.config:
+        try:
+            ctrl = load_config(args.config).model
+        except ConfigError as exc:
+            raise CliError(f"--config: {exc}") from None
+    if args.weights:
+        if args.weights not in WEIGHT_SETS:
+            raise CliError(f"--weights: unknown set {args.weights!r} (one of {', '.join(WEIGHT_SETS)})")
+        ctrl = with_weights(ctrl, WEIGHT_SETS[args.weights])
+    return ctrl

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 from asfm.drivers.mcap_io import message_type_for_key
 from asfm.drivers.viz_style import FORCE_STYLE, hex_colour
-from asfm.schemas import Keys, SchemaError, Telemetry, Transition, VehicleState, decode
+from asfm.schemas import Keys, SchemaError, Telemetry, Transition, VehicleState, decode, defaults
 
 from .common import add_zenoh_args, connect
 
@@ -36,8 +36,8 @@ def register(sub) -> None:
     p = sub.add_parser("watch", help="live view of a running daemon's telemetry (or of every daemon: --all)")
     p.epilog = "examples:\n" + "".join(f"  {x}\n" for x in (
         'asfm watch',
-        'asfm watch --all --site lab',
-        'asfm watch --once --zenoh-endpoint tcp/127.0.0.1:7450',
+        f'asfm watch --all --site {defaults.SITE}',
+        f'asfm watch --once --zenoh-endpoint {defaults.ZENOH_ENDPOINT}',
     ))
     add_zenoh_args(p)
     p.add_argument("--all", action="store_true", help="every daemon of the site, not only --drone")
@@ -98,11 +98,12 @@ class WatchModel:
     """
 
     def __init__(self, *, stale_s: float = 1.0, max_speed_h_mps: float = 2.5, max_speed_v_mps: float = 1.0,
-                 site: str = "lab", expected: list[str] | None = None) -> None:
+                 site: str = defaults.SITE, expected: list[str] | None = None) -> None:
         self.stale_s = stale_s
         self.max_h = max_speed_h_mps
         self.max_v = max_speed_v_mps
         self.site = site
+        self.telemetry_key = Keys(site=site).all_drones_telemetry
         self.started_s = time.monotonic()
         self.drones: dict[str, DroneView] = {d: DroneView(d) for d in (expected or [])}
         self.bad = 0
@@ -226,7 +227,7 @@ class WatchModel:
             names = sorted(self.drones)
             bad = self.bad
         if not names:
-            return [f"NO TELEMETRY for {now_s - self.started_s:.0f} s on asfm/{self.site}/*/telemetry"]
+            return [f"NO TELEMETRY for {now_s - self.started_s:.0f} s on {self.telemetry_key}"]
         for name in names:
             rows = self.rows(name, now_s)
             with self._lock:
@@ -260,7 +261,7 @@ class WatchModel:
             names = sorted(self.drones)
         if not names:
             waited = now_s - self.started_s
-            return Panel(Text(f"NO TELEMETRY for {waited:.0f} s on asfm/{self.site}/*/telemetry",
+            return Panel(Text(f"NO TELEMETRY for {waited:.0f} s on {self.telemetry_key}",
                               style="bold red"), title="asfm watch")
         panels = []
         for name in names:
@@ -286,8 +287,7 @@ def _watch(args) -> int:
     model = WatchModel(stale_s=args.stale_s, max_speed_h_mps=sh.max_speed_h_mps,
                        max_speed_v_mps=sh.max_speed_v_mps, site=keys.site,
                        expected=None if args.all else [keys.drone])
-    drone = "*" if args.all else keys.drone
-    exprs = [f"asfm/{keys.site}/{drone}/{leaf}" for leaf in ("telemetry", "vehicle", "events")]
+    exprs = keys.streams(every_drone=args.all)
     tty = sys.stdout.isatty() and not args.once
 
     def on_sample(s) -> None:

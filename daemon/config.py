@@ -16,7 +16,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .model.params import PRESETS, AnticipationParams, ControllerParams, SocialParams
+from asfm.schemas import defaults
+
+from .model.params import PRESETS, WEIGHT_SETS, AnticipationParams, ControllerParams, SocialParams
 from .model.response import RESPONSES, VehicleResponse
 
 
@@ -39,7 +41,7 @@ class ZenohSection:
 
 @dataclass(frozen=True)
 class MavlinkSection:
-    url: str = "udpin:127.0.0.1:14540"
+    url: str = defaults.MAVLINK_URL
     heartbeat_timeout_s: float = 3.0
     command_timeout_s: float = 1.0
     command_retries: int = 3
@@ -55,12 +57,18 @@ class MavlinkSection:
     # EKF fed only vision poses has an origin (ArduPilot needs one); off by default.
     set_ekf_origin: bool = False
     ekf_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # SYS_STATUS, ATTITUDE, LOCAL_POSITION_NED, … asked of the autopilot at this rate on every
+    # (re)connection [Hz], 0.5–500 (ArduPilot sends them only when asked).
+    stream_rate_hz: float = 20.0
+    # PX4 takes OFFBOARD after > 1 s of setpoints at > 2 Hz (the driver's rule); the driver streams
+    # this much longer before asking [s], 0–5: what the link may delay its first setpoint by.
+    offboard_stream_margin_s: float = 0.3
 
 
 @dataclass(frozen=True)
 class BodiesSection:
     human: str = "human"
-    drone: str = "drone1"
+    drone: str = defaults.DRONE
 
 
 @dataclass(frozen=True)
@@ -71,6 +79,11 @@ class ControlSection:
     frame_grace_s: float = 0.010
     takeoff_height_m: float = 1.8
     takeoff_timeout_s: float = 20.0
+    # Take-off is done once the drone is this fraction of takeoff_height_m up, within (0, 1].
+    takeoff_reached_fraction: float = 0.9
+    # Landed state unknown (no EXTENDED_SYS_STATE): an armed drone higher than this is in the air
+    # [m], > 0 and below takeoff_height_m.
+    in_air_height_m: float = 0.3
     land_timeout_s: float = 30.0
     telemetry: bool = True
     # ≥ 0: hold a PM QoS request for at most this CPU wake-up latency [µs] while running
@@ -146,8 +159,8 @@ class RecordSection:
 
 @dataclass(frozen=True)
 class DaemonConfig:
-    site: str = "lab"
-    drone: str = "drone1"
+    site: str = defaults.SITE
+    drone: str = defaults.DRONE
     zenoh: ZenohSection = field(default_factory=ZenohSection)
     mavlink: MavlinkSection = field(default_factory=MavlinkSection)
     bodies: BodiesSection = field(default_factory=BodiesSection)
@@ -176,6 +189,8 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
             return RESPONSES[value]
         if not isinstance(value, dict):
             raise ConfigError(f"{key}: expected a table, got {type(value).__name__}")
+        if tp is ControllerParams and "weights" in value:
+            value = _expand_weights(value, key)
         return build(tp, value, key)
     if tp is bool:
         if not isinstance(value, bool):
@@ -205,6 +220,22 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
     if origin in (types.UnionType, typing.Union):
         raise ConfigError(f"{key}: unsupported config type {tp}")  # none today; fail loudly
     raise ConfigError(f"{key}: unsupported config type {tp}")
+
+
+def _expand_weights(table: dict[str, Any], key: str) -> dict[str, Any]:
+    """A [model] table's ``weights = "NAME"`` (a set of WEIGHT_SETS) as the six keys it names;
+    a weight also set on its own in the table wins (as a key after a preset)."""
+    table = dict(table)
+    name = table.pop("weights")
+    if not isinstance(name, str) or name not in WEIGHT_SETS:
+        raise ConfigError(f"{key}.weights: unknown weight set {name!r} (one of {', '.join(WEIGHT_SETS)})")
+    w = WEIGHT_SETS[name]
+    for k in ("alpha", "beta", "gamma", "delta"):
+        table.setdefault(k, getattr(w, k))
+    height = table.get("height", {})
+    if isinstance(height, dict):  # anything else is the builder's error to name
+        table["height"] = {"k_h": w.k_h, "c_h": w.c_h, **height}
+    return table
 
 
 def build(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
@@ -284,6 +315,12 @@ def _check_ranges(obj: Any, prefix: str) -> None:
         if obj.cpu_latency_us < -1:
             v = obj.cpu_latency_us
             raise ConfigError(f"{prefix}.cpu_latency_us: must be ≥ 0, or -1 for no request, got {v}")
+        if not 0.0 < obj.takeoff_reached_fraction <= 1.0:
+            raise ConfigError(f"{prefix}.takeoff_reached_fraction: must be within (0, 1], "
+                              f"got {obj.takeoff_reached_fraction:g}")
+        if not 0.0 < obj.in_air_height_m < obj.takeoff_height_m:
+            raise ConfigError(f"{prefix}.in_air_height_m: must be > 0 and below takeoff_height_m "
+                              f"({obj.takeoff_height_m:g} m), got {obj.in_air_height_m:g}")
         if not obj.frame_grace_s < 1.0 / obj.rate_hz:
             raise ConfigError(f"{prefix}.frame_grace_s: must be below one control period "
                               f"(1/rate_hz = {1000.0 / obj.rate_hz:.1f} ms), got {obj.frame_grace_s:g} s")
@@ -299,6 +336,12 @@ def _check_ranges(obj: Any, prefix: str) -> None:
         if obj.drone_pose not in DRONE_POSES:
             raise ConfigError(f"{prefix}.drone_pose: must be one of {', '.join(DRONE_POSES)}, "
                               f"got {obj.drone_pose!r}")
+        if not 0.5 <= obj.stream_rate_hz <= 500.0:
+            raise ConfigError(f"{prefix}.stream_rate_hz: must be within 0.5–500 Hz, "
+                              f"got {obj.stream_rate_hz:g}")
+        if not obj.offboard_stream_margin_s <= 5.0:
+            raise ConfigError(f"{prefix}.offboard_stream_margin_s: must be within 0–5 s, "
+                              f"got {obj.offboard_stream_margin_s:g}")
         if not -math.pi <= obj.local_yaw_rad <= math.pi:
             raise ConfigError(f"{prefix}.local_yaw_rad: must be within −π…π, got {obj.local_yaw_rad:g}")
         lat, lon, _ = obj.ekf_origin
@@ -432,6 +475,8 @@ def model_from_table(table: dict[str, Any], base: ControllerParams | None = None
     defaults), through the config's own builder: a bad key or value is named."""
     if not isinstance(table, dict):
         raise ConfigError(f"{prefix}: expected a table, got {type(table).__name__}")
+    if "weights" in table:
+        table = _expand_weights(table, prefix)
     if base is None:
         return build(ControllerParams, table, prefix)
     return build(ControllerParams, _merge(_as_table(base), table), prefix)

@@ -29,6 +29,7 @@ from collections import deque
 import msgspec
 import numpy as np
 
+from asfm.drivers.mavlink.events import EventKind, VehicleEvent
 from asfm.drivers.zenoh_io import BatchHandoff, make_config, open_session
 from asfm.schemas import (
     Body,
@@ -43,6 +44,7 @@ from asfm.schemas import (
     Setpoint,
     Telemetry,
     Transition,
+    VehicleState,
     decode,
     encode,
 )
@@ -85,9 +87,11 @@ class Daemon:
             vehicle = Vehicle(m.url, heartbeat_timeout_s=m.heartbeat_timeout_s,
                               command_timeout_s=m.command_timeout_s, command_retries=m.command_retries,
                               vision_rate_hz=(m.vision_rate_hz or None) if not from_vehicle else None,
-                              stream_rate_hz=20.0, pose_rate_hz=m.pose_rate_hz if from_vehicle else None,
+                              stream_rate_hz=m.stream_rate_hz,
+                              pose_rate_hz=m.pose_rate_hz if from_vehicle else None,
                               local_frame=LocalFrame(m.local_origin_enu, m.local_yaw_rad),
-                              ekf_origin=m.ekf_origin if m.set_ekf_origin else None)
+                              ekf_origin=m.ekf_origin if m.set_ekf_origin else None,
+                              offboard_stream_margin_s=m.offboard_stream_margin_s)
         self.vehicle = vehicle
         self._zenoh_config = zenoh_config
         self.tracker = Tracker(
@@ -120,7 +124,7 @@ class Daemon:
         self._tick_times: deque[float] = deque(maxlen=64)
         self._sent_times: deque[float] = deque(maxlen=256)
         self._stream_in_takeoff = False
-        self._streaming_since: float | None = None
+        self._vehicle_seq = 0
         self._tasks: set[asyncio.Task] = set()
         self._guided_task: asyncio.Task | None = None
         self._stop = asyncio.Event()
@@ -252,24 +256,25 @@ class Daemon:
                  orientation=pose.orientation or (0.0, 0.0, 0.0, 1.0))])
         self.tracker.ingest(frame, time.monotonic())
 
-    def _on_vehicle_event(self, ev) -> None:
+    def _on_vehicle_event(self, ev: VehicleEvent) -> None:
         now = time.monotonic()
-        kind = getattr(ev, "kind", str(ev))
-        if kind == "link_lost":
-            log.warning("vehicle link lost")
-            self.supervisor.link_lost(now)
-        elif kind == "rebooted":
-            # It comes back disarmed on the ground with its streams forgotten (the driver asks again).
-            log.warning("vehicle rebooted (boot time %s → %s ms)", getattr(ev, "previous_boot_ms", "?"),
-                        getattr(ev, "boot_ms", "?"))
-            self.supervisor.link_lost(now, "vehicle rebooted")
-        elif kind == "mode_changed" and getattr(ev, "pilot_takeover", False):
-            log.warning("vehicle left guided mode: %s", getattr(ev, "mode", "?"))
-            self.supervisor.pilot_takeover(getattr(ev, "mode", "?"), now)
-        elif kind == "statustext":
-            log.info("vehicle: %s", getattr(ev, "text", ""))
-        elif kind in ("connected", "link_restored"):
-            log.info("vehicle %s", kind.replace("_", " "))
+        match ev.kind:
+            case EventKind.LINK_LOST:
+                log.warning("vehicle link lost")
+                self.supervisor.link_lost(now)
+            case EventKind.REBOOTED:
+                # It comes back disarmed on the ground with its streams forgotten (the driver asks again).
+                log.warning("vehicle rebooted (boot time %s → %s ms)", ev.previous_boot_ms, ev.boot_ms)
+                self.supervisor.link_lost(now, "vehicle rebooted")
+            case EventKind.MODE_CHANGED if ev.pilot_takeover:
+                log.warning("vehicle left guided mode: %s", ev.mode)
+                self.supervisor.pilot_takeover(ev.mode, now)
+            case EventKind.STATUSTEXT:
+                log.info("vehicle: %s", ev.text)
+            case EventKind.CONNECTED | EventKind.LINK_RESTORED:
+                log.info("vehicle %s", ev.kind.value.replace("_", " "))
+            case EventKind.MODE_CHANGED | EventKind.ARMED_CHANGED:
+                pass  # the tick reads mode and armed from the state
 
     # ================================================================ ticks
     def _arm(self) -> None:
@@ -312,17 +317,18 @@ class Daemon:
             log.error("control tick failed (%d so far): %r", n, exc)
         try:
             self.supervisor.tick_failed(f"{type(exc).__name__}: {exc}", time.monotonic())
-            if self.supervisor.streaming and self.vehicle.flags().armed:
+            if self.supervisor.streaming and self.vehicle.state().armed:
                 self.vehicle.send_velocity((0.0, 0.0, 0.0), yaw_rate_radps=0.0)
         except Exception:
             log.exception("answering a failed tick failed too")
 
-    def _facts(self, now: float, vs=None) -> Facts:
-        vs = vs or self.vehicle.flags()
+    def _facts(self, now: float, vs: VehicleState | None = None) -> Facts:
+        vs = vs or self.vehicle.state()
         tr, bodies, sc = self.tracker, self.cfg.bodies, self.cfg.supervisor
         drone = tr.position_of(bodies.drone)
         in_air = vs.landed_state in ("in_air", "takeoff", "landing") or (
-            vs.landed_state == "unknown" and vs.armed and drone is not None and drone[2] > 0.3
+            vs.landed_state == "unknown" and vs.armed and drone is not None
+            and drone[2] > self.cfg.control.in_air_height_m
         )
         human_age, drone_age = tr.age_s(bodies.human, now), tr.age_s(bodies.drone, now)
         drone_cause = human_cause = ""
@@ -361,7 +367,7 @@ class Daemon:
         now = time.monotonic()
         self.counters["ticks"] += 1
         self._tick_times.append(now)
-        vs = self.vehicle.flags()
+        vs = self.vehicle.state()
         facts = self._facts(now, vs)
         sup = self.supervisor
         state = sup.update(facts)
@@ -373,8 +379,6 @@ class Daemon:
         stream = (sup.streaming and facts.vehicle_connected and vs.armed
                   and (state != "TAKEOFF" or self._stream_in_takeoff))
         if stream:
-            if self._streaming_since is None:
-                self._streaming_since = now
             if state == "FOLLOW" and scene is not None:
                 if self._ctrl is None:
                     self._ctrl = ControllerState.initial(scene, self.cfg.model)
@@ -413,24 +417,24 @@ class Daemon:
             else:
                 self.counters["setpoints"] += 1
                 self._sent_times.append(now)
-            self._maybe_enter_guided(state, vs, now)
+            self._maybe_enter_guided(state, vs)
         else:
             sent_s = None
-            self._streaming_since = None
             self._ctrl = None
         # after the setpoint is out: none of this is on its latency path
         self.notifier.watchdog(now)
         if self.cfg.control.telemetry:
             self._publish_telemetry(now, sent_s, scene, out, setpoint, guards, held_nearest)
 
-    def _maybe_enter_guided(self, state: str, vs, now: float) -> None:
+    def _maybe_enter_guided(self, state: str, vs: VehicleState) -> None:
         """Re-enter OFFBOARD/GUIDED when following or holding in the air without it (after an
-        operator follow/resume), once setpoints have streamed long enough for PX4's rule."""
+        operator follow/resume), once the driver says its precondition holds (PX4: its own
+        setpoint stream is long enough)."""
         if state not in ("FOLLOW", "HOLD") or vs.guided or not vs.armed:
             return
         if self._guided_task is not None and not self._guided_task.done():
             return
-        if self._streaming_since is None or now - self._streaming_since < 1.2:
+        if not self.vehicle.can_start_guided:
             return
         self._guided_task = self._spawn(self._enter_guided())
 
@@ -534,9 +538,9 @@ class Daemon:
                 await v.arm()
                 await v.takeoff(h)
                 await self._wait_height(h)
-                # PX4 enters OFFBOARD only once setpoints already stream (> 2 Hz for > 1 s).
+                # PX4 enters OFFBOARD only once setpoints stream: the ticks stream from now on, and
+                # the driver asks for OFFBOARD once its own count of them satisfies PX4's rule.
                 self._stream_in_takeoff = True
-                await asyncio.sleep(1.2)
                 await v.start_guided()
             sup.takeoff_done(time.monotonic())
         except asyncio.CancelledError:
@@ -546,13 +550,17 @@ class Daemon:
             sup.takeoff_failed(str(exc), time.monotonic(), self._facts(time.monotonic()).in_air)
 
     async def _wait_height(self, h: float) -> None:
-        deadline = time.monotonic() + self.cfg.control.takeoff_timeout_s
+        """Until the drone is ``control.takeoff_reached_fraction`` of ``h`` up (TimeoutError after
+        ``control.takeoff_timeout_s``)."""
+        c = self.cfg.control
+        reached_m = c.takeoff_reached_fraction * h
+        deadline = time.monotonic() + c.takeoff_timeout_s
         while time.monotonic() < deadline:
             d = self.tracker.drone
-            if d is not None and d.pos[2] >= 0.9 * h:
+            if d is not None and d.pos[2] >= reached_m:
                 return
             await asyncio.sleep(0.05)
-        raise TimeoutError(f"did not reach {0.9 * h:.2f} m within {self.cfg.control.takeoff_timeout_s:g} s")
+        raise TimeoutError(f"did not reach {reached_m:.2f} m within {c.takeoff_timeout_s:g} s")
 
     async def _land_sequence(self) -> None:
         sup = self.supervisor
@@ -580,8 +588,9 @@ class Daemon:
     async def _vehicle_state_loop(self) -> None:
         while True:
             await asyncio.sleep(0.1)
-            vs = self.vehicle.state()
-            vs = msgspec.structs.replace(vs, stamp_s=time.monotonic())
+            self._vehicle_seq += 1
+            vs = msgspec.structs.replace(self.vehicle.state(), seq=self._vehicle_seq,
+                                         stamp_s=time.monotonic())
             self._pub_veh.put(encode(vs))
             if self.sinks is not None:
                 self.sinks.vehicle(vs)

@@ -30,12 +30,14 @@ v ← v + (1 − e^(−Δt/τ)) (Δp/Δt − v), τ = ``velocity_tau_s`` (mocap 
 120–240 Hz gives finite differences with tenths of m/s of noise; τ = 80 ms cuts that by ~5×
 for 80 ms of lag).
 
-Human history: floor positions stored every ``history_dt_s / 8`` and linearly resampled at the
-predictor's step ending at the latest pose (padded with the oldest position while the
-track is young, i.e. a standing start).
+Human history: floor positions stored every ``history_dt_s / 8`` and resampled at the
+predictor's step ending at the latest pose by :func:`asfm.daemon.model.scene.resample_history`
+(linear between samples, padded with the oldest position while the track is young, i.e. a
+standing start) — the resampler the simulated world uses too.
 
 Obstacle geometry follows the obstacle: cylinders and boxes are placed at the body's latest
-position every tick (a moved obstacle is where the mocap last saw it).
+position every tick (a moved obstacle is where the mocap last saw it), and the Scene is
+assembled by :mod:`asfm.daemon.model.scene` (shared with the simulated world).
 """
 
 from __future__ import annotations
@@ -50,6 +52,10 @@ import numpy as np
 from asfm.schemas import Box, Cylinder, MocapFrame
 
 from .controller import Scene
+from .model.scene import BOX as _BOX
+from .model.scene import CYLINDER as _CYLINDER
+from .model.scene import NO_SHAPE as _NO_SHAPE
+from .model.scene import obstacles_from_bodies, resample_history, scene_fields
 
 log = logging.getLogger("asfm.daemon.tracker")
 
@@ -118,17 +124,17 @@ class _Source:
 
 
 _KIND_CODE = {"human": 0, "pedestrian": 1, "drone": 2, "obstacle": 3}
-_NO_SHAPE, _CYLINDER, _BOX = 0, 1, 2
 _ch = itertools.chain.from_iterable
 
 
-def _shape_params(shape: Cylinder | Box | None) -> tuple[int, tuple[float, float, float]]:
-    """(kind, parameters) of an obstacle's geometry: cylinder (radius, height, 0), box size."""
+def _shape_params(shape: Cylinder | Box | None) -> tuple[int, tuple[float, float, float, float]]:
+    """(kind, parameters) of an obstacle's geometry: cylinder (radius, height, 0, 0), box (size x,
+    y, z, bottom height)."""
     if isinstance(shape, Cylinder):
-        return _CYLINDER, (shape.radius_m, shape.height_m, 0.0)
+        return _CYLINDER, (shape.radius_m, shape.height_m, 0.0, 0.0)
     if isinstance(shape, Box):
-        return _BOX, tuple(shape.size_m)
-    return _NO_SHAPE, (0.0, 0.0, 0.0)
+        return _BOX, (*shape.size_m, shape.bottom_m)
+    return _NO_SHAPE, (0.0, 0.0, 0.0, 0.0)
 
 
 @dataclass
@@ -179,7 +185,6 @@ class Tracker:
         # one spare row after the end for the current pose (see human_history).
         self._hbuf = np.zeros((16 * (self.history_len + 2) + 1, 3))
         self._h0 = self._hn = 0
-        self._hoffs = self.history_dt_s * np.arange(self.history_len - 1, -1, -1)
         self._slot: dict[str, int] = {}
         self._names: list[str] = []
         self._kinds: list[str] = []
@@ -206,7 +211,7 @@ class Tracker:
         self._glitch = grow(getattr(self, "_glitch", None), 0.0)
         self._code = grow(getattr(self, "_code", None), -1.0)
         self._shape_kind = grow(getattr(self, "_shape_kind", None), float(_NO_SHAPE))
-        self._shape_par = grow(getattr(self, "_shape_par", None), 0.0, (3,))
+        self._shape_par = grow(getattr(self, "_shape_par", None), 0.0, (4,))
 
     def _slot_of(self, name: str, kind: str) -> int:
         i = self._slot.get(name)
@@ -491,12 +496,7 @@ class Tracker:
             self._hbuf[h0 + n] = (self._stamp[i], self._pos[i, 0], self._pos[i, 1])
             n += 1
         h = self._hbuf[h0:h0 + n]
-        ts = h[-1, 0] - self._hoffs
-        out = np.empty((self.history_len, 2))
-        # np.interp holds the end values outside the samples: a standing start while young.
-        out[:, 0] = np.interp(ts, h[:, 0], h[:, 1])
-        out[:, 1] = np.interp(ts, h[:, 0], h[:, 2])
-        return out
+        return resample_history(h[:, 0], h[:, 1:], self.history_dt_s, self.history_len)
 
     def scene(self, now_s: float) -> Scene | None:
         """The controller's Scene (no batch dims), or None until human and drone are seen."""
@@ -509,25 +509,12 @@ class Tracker:
         code = self._code[:n]
         is_person = live & (code <= 1)
         obstacle = live & (code == 3)
-        kind = self._shape_kind[:n]
-        cyl, box = obstacle & (kind == _CYLINDER), obstacle & (kind == _BOX)
-        pos, par = self._pos[:n], self._shape_par[:n]
-        cylinders = np.empty((int(cyl.sum()), 4))
-        cylinders[:, :2] = pos[cyl, :2]
-        cylinders[:, 2:] = par[cyl, :2]
-        # boxes stand on the floor, centred on their position: [min xyz, max xyz]
-        bp, bs = pos[box], par[box]
-        boxes = np.zeros((len(bp), 6))
-        boxes[:, :2] = bp[:, :2] - bs[:, :2] / 2
-        boxes[:, 3:5] = bp[:, :2] + bs[:, :2] / 2
-        boxes[:, 5] = bs[:, 2]
-        people = pos[is_person]
-        return Scene(
+        pos = self._pos[:n]
+        cylinders, boxes = obstacles_from_bodies(pos, self._shape_kind[:n], self._shape_par[:n], obstacle)
+        return Scene(**scene_fields(
             drone_pos=self._pos[d].copy(), drone_vel=self._vel[d].copy(),
             human_pos=self._pos[h].copy(), human_vel=self._vel[h].copy(),
             human_history=self.human_history(),
-            people_pos=people, people_mask=np.ones(len(people), dtype=bool),
-            cylinders=cylinders, cylinders_mask=np.ones(len(cylinders), dtype=bool),
-            boxes=boxes, boxes_mask=np.ones(len(boxes), dtype=bool),
-            people_vel=self._vel[:n][is_person],
-        )
+            people_pos=pos[is_person], people_vel=self._vel[:n][is_person],
+            cylinders=cylinders, boxes=boxes,
+        ))

@@ -38,7 +38,7 @@ import foxglove.messages as fm
 import msgspec
 from foxglove.channels import SceneUpdateChannel
 
-from asfm.schemas import MocapFrame, Telemetry
+from asfm.schemas import MocapFrame, Telemetry, defaults
 
 from . import viz_style as vs
 
@@ -171,7 +171,8 @@ class SceneBuilder:
                 s = b.shape
                 if s is not None and hasattr(s, "size_m"):
                     sx, sy, sz = s.size_m
-                    prim = {"cubes": [fm.CubePrimitive(pose=_pose((x, y, sz / 2)), size=_v((sx, sy, sz)),
+                    zc = s.bottom_m + sz / 2
+                    prim = {"cubes": [fm.CubePrimitive(pose=_pose((x, y, zc)), size=_v((sx, sy, sz)),
                                                        color=_c(vs.OBSTACLE_RGBA))]}
                 else:
                     r = getattr(s, "radius_m", 0.3)
@@ -302,7 +303,7 @@ class FoxgloveView:
             self.server = None
 
 
-def build_layout(drone: str = "drone1"):
+def build_layout(drone: str = defaults.DRONE):
     """The Foxglove layout of ``deploy/foxglove-layout.json`` (``foxglove.layouts``): the 3D
     scene on the left; on the right the distance, force, setpoint and latency/rate plots and
     the state timeline of ``drone``'s plain channels."""
@@ -348,7 +349,7 @@ def build_layout(drone: str = "drone1"):
         fl.SplitItem(proportion=3, content=scene), fl.SplitItem(proportion=2, content=plots)]))
 
 
-def layout_json(drone: str = "drone1") -> str:
+def layout_json(drone: str = defaults.DRONE) -> str:
     """:func:`build_layout` as the indented JSON that ships in ``deploy/``."""
     import json as _json
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import zenoh
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7450"
+from asfm.schemas import defaults
 
 
 class ZenohConfigError(ValueError):
@@ -26,7 +26,8 @@ class ZenohConfigError(ValueError):
 
 
 def default_endpoint() -> str:
-    return os.environ.get("ASFM_ZENOH_ENDPOINT", DEFAULT_ENDPOINT)
+    """``ASFM_ZENOH_ENDPOINT``, else the loopback default (``asfm.schemas.defaults``)."""
+    return os.environ.get("ASFM_ZENOH_ENDPOINT", defaults.ZENOH_ENDPOINT)
 
 
 def make_config(

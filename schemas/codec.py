@@ -6,7 +6,6 @@ whose message names the message type and the offending field path (msgspec's ``a
 
 from __future__ import annotations
 
-import math
 from functools import cache
 from typing import Any, TypeVar
 
@@ -52,10 +51,3 @@ def decode(cls: type[T], data: bytes | bytearray | memoryview) -> T:
 def to_builtins(msg: msgspec.Struct) -> Any:
     """Plain dict/list form (for JSON reports and printing)."""
     return msgspec.to_builtins(msg)
-
-
-def finite(values: Any) -> bool:
-    """True when every number in a nested tuple/list is finite."""
-    if isinstance(values, (int, float)):
-        return math.isfinite(values)
-    return all(finite(v) for v in values)

@@ -24,6 +24,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from . import defaults
+
 _CHUNK = re.compile(r"^[A-Za-z0-9_-]+\Z")  # \Z: "$" would let a trailing newline through
 
 ROOT = "asfm"
@@ -39,8 +41,8 @@ def _check(name: str, value: str) -> str:
 class Keys:
     """Every key of one site and one drone."""
 
-    site: str = "lab"
-    drone: str = "drone1"
+    site: str = defaults.SITE
+    drone: str = defaults.DRONE
 
     def __post_init__(self) -> None:
         _check("site", self.site)
@@ -107,4 +109,11 @@ class Keys:
 
     @property
     def all_drones_telemetry(self) -> str:
+        """Every drone's telemetry on this site (``*`` in the drone chunk)."""
         return f"{ROOT}/{self.site}/*/telemetry"
+
+    def streams(self, every_drone: bool = False) -> list[str]:
+        """The drone's pub/sub keys (telemetry, vehicle, events); with ``every_drone`` those of
+        every drone of this site (``*`` in the drone chunk)."""
+        drone = "*" if every_drone else self.drone
+        return [f"{ROOT}/{self.site}/{drone}/{leaf}" for leaf in ("telemetry", "vehicle", "events")]

@@ -52,12 +52,15 @@ class Cylinder(Struct, frozen=True, forbid_unknown_fields=True, tag="cylinder"):
     height_m: Annotated[float, Meta(gt=0)] = 3.0
 
 
-class Box(Struct, frozen=True, forbid_unknown_fields=True, tag="box"):
-    """Axis-aligned box centred on the body's x, y, standing on the floor (z from 0 to size z)."""
+class Box(Struct, frozen=True, forbid_unknown_fields=True, tag="box", omit_defaults=True):
+    """Axis-aligned box centred on the body's x, y, from z = ``bottom_m`` to ``bottom_m`` + size z
+    (0: standing on the floor; > 0: overhead, e.g. a shelf or a beam people walk under).
+    :mod:`asfm.schemas.shapes` converts it to and from the model's [min xyz, max xyz] row."""
 
     size_m: tuple[
         Annotated[float, Meta(gt=0)], Annotated[float, Meta(gt=0)], Annotated[float, Meta(gt=0)]
     ]
+    bottom_m: Annotated[float, Meta(ge=0)] = 0.0
 
 
 class Body(Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):

@@ -39,6 +39,7 @@ from asfm.daemon.model import forces as fm
 from asfm.daemon.model.params import (
     DRONE_PERSON,
     PER_PER_ZANLUNGO,
+    ControllerParams,
     ObstacleParams,
     SocialParams,
 )
@@ -57,7 +58,7 @@ class CrowdParams:
     person: SocialParams = PER_PER_ZANLUNGO
     drone: SocialParams = DRONE_PERSON
     obstacle: ObstacleParams = field(default_factory=lambda: ObstacleParams(A=10.0, B=0.2, d=0.35))
-    person_height_m: float = 1.8
+    person_height_m: float = ControllerParams.person_height_m  # the model's h_p [m]
     max_speed_mps: float = 2.0
     r_slow_m: float = 0.5
     still_speed_mps: float = 0.05

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import msgspec
 
-from asfm.schemas import Body, MocapFrame, encode
+from asfm.schemas import Body, MocapFrame, defaults, encode
 
 ONCE = frozenset({"seq_reset", "seq_jump"})
 KINDS = frozenset({
@@ -89,7 +89,7 @@ class FaultInjector:
 
     faults: list[Fault]
     human_name: str = "human"
-    drone_name: str = "drone1"
+    drone_name: str = defaults.DRONE
     seq_offset: int = 0  # added to the feed's sequence (a reset makes it negative)
     _done_once: set[int] = field(default_factory=set)
     _held: list[bytes] = field(default_factory=list)

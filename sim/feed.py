@@ -3,7 +3,9 @@
 
 The world (crowd, accompanied human, obstacles) steps at the feed rate; the drone's true
 pose comes from :class:`SimVehicle`, which the daemon flies over real MAVLink. Published
-positions get Gaussian noise (``noise_m`` per axis), the way a mocap system's would. With
+positions get Gaussian noise (``noise_m`` per axis), the way a mocap system's would. A
+person's marker is at the top of the vertical segment the model sees, z = the world's
+``person_height_m`` (default ``ControllerParams.person_height_m``). With
 ``start_height_m`` > 0 the people stand still until the drone is that high (the accompanied
 person waits for the drone to take off).
 """
@@ -18,7 +20,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from asfm.schemas import Body, Box, Cylinder, Keys, MocapFrame, SchemaError, Telemetry, decode, encode
+from asfm.schemas import Body, Keys, MocapFrame, SchemaError, Telemetry, decode, encode, shapes
+from asfm.schemas.defaults import DRONE
 
 from .faults import Fault, FaultInjector
 from .scenario import Scenario
@@ -28,16 +31,10 @@ log = logging.getLogger("asfm.sim.feed")
 
 
 def obstacle_bodies(scenario: Scenario) -> list[Body]:
-    """Obstacles as mocap bodies with their shapes (positions at their footprint centre)."""
-    out = []
-    for i, c in enumerate(scenario.cylinders):
-        out.append(Body(name=f"obstacle{i}", kind="obstacle", position=(c.x, c.y, 0.0),
-                        shape=Cylinder(radius_m=c.radius, height_m=c.height)))
-    for i, b in enumerate(scenario.boxes):
-        cx, cy = (b.min[0] + b.max[0]) / 2, (b.min[1] + b.max[1]) / 2
-        size = (b.max[0] - b.min[0], b.max[1] - b.min[1], b.max[2])
-        out.append(Body(name=f"box{i}", kind="obstacle", position=(cx, cy, 0.0), shape=Box(size_m=size)))
-    return out
+    """Obstacles as mocap bodies with their shapes (:func:`asfm.schemas.shapes.body_of`: positions
+    at their footprint centre, a box's bottom height in ``Box.bottom_m``)."""
+    return ([shapes.body_of(f"obstacle{i}", "cylinder", c.row) for i, c in enumerate(scenario.cylinders)]
+            + [shapes.body_of(f"box{i}", "box", b.row) for i, b in enumerate(scenario.boxes)])
 
 
 class _SinkPublisher:
@@ -66,7 +63,7 @@ class MocapFeed:
 
     def __init__(self, scenario: Scenario, session, keys: Keys, vehicle, *, rate_hz: float = 120.0,
                  noise_m: float = 0.002, seed: int | None = None, human_name: str = "human",
-                 drone_name: str = "drone1", start_height_m: float = 0.0,
+                 drone_name: str = DRONE, start_height_m: float = 0.0,
                  wait_for_follow: bool = False, faults: list[Fault] | None = None,
                  sink: Callable[[MocapFrame], None] | None = None) -> None:
         if not rate_hz > 0:
@@ -104,11 +101,12 @@ class MocapFeed:
         truth = self.vehicle.true_state()
         hp = w.human_pos[0] + self.rng.normal(0.0, n, 3)
         hv = w.human_vel[0]
-        bodies = [Body(name=self.human_name, kind="human", position=(float(hp[0]), float(hp[1]), 1.7),
+        z = float(w.crowd_params.person_height_m)  # a person's marker: the top of their segment [m]
+        bodies = [Body(name=self.human_name, kind="human", position=(float(hp[0]), float(hp[1]), z),
                        orientation=_yaw_quat(math.atan2(hv[1], hv[0])))]
         ped = w.ped_pos[0][w.ped_mask[0]]
         ped = ped + self.rng.normal(0.0, n, ped.shape)
-        bodies += [Body(name=f"ped{i}", kind="pedestrian", position=(float(p[0]), float(p[1]), 1.7))
+        bodies += [Body(name=f"ped{i}", kind="pedestrian", position=(float(p[0]), float(p[1]), z))
                    for i, p in enumerate(ped)]
         # A real vehicle's drone (asfm.sim.external_vehicle) may be unseen yet, or not ours to publish.
         if truth is not None and getattr(self.vehicle, "publish_as_mocap", True):

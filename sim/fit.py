@@ -66,6 +66,7 @@ import numpy as np
 
 from asfm.daemon.model import forces as fm
 from asfm.daemon.model.params import PRESETS, ControllerParams, HeightParams, SocialParams
+from asfm.schemas import defaults
 
 # -- the parameter space ----------------------------------------------------------------------
 
@@ -90,7 +91,7 @@ PARAMS: dict[str, ParamInfo] = {
     "B": ParamInfo("m", 0.05, 2.0, "interaction range"),
     "d": ParamInfo("m", 0.0, 1.0, "contact distance"),
     "lam": ParamInfo("-", 0.0, 1.0, "anisotropy λ (1 = isotropic)"),
-    # the weights: the sweep's former tuning box (sim/sweep.py ASFM_SPACE)
+    # the weights
     "alpha": ParamInfo("-", 0.1, 1.0, "weight of the predicted companion point"),
     "beta": ParamInfo("-", 0.3, 1.5, "weight of the current companion point"),
     "gamma": ParamInfo("-", 0.3, 12.0, "weight of the people force"),
@@ -771,7 +772,7 @@ class MetricObjective:
             raise FitError("the metric fit flies 'asfm_pred' or 'apf'")
         self.method = method
         self.free = parse_free(free, METRIC_FREE + ("A", "d") if method == "asfm_pred" else APF_FREE)
-        self.base = base or sw.asfm_params(**sw.TUNED_ASFM)
+        self.base = base or ControllerParams()
         self.apf = apf or (ApfParams(**sw.TUNED_APF) if method == "apf" else None)
         many = scenario if isinstance(scenario, list | tuple) else [scenario]
         if not many:
@@ -934,7 +935,8 @@ def simulate_recordings(out_dir: str | Path, params: ControllerParams, *, scenar
                         density: float = 0.21, experiments: int = 2, duration_s: float = 60.0,
                         dt_s: float = 0.02, vehicle_tau_s: float = 0.2, vehicle_delay_s: float = 0.0,
                         vehicle=None, noise_m: float = 0.002, anticipation: bool = False,
-                        daemon_shaping: bool = False, seed: int = 0, site: str = "lab", drone: str = "drone1",
+                        daemon_shaping: bool = False, seed: int = 0, site: str = defaults.SITE,
+                        drone: str = defaults.DRONE,
                         predictor=None) -> list[Path]:
     """Fly ``experiments`` drones with ``params`` in the batched world (the daemon's controller
     step; the world's vehicle a first-order lag of time constant ``vehicle_tau_s`` after a dead

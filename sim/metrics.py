@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from asfm.daemon.model.guards import nearest_person
+from asfm.daemon.model.params import ControllerParams, GuardParams
 
 _GOLDEN = math.pi * (3.0 - math.sqrt(5.0))
 
@@ -58,8 +59,8 @@ class MetricParams:
     social_radius_m: float = 3.0
     settle_s: float = 5.0
     samples: int = 64
-    person_height_m: float = 1.8
-    separation_floor_m: float = 0.5
+    person_height_m: float = ControllerParams.person_height_m
+    separation_floor_m: float = GuardParams.separation_floor_m
     breach_hysteresis_m: float = 0.1
 
 

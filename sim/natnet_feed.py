@@ -22,7 +22,7 @@ import time
 
 from asfm.drivers.mocap import natnet_protocol as nn
 from asfm.drivers.mocap.axes import enu_to_yup
-from asfm.schemas import Box, Cylinder, MocapFrame
+from asfm.schemas import Box, Cylinder, MocapFrame, defaults
 
 from .feed import obstacle_bodies
 from .scenario import Scenario
@@ -213,7 +213,7 @@ class NatNetFeedSink:
         self.server.send(self.server.frame_packet(frame.seq, bodies, frame.stamp_s))
 
 
-def body_map_toml(scenario: Scenario, human: str = "human", drone: str = "drone1") -> str:
+def body_map_toml(scenario: Scenario, human: str = "human", drone: str = defaults.DRONE) -> str:
     """The body map of the simulated world's bodies (names as :class:`MocapFeed` gives them)."""
     lines = ["# body map of the simulated world (written by asfm)", "",
              f'[bodies."{human}"]', 'kind = "human"', "",
@@ -226,6 +226,7 @@ def body_map_toml(scenario: Scenario, human: str = "human", drone: str = "drone1
                          f'height_m = {b.shape.height_m!r} }}')
         elif isinstance(b.shape, Box):
             sx, sy, sz = b.shape.size_m
-            lines.append(f'shape = {{ type = "box", size_m = [{sx!r}, {sy!r}, {sz!r}] }}')
+            bottom = f", bottom_m = {b.shape.bottom_m!r}" if b.shape.bottom_m else ""
+            lines.append(f'shape = {{ type = "box", size_m = [{sx!r}, {sy!r}, {sz!r}]{bottom} }}')
         lines.append("")
     return "\n".join(lines)

@@ -36,7 +36,7 @@ SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 SPLITS = ("train", "val", "test")
 DT_S = 0.4  # the annotation step of every ETH/UCY file (nominal; biwi_eth is really ≈ 0.67 s)
 
-# the two protocols of issue 5: (observed positions, predicted steps)
+# the two evaluation protocols: (observed positions, predicted steps), each step DT_S
 STANDARD = {"name": "standard", "obs_len": 8, "pred_len": 12}  # 3.2 s observed, 4.8 s forecast
 THESIS = {"name": "thesis", "obs_len": 6, "pred_len": 10}  # 5 differences observed, 10 steps
 

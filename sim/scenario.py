@@ -41,71 +41,188 @@ crowd size, the seed and the drone's start. ENU metres, seconds. Example (every 
     start = [-6.0, -2.8, 0.0]   # on the floor beside the human's start
 
 Shipped scenarios (``sim/scenarios/*.toml``) load by name: ``load_scenario("plaza")``.
-Unknown keys, wrong types and impossible values raise :class:`ScenarioError` naming the key.
+The file is decoded into the typed tables below (msgspec Structs whose fields carry their unit,
+default and range; :mod:`asfm.schemas.tunables`); unknown keys, wrong types and impossible values
+raise :class:`ScenarioError`, one line starting with the dotted key::
+
+    human.speed_mps: must be > 0 and ≤ 3 m/s, got 5.0 (in plaza.toml)
+
+Every key, generated from these tables: ``docs/scenario-reference.md``
+(``asfm sim scenario --reference`` prints it). Obstacle tables are the model's rows
+(:mod:`asfm.schemas.shapes`): ``[[obstacles.cylinders]]`` x, y, radius, height,
+``[[obstacles.boxes]]`` min, max corners.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import importlib.resources
 import math
 import tomllib
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
+import msgspec
 import numpy as np
+from msgspec import Meta, field
+
+from asfm.schemas import shapes, tunables
 
 
 class ScenarioError(ValueError):
-    """A scenario file or value is wrong; the message names the offending key."""
+    """A scenario file or value is wrong; the message is one line starting with the dotted key."""
 
 
-@dataclass(frozen=True)
-class Cylinder:
-    """Vertical cylinder on the floor: centre (x, y), radius and height [m]."""
+# -- field types ---------------------------------------------------------------------------------
 
-    x: float
-    y: float
-    radius: float
-    height: float
-
-
-@dataclass(frozen=True)
-class Box:
-    """Axis-aligned box: min and max corners (x, y, z) [m]."""
-
-    min: tuple[float, float, float]
-    max: tuple[float, float, float]
+_COORD_MAX_M = 1.0e4  # a scene is at most 20 km across: the bound also rejects inf and NaN [m]
+Coord = Annotated[float, Meta(ge=-_COORD_MAX_M, le=_COORD_MAX_M)]
+XY = tuple[Coord, Coord]
+XYZ = tuple[Coord, Coord, Coord]
+Speed = Annotated[float, Meta(gt=0.0, le=3.0)]  # a walking pace: above 3 m/s people run
 
 
-@dataclass(frozen=True)
-class Scenario:
-    """One simulated scene. See the module docstring for the TOML layout and units."""
+_doc = tunables.tunable  # type, range, description ending in the [unit]
 
-    name: str = "unnamed"
-    seed: int = 0
-    duration_s: float = 60.0
-    x_bounds: tuple[float, float] = (-10.0, 10.0)
-    y_bounds: tuple[float, float] = (-10.0, 10.0)
-    fence_min: tuple[float, float, float] | None = None
-    fence_max: tuple[float, float, float] | None = None
-    cylinders: tuple[Cylinder, ...] = ()
-    boxes: tuple[Box, ...] = ()
-    waypoints: tuple[tuple[float, float], ...] = ()
-    loop: bool = True
-    random_waypoints: int = 0
-    human_speed_mps: float = 1.1
-    pedestrians: int = 0
-    pedestrian_speed_mps: float = 1.2
-    pedestrian_speed_sd_mps: float = 0.15
-    drone_start: tuple[float, float, float] | None = None
-    source: str = field(default="", compare=False)
+
+def _interval(key: str, v: tuple[float, float]) -> None:
+    if not v[0] < v[1]:
+        raise ScenarioError(f"{key}: must be [low, high] with low < high, got {list(v)}")
+
+
+class _Table(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """A TOML table of a scenario: unknown keys are errors; instances are immutable."""
+
+
+class Area(_Table, frozen=True):
+    """Where people walk and draw their destinations (a rectangle, ENU)."""
+
+    x: _doc(XY, "east extent [low, high] [m]")
+    y: _doc(XY, "north extent [low, high] [m]")
 
     def __post_init__(self) -> None:
-        _validate(self)
+        _interval("x", self.x)
+        _interval("y", self.y)
 
-    # -- derived -------------------------------------------------------------------------
+
+class Fence(_Table, frozen=True):
+    """The drone's geofence box (ENU corners)."""
+
+    min: _doc(XYZ, "lower corner [x, y, z] [m]")
+    max: _doc(XYZ, "upper corner [x, y, z] [m]")
+
+    def __post_init__(self) -> None:
+        if not all(a < b for a, b in zip(self.min, self.max, strict=True)):
+            raise ScenarioError(f"max: must be above min on every axis, got min {list(self.min)}, "
+                                f"max {list(self.max)}")
+
+
+class CylinderObstacle(_Table, frozen=True):
+    """A vertical cylinder standing on the floor: the model's cylinder row (:mod:`asfm.schemas.shapes`)."""
+
+    x: _doc(Coord, "axis, east [m]")
+    y: _doc(Coord, "axis, north [m]")
+    radius: _doc(float, "radius [m]", gt=0.0, le=100.0)
+    height: _doc(float, "height above the floor [m]", gt=0.0, le=100.0)
+
+    @property
+    def row(self) -> tuple[float, float, float, float]:
+        """[x, y, radius, height] (:data:`asfm.schemas.shapes.CYLINDER_COLUMNS`) [m]."""
+        return (self.x, self.y, self.radius, self.height)
+
+
+class BoxObstacle(_Table, frozen=True):
+    """An axis-aligned box between two corners: the model's box row (:mod:`asfm.schemas.shapes`);
+    ``min`` z > 0 lifts it off the floor (people walk under it when that is above their height)."""
+
+    min: _doc(tuple[Coord, Coord, Annotated[float, Meta(ge=0.0, le=_COORD_MAX_M)]],
+              "lower corner [x, y, z], z ≥ 0 (the floor) [m]")
+    max: _doc(XYZ, "upper corner [x, y, z] [m]")
+
+    def __post_init__(self) -> None:
+        if not all(a < b for a, b in zip(self.min, self.max, strict=True)):
+            raise ScenarioError(f"max: must be above min on every axis, got min {list(self.min)}, "
+                                f"max {list(self.max)}")
+
+    @property
+    def row(self) -> tuple[float, float, float, float, float, float]:
+        """[x_min, y_min, z_min, x_max, y_max, z_max] (:data:`asfm.schemas.shapes.BOX_COLUMNS`) [m]."""
+        return (*self.min, *self.max)
+
+
+class Obstacles(_Table, frozen=True):
+    """Static obstacles (``[[obstacles.cylinders]]``, ``[[obstacles.boxes]]``)."""
+
+    cylinders: _doc(tuple[CylinderObstacle, ...], "vertical cylinders on the floor") = ()
+    boxes: _doc(tuple[BoxObstacle, ...], "axis-aligned boxes") = ()
+
+
+class Human(_Table, frozen=True):
+    """The accompanied person's route and pace."""
+
+    waypoints: _doc(tuple[XY, ...], "the route, walked in order, [[x, y], …] inside the area [m]") = ()
+    loop: _doc(bool, "start again at the first waypoint after the last") = True
+    random_waypoints: _doc(int, "> 0: ignore waypoints, draw this many free points from the seed",
+                           ge=0, le=10_000) = 0
+    speed_mps: _doc(Speed, "walking speed [m/s]") = 1.1
+
+
+class Pedestrians(_Table, frozen=True):
+    """The crowd: how many, how fast (speeds drawn per pedestrian, normal)."""
+
+    count: _doc(int, "number of pedestrians", ge=0, le=100_000) = 0
+    speed_mps: _doc(Speed, "mean desired speed [m/s]") = 1.2
+    speed_sd_mps: _doc(float, "standard deviation of the desired speed [m/s]", ge=0.0, le=1.0) = 0.15
+
+
+class Drone(_Table, frozen=True):
+    """Where the drone starts."""
+
+    start: _doc(XYZ | None, "start position [x, y, z]; none: at the companion point [m]") = None
+
+
+class Scenario(_Table, frozen=True, kw_only=True):
+    """One simulated scene: the TOML file's tables (module docstring), validated while decoded.
+
+    The flat names the world, sweep and feed read (``x_bounds``, ``cylinders``,
+    ``pedestrians`` = the count, ``human_speed_mps``, ``drone_start``, ``fence`` = its corners
+    with the default filled in, …) are properties of the tables."""
+
+    name: _doc(str, "the scene's name (reports, logs)", min_length=1, max_length=64) = "unnamed"
+    seed: _doc(int, "seed of the random draws (pedestrians, random waypoints)", ge=0, le=2**32 - 1) = 0
+    duration_s: _doc(float, "default length of a run (demo, sweep) [s]", gt=0.0, le=86_400.0) = 60.0
+    area: _doc(Area, "where people walk and draw destinations")
+    geofence: _doc(Fence | None, "the drone's geofence box; none: the area grown by 1 m, z 0.3–4 m") = \
+        field(default=None, name="fence")
+    obstacles: _doc(Obstacles, "static obstacles") = field(default_factory=Obstacles)
+    human: _doc(Human, "the accompanied person") = field(default_factory=Human)
+    crowd: _doc(Pedestrians, "the other people") = field(default_factory=Pedestrians, name="pedestrians")
+    drone: _doc(Drone, "the drone") = field(default_factory=Drone)
+
+    def __post_init__(self) -> None:
+        h, (x0, x1), (y0, y1) = self.human, self.area.x, self.area.y
+        if h.random_waypoints == 0 and not h.waypoints:
+            raise ScenarioError("human.waypoints: empty and human.random_waypoints is 0: "
+                                "the human has no route")
+        for i, (x, y) in enumerate(h.waypoints):
+            if not (x0 <= x <= x1 and y0 <= y <= y1):
+                raise ScenarioError(f"human.waypoints[{i}]: [{x:g}, {y:g}] lies outside the area "
+                                    f"(x {x0:g}..{x1:g}, y {y0:g}..{y1:g})")
+
+    # -- the flat view ---------------------------------------------------------------------
+    x_bounds = property(lambda self: self.area.x, doc="area.x [m]")
+    y_bounds = property(lambda self: self.area.y, doc="area.y [m]")
+    cylinders = property(lambda self: self.obstacles.cylinders, doc="obstacles.cylinders")
+    boxes = property(lambda self: self.obstacles.boxes, doc="obstacles.boxes")
+    waypoints = property(lambda self: self.human.waypoints, doc="human.waypoints [m]")
+    loop = property(lambda self: self.human.loop, doc="human.loop")
+    random_waypoints = property(lambda self: self.human.random_waypoints, doc="human.random_waypoints")
+    human_speed_mps = property(lambda self: self.human.speed_mps, doc="human.speed_mps [m/s]")
+    pedestrians = property(lambda self: self.crowd.count, doc="pedestrians.count")
+    pedestrian_speed_mps = property(lambda self: self.crowd.speed_mps, doc="pedestrians.speed_mps [m/s]")
+    pedestrian_speed_sd_mps = property(lambda self: self.crowd.speed_sd_mps, doc="pedestrians.speed_sd_mps")
+    drone_start = property(lambda self: self.drone.start, doc="drone.start [m] or None")
+
+    # -- derived ---------------------------------------------------------------------------
     @property
     def area_m2(self) -> float:
         """Walking area [m²] (the bounds' rectangle; obstacles not subtracted)."""
@@ -118,180 +235,42 @@ class Scenario:
 
     @property
     def fence(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-        """The drone's geofence (min, max) corners; default the area grown by 1 m, z 0.3..4 m."""
-        lo = self.fence_min or (self.x_bounds[0] - 1.0, self.y_bounds[0] - 1.0, 0.3)
-        hi = self.fence_max or (self.x_bounds[1] + 1.0, self.y_bounds[1] + 1.0, 4.0)
-        return tuple(map(float, lo)), tuple(map(float, hi))
+        """The drone's geofence (min, max) corners [m]; default the area grown by 1 m, z 0.3..4 m."""
+        if self.geofence is not None:
+            return tuple(map(float, self.geofence.min)), tuple(map(float, self.geofence.max))
+        (x0, x1), (y0, y1) = self.x_bounds, self.y_bounds
+        return (x0 - 1.0, y0 - 1.0, 0.3), (x1 + 1.0, y1 + 1.0, 4.0)
 
     def with_density(self, density: float) -> Scenario:
         """The same scene with round(density · area) pedestrians."""
         if not (density >= 0 and math.isfinite(density)):
-            raise ScenarioError(f"density must be a finite number >= 0, got {density!r}")
-        return dataclasses.replace(self, pedestrians=int(round(density * self.area_m2)))
+            raise ScenarioError(f"density: must be a finite number ≥ 0 [1/m²], got {density!r}")
+        count = int(round(density * self.area_m2))
+        return self.replace(crowd=msgspec.structs.replace(self.crowd, count=count))
 
     def replace(self, **changes: Any) -> Scenario:
-        return dataclasses.replace(self, **changes)
+        """A copy with some tables (attribute names: ``crowd``, ``geofence``, …) replaced."""
+        return msgspec.structs.replace(self, **changes)
 
     def cylinder_array(self) -> np.ndarray:
-        """(C, 4) rows [x, y, radius, height] (the controller's Scene layout)."""
-        return np.array([[c.x, c.y, c.radius, c.height] for c in self.cylinders], dtype=float).reshape(-1, 4)
+        """(C, 4) cylinder rows [x, y, radius, height] (:data:`asfm.schemas.shapes.CYLINDER_COLUMNS`)."""
+        n = len(shapes.CYLINDER_COLUMNS)
+        return np.array([c.row for c in self.cylinders], dtype=float).reshape(-1, n)
 
     def box_array(self) -> np.ndarray:
-        """(K, 6) rows [x_min, y_min, z_min, x_max, y_max, z_max]."""
-        return np.array([[*b.min, *b.max] for b in self.boxes], dtype=float).reshape(-1, 6)
+        """(K, 6) box rows [x_min, y_min, z_min, x_max, y_max, z_max] (``shapes.BOX_COLUMNS``)."""
+        return np.array([b.row for b in self.boxes], dtype=float).reshape(-1, len(shapes.BOX_COLUMNS))
 
 
-def _validate(s: Scenario) -> None:
-    def bounds(name: str, b: tuple[float, float]) -> None:
-        if len(b) != 2 or not all(math.isfinite(v) for v in b) or not b[0] < b[1]:
-            raise ScenarioError(f"{name} must be [low, high] with low < high, got {list(b)}")
-
-    bounds("area.x", s.x_bounds)
-    bounds("area.y", s.y_bounds)
-    if s.fence_min is not None or s.fence_max is not None:
-        lo, hi = s.fence
-        if not all(a < b for a, b in zip(lo, hi, strict=True)):
-            raise ScenarioError(f"fence.min must be below fence.max on every axis, got {lo} / {hi}")
-    for i, c in enumerate(s.cylinders):
-        if not (c.radius > 0 and c.height > 0):
-            raise ScenarioError(f"obstacles.cylinders[{i}]: radius and height must be > 0")
-    for i, b in enumerate(s.boxes):
-        if not all(a < h for a, h in zip(b.min, b.max, strict=True)):
-            raise ScenarioError(f"obstacles.boxes[{i}]: min must be below max on every axis")
-    if s.random_waypoints < 0:
-        raise ScenarioError("human.random_waypoints must be >= 0")
-    if s.random_waypoints == 0 and not s.waypoints:
-        raise ScenarioError(
-            "human.waypoints is empty and human.random_waypoints is 0: the human has no route"
-        )
-    for i, (x, y) in enumerate(s.waypoints):
-        if not (s.x_bounds[0] <= x <= s.x_bounds[1] and s.y_bounds[0] <= y <= s.y_bounds[1]):
-            raise ScenarioError(f"human.waypoints[{i}] = [{x}, {y}] lies outside the area")
-    for key, v in (("human.speed_mps", s.human_speed_mps), ("pedestrians.speed_mps", s.pedestrian_speed_mps)):
-        if not (0 < v <= 3.0):
-            raise ScenarioError(f"{key} must be in (0, 3] m/s, got {v}")
-    if s.pedestrian_speed_sd_mps < 0:
-        raise ScenarioError("pedestrians.speed_sd_mps must be >= 0")
-    if s.pedestrians < 0:
-        raise ScenarioError("pedestrians.count must be >= 0")
-    if s.duration_s <= 0:
-        raise ScenarioError("duration_s must be > 0")
-    if s.drone_start is not None and len(s.drone_start) != 3:
-        raise ScenarioError("drone.start must be [x, y, z]")
+def scenario_from_dict(data: dict[str, Any]) -> Scenario:
+    """A :class:`Scenario` from parsed TOML; every key and value is checked (:class:`ScenarioError`)."""
+    return tunables.convert(data, Scenario, error=ScenarioError)
 
 
-# -- TOML ---------------------------------------------------------------------------------
-
-_TOP = {"name", "seed", "duration_s", "area", "fence", "obstacles", "human", "pedestrians", "drone"}
-_TABLES = {
-    "area": {"x", "y"},
-    "fence": {"min", "max"},
-    "obstacles": {"cylinders", "boxes"},
-    "human": {"waypoints", "loop", "random_waypoints", "speed_mps"},
-    "pedestrians": {"count", "speed_mps", "speed_sd_mps"},
-    "drone": {"start"},
-}
-
-
-def _num(where: str, v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise ScenarioError(f"{where} must be a finite number, got {v!r}")
-    return float(v)
-
-
-def _int(where: str, v: Any) -> int:
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise ScenarioError(f"{where} must be an integer, got {v!r}")
-    return v
-
-
-def _vec(where: str, v: Any, n: int) -> tuple[float, ...]:
-    if not isinstance(v, list) or len(v) != n:
-        raise ScenarioError(f"{where} must be a list of {n} numbers, got {v!r}")
-    return tuple(_num(f"{where}[{i}]", x) for i, x in enumerate(v))
-
-
-def _table(where: str, v: Any, allowed: set[str]) -> dict[str, Any]:
-    if not isinstance(v, dict):
-        raise ScenarioError(f"{where} must be a table, got {v!r}")
-    for k in v:
-        if k not in allowed:
-            raise ScenarioError(f"unknown key '{where}.{k}' (allowed: {', '.join(sorted(allowed))})")
-    return v
-
-
-def scenario_from_dict(data: dict[str, Any], *, source: str = "") -> Scenario:
-    """Build a :class:`Scenario` from parsed TOML; every key is checked."""
-    for k in data:
-        if k not in _TOP:
-            raise ScenarioError(f"unknown key '{k}' (allowed: {', '.join(sorted(_TOP))})")
-    kw: dict[str, Any] = {"source": source}
-    if "name" in data:
-        if not isinstance(data["name"], str):
-            raise ScenarioError("name must be a string")
-        kw["name"] = data["name"]
-    if "seed" in data:
-        kw["seed"] = _int("seed", data["seed"])
-    if "duration_s" in data:
-        kw["duration_s"] = _num("duration_s", data["duration_s"])
-    if "area" not in data:
-        raise ScenarioError("missing table 'area' (x = [low, high], y = [low, high])")
-    area = _table("area", data["area"], _TABLES["area"])
-    for ax in ("x", "y"):
-        if ax not in area:
-            raise ScenarioError(f"missing key 'area.{ax}'")
-        kw[f"{ax}_bounds"] = _vec(f"area.{ax}", area[ax], 2)
-    if "fence" in data:
-        fence = _table("fence", data["fence"], _TABLES["fence"])
-        for k in ("min", "max"):
-            if k not in fence:
-                raise ScenarioError(f"missing key 'fence.{k}'")
-            kw[f"fence_{k}"] = _vec(f"fence.{k}", fence[k], 3)
-    if "obstacles" in data:
-        obs = _table("obstacles", data["obstacles"], _TABLES["obstacles"])
-        cyl, box = [], []
-        for i, c in enumerate(obs.get("cylinders", [])):
-            w = f"obstacles.cylinders[{i}]"
-            c = _table(w, c, {"x", "y", "radius", "height"})
-            for k in ("x", "y", "radius", "height"):
-                if k not in c:
-                    raise ScenarioError(f"missing key '{w}.{k}'")
-            cyl.append(Cylinder(*(_num(f"{w}.{k}", c[k]) for k in ("x", "y", "radius", "height"))))
-        for i, b in enumerate(obs.get("boxes", [])):
-            w = f"obstacles.boxes[{i}]"
-            b = _table(w, b, {"min", "max"})
-            for k in ("min", "max"):
-                if k not in b:
-                    raise ScenarioError(f"missing key '{w}.{k}'")
-            box.append(Box(_vec(f"{w}.min", b["min"], 3), _vec(f"{w}.max", b["max"], 3)))
-        kw["cylinders"], kw["boxes"] = tuple(cyl), tuple(box)
-    if "human" in data:
-        h = _table("human", data["human"], _TABLES["human"])
-        if "waypoints" in h:
-            if not isinstance(h["waypoints"], list):
-                raise ScenarioError("human.waypoints must be a list of [x, y] pairs")
-            kw["waypoints"] = tuple(_vec(f"human.waypoints[{i}]", p, 2) for i, p in enumerate(h["waypoints"]))
-        if "loop" in h:
-            if not isinstance(h["loop"], bool):
-                raise ScenarioError("human.loop must be true or false")
-            kw["loop"] = h["loop"]
-        if "random_waypoints" in h:
-            kw["random_waypoints"] = _int("human.random_waypoints", h["random_waypoints"])
-        if "speed_mps" in h:
-            kw["human_speed_mps"] = _num("human.speed_mps", h["speed_mps"])
-    if "pedestrians" in data:
-        p = _table("pedestrians", data["pedestrians"], _TABLES["pedestrians"])
-        if "count" in p:
-            kw["pedestrians"] = _int("pedestrians.count", p["count"])
-        if "speed_mps" in p:
-            kw["pedestrian_speed_mps"] = _num("pedestrians.speed_mps", p["speed_mps"])
-        if "speed_sd_mps" in p:
-            kw["pedestrian_speed_sd_mps"] = _num("pedestrians.speed_sd_mps", p["speed_sd_mps"])
-    if "drone" in data:
-        d = _table("drone", data["drone"], _TABLES["drone"])
-        if "start" in d:
-            kw["drone_start"] = _vec("drone.start", d["start"], 3)
-    return Scenario(**kw)
+def reference_markdown() -> str:
+    """The scenario file's reference (every key: type, unit, default, range, description) as the
+    Markdown table ``docs/scenario-reference.md`` ships."""
+    return tunables.markdown_table(Scenario)
 
 
 def _scenario_dir():
@@ -332,9 +311,9 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from exc
     try:
-        return scenario_from_dict(data, source=source)
+        return scenario_from_dict(data)
     except ScenarioError as exc:
-        raise ScenarioError(f"{source}: {exc}") from exc
+        raise ScenarioError(f"{exc} (in {source})") from None
 
 
 DEFAULT_DEMO_SCENARIO = "plaza"

@@ -7,25 +7,27 @@ Experiments are split evenly over densities; every method runs the *same* seeds 
 each experiment depends only on its seed, so results are identical for any number of workers
 (local processes or a dask.distributed cluster).
 
-Seeds: experiment i of density index d has seed ``seed · 10⁹ + d · 10⁶ + i``; the tuning
-procedure (:func:`tune`) uses seeds from ``TUNING_SEED_BASE`` on, which the sweep never uses.
+The ASFM methods fly the daemon's controller parameters (its defaults, or whatever ``controller``
+is given: a daemon config's [model], a named weight set, a fitted parameter file).
+
+Seeds: experiment i of density index d has seed ``seed · 10⁹ + d · 10⁶ + i``; the metric fit
+(:mod:`asfm.sim.fit`) uses seeds from ``TUNING_SEED_BASE`` on, which the sweep never uses.
 """
 
 from __future__ import annotations
 
 import csv
-import dataclasses
 import math
 import os
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from asfm.daemon.model.params import ControllerParams, HeightParams
+from asfm.daemon.model.params import ControllerParams, ForceWeights, with_weights
 from asfm.daemon.model.response import ARDUCOPTER_RESPONSE, VehicleResponse
 
 from .apf import ApfParams
@@ -47,15 +49,10 @@ RESULT_FIELDS = (
     "geofence_exits",
 )
 
-# Chosen by `tune` (bench/RESULTS.md, "## Sweep"): the same random search, budget and tuning seeds
-# for both methods (24 candidates x 48 experiments x 30 s, the shipped predictor).
-# The daemon's defaults (ControllerParams) are alpha=0.4 beta=0.6 gamma=2 delta=1 k_h=2 c_h=1
-# (chosen for closed-loop stability with a lagging vehicle; see bench/RESULTS.md).
-TUNED_ASFM = dict(alpha=0.1994, beta=0.5923, gamma=0.333, delta=0.4745, k_h=2.017, c_h=1.594)
+# The APF baseline's gains (bench/RESULTS.md, "## Sweep": a random search, the same budget and
+# tuning seeds as the ASFM's). The ASFM flies the daemon's own weights (ControllerParams(),
+# WEIGHT_SETS["shipped"]) unless told otherwise.
 TUNED_APF = dict(xi=0.454, eta=0.8235, rho0_m=2.763)
-# The starting points of the search (candidate 0).
-DEFAULT_ASFM = dict(alpha=0.4, beta=0.6, gamma=1.0, delta=1.0, k_h=2.0, c_h=1.0)
-DEFAULT_APF = dict(xi=1.5, eta=0.3, rho0_m=1.5)
 
 
 def asfm_params(
@@ -67,11 +64,9 @@ def asfm_params(
     c_h: float,
     base: ControllerParams | None = None,
 ) -> ControllerParams:
-    """Controller parameters with the ASFM weights and height gains replaced."""
-    base = base or ControllerParams()
-    return dataclasses.replace(
-        base, alpha=alpha, beta=beta, gamma=gamma, delta=delta, height=HeightParams(k_h=k_h, c_h=c_h)
-    )
+    """Controller parameters (``base``, default the daemon's) with the ASFM weights and height
+    gains replaced."""
+    return with_weights(base or ControllerParams(), ForceWeights(alpha, beta, gamma, delta, k_h, c_h))
 
 
 @dataclass(frozen=True)
@@ -157,7 +152,8 @@ def plan(
     apf: ApfParams | None = None,
 ) -> list[BatchSpec]:
     """The batches of a sweep of about ``experiments`` experiments: ⌈experiments / (methods ·
-    densities)⌉ seeds per density, shared by every method."""
+    densities)⌉ seeds per density, shared by every method. ``controller``: the ASFM's parameters
+    (default: the daemon's, ``ControllerParams()``); ``apf``: the baseline's (default TUNED_APF)."""
     if experiments < 1:
         raise ValueError("experiments must be >= 1")
     if batch_size < 1:
@@ -168,7 +164,7 @@ def plan(
     scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     dur = scn.duration_s if duration_s is None else duration_s
     per = math.ceil(experiments / (len(methods) * len(densities)))
-    ctrl = controller or asfm_params(**TUNED_ASFM)
+    ctrl = controller or ControllerParams()
     apf = apf or ApfParams(**TUNED_APF)
     specs = []
     for d_i, dens in enumerate(densities):
@@ -384,82 +380,3 @@ def run_sweep(
 
 
 # -- tuning ----------------------------------------------------------------------------------
-
-
-def _log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
-    return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
-
-
-ASFM_SPACE: dict[str, tuple[float, float]] = {
-    "alpha": (0.1, 1.0),
-    "beta": (0.3, 1.5),
-    "gamma": (0.3, 12.0),
-    "delta": (0.3, 12.0),
-    "k_h": (0.5, 4.0),
-    "c_h": (0.5, 3.0),
-}
-APF_SPACE: dict[str, tuple[float, float]] = {"xi": (0.25, 4.0), "eta": (0.05, 4.0), "rho0_m": (0.6, 4.0)}
-
-
-BREACH_PENALTY = 0.05
-
-
-def tune(
-    method: str,
-    *,
-    candidates: int = 24,
-    experiments: int = 48,
-    duration_s: float = 30.0,
-    densities: Sequence[float] = (0.07, 0.21, 0.35),
-    seed: int = 0,
-    workers: int = 1,
-    scenario: Scenario | str = "sweep",
-    log: Callable[[str], None] = print,
-) -> tuple[dict[str, float], list[tuple[float, dict]]]:
-    """Random search, the same for both methods: the default point plus ``candidates − 1``
-    log-uniform draws in the method's box (ASFM_SPACE / APF_SPACE), each scored by the mean
-    performance over ``experiments`` tuning-seed experiments of ``duration_s`` split over
-    ``densities``, minus ``BREACH_PENALTY`` per separation-floor breach and per geofence exit
-    (averaged per experiment). Returns (best point, all (score, point))."""
-    if method not in ("asfm_pred", "apf"):
-        raise ValueError("tune: method must be 'asfm_pred' or 'apf'")
-    space = ASFM_SPACE if method == "asfm_pred" else APF_SPACE
-    default = dict(DEFAULT_ASFM) if method == "asfm_pred" else dict(DEFAULT_APF)
-    rng = np.random.default_rng(seed + (1 if method == "apf" else 0))
-    points = [default] + [{k: _log_uniform(rng, *space[k]) for k in space} for _ in range(candidates - 1)]
-    scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-    per = max(1, experiments // len(densities))
-    scored = []
-    for i, pt in enumerate(points):
-        specs = []
-        for d_i, dens in enumerate(densities):
-            seeds = tuple(TUNING_SEED_BASE + seed * 1_000_000 + d_i * 1000 + j for j in range(per))
-            if method == "asfm_pred":
-                specs.append(
-                    BatchSpec(method, float(dens), seeds, scn, duration_s, controller=asfm_params(**pt))
-                )
-            else:
-                specs.append(
-                    BatchSpec(
-                        method,
-                        float(dens),
-                        seeds,
-                        scn,
-                        duration_s,
-                        controller=asfm_params(**DEFAULT_ASFM),
-                        apf=ApfParams(**pt),
-                    )
-                )
-        rows = execute(specs, workers=workers, progress=False)
-        score = float(
-            np.mean(
-                [
-                    r["performance"] - BREACH_PENALTY * (r["floor_breaches"] + r["geofence_exits"])
-                    for r in rows
-                ]
-            )
-        )
-        scored.append((score, pt))
-        log(f"{method} candidate {i:2d} score {score:.4f} " + " ".join(f"{k}={v:.3g}" for k, v in pt.items()))
-    best = max(scored, key=lambda sp: sp[0])[1]
-    return best, scored

@@ -21,12 +21,17 @@ Array layout (ENU m, m/s; people stand on the floor, their arrays have z = 0):
 ``cylinders``         (E, C, 4)    [x, y, radius, height], ``cylinders_mask`` (E, C)
 ``boxes``             (E, K, 6)    [min xyz, max xyz], ``boxes_mask`` (E, K)
 ``drone_pos/vel``     (E, 3)
-``human_heading``     (E,)         rad, from the human's velocity (held below the deadband)
+``human_heading``     (E,)         rad, the companion point's heading θ_h: the controller's own
+                                   (``ControllerState.heading``) with an internal drone, else
+                                   its rule (deadband, rate limit) on the human's velocity
 ====================  ===========  ==================================================
 
-:meth:`World.scene` returns the controller's :class:`~asfm.daemon.controller.Scene`, with the
-human's floor track resampled at the predictor's ``dt_s`` from a ring buffer of past steps
-(pre-filled with the human's initial constant-velocity walk, so a forecast is sane at t = 0).
+:meth:`World.scene` returns the controller's :class:`~asfm.daemon.controller.Scene`, built by the
+daemon's scene builder (:mod:`asfm.daemon.model.scene`, the one the live tracker uses) from the
+ground truth: the human's floor track, one sample per step in a ring buffer, resampled at the
+predictor's ``dt_s`` by the tracker's resampler. The ring is pre-filled with the human's initial
+constant-velocity walk (the experiment starts mid-walk: the human has walked at v0 before t = 0),
+where the live tracker, seeing a track for the first time, would pad a standing start.
 
 Deterministic: experiment e is drawn from ``numpy.random.default_rng(seeds[e])`` alone, so an
 experiment gives the same result in any batch (the paired comparison of the sweep).
@@ -44,8 +49,10 @@ import numpy as np
 
 from asfm.daemon import controller as ctl
 from asfm.daemon.model.companion import companion_point, update_heading
-from asfm.daemon.model.params import ControllerParams
+from asfm.daemon.model.params import CompanionParams, ControllerParams
+from asfm.daemon.model.predictor import ConstantVelocity
 from asfm.daemon.model.response import ARDUCOPTER_RESPONSE, ResponseModel, VehicleResponse, model_step
+from asfm.daemon.model.scene import history_span_s, resample_history, scene_fields
 
 from .crowd import Crowd, CrowdParams
 from .scenario import Scenario, load_scenario
@@ -56,23 +63,18 @@ METHODS = ("asfm_pred", "asfm", "apf")
 # -- predictors ---------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class ConstantVelocityPredictor:
-    """Stand-in path predictor: the last velocity (central difference of the last three
-    samples) held. history (..., H, 2) at ``dt_s`` → (..., steps, 2)."""
+class ConstantVelocityPredictor(ConstantVelocity):
+    """The daemon's constant-velocity forecast (:class:`asfm.daemon.model.predictor.ConstantVelocity`:
+    the last displacement held) asking for ``n_history`` resampled positions (it uses the last two;
+    a longer history only sizes the scene's ``human_history``)."""
 
-    dt_s: float = 0.4
-    n_history: int = 8
+    def __init__(self, dt_s: float = 0.4, n_history: int = 2):
+        super().__init__(dt_s=dt_s)
+        self._n_history = max(int(n_history), 2)
 
-    def predict(self, history: np.ndarray, steps: int = 10) -> np.ndarray:
-        h = np.asarray(history, dtype=float)
-        v = (
-            (h[..., -1, :] - h[..., -3, :]) / (2.0 * self.dt_s)
-            if h.shape[-2] >= 3
-            else (h[..., -1, :] - h[..., -2, :]) / self.dt_s
-        )
-        k = np.arange(1, steps + 1, dtype=float)[:, None] * self.dt_s
-        return h[..., -1:, :] + v[..., None, :] * k
+    @property
+    def n_history(self) -> int:
+        return self._n_history
 
 
 @dataclass(frozen=True)
@@ -89,13 +91,11 @@ class HoldPredictor:
 
 
 def default_predictor():
-    """The daemon's shipped predictor (``asfm.daemon.model.predictor.load_predictor()``), or the
-    constant-velocity stand-in where that module or its weights file is not available (with a
-    warning: results then differ from the shipped model's)."""
-    try:
-        from asfm.daemon.model.predictor import load_predictor
-    except ImportError:
-        return ConstantVelocityPredictor()
+    """The daemon's shipped predictor (``asfm.daemon.model.predictor.load_predictor()``), or its
+    constant-velocity forecast where the weights file is not available (with a warning: results
+    then differ from the shipped model's)."""
+    from asfm.daemon.model.predictor import load_predictor
+
     try:
         return load_predictor()
     except FileNotFoundError as exc:
@@ -195,7 +195,7 @@ def _place_apart(
 
 
 def _draw_experiment(
-    scenario: Scenario, seed: int, n_dest: int, person_height: float, companion_xy: tuple[float, float]
+    scenario: Scenario, seed: int, n_dest: int, person_height: float, companion: CompanionParams
 ) -> dict[str, np.ndarray]:
     """Everything random about one experiment, from its own generator (batch-independent)."""
     rng = np.random.default_rng(seed)
@@ -208,8 +208,7 @@ def _draw_experiment(
     start = route[0]
     nxt = route[1] if len(route) > 1 else route[0]
     heading = math.atan2(nxt[1] - start[1], nxt[0] - start[0]) if len(route) > 1 else 0.0
-    d_c, phi = companion_xy
-    drone_xy = start + d_c * np.array([math.cos(heading + phi), math.sin(heading + phi)])
+    drone_xy = companion_point(start, np.float64(heading), companion)[:2]  # the drone starts on its post
     # Pedestrians: off obstacles, apart from each other, clear of the human and the drone.
     keep_out = [start, drone_xy]
     if scenario.drone_start is not None:
@@ -302,7 +301,7 @@ class World:
         cp = self.params.companion
         h = self.crowd_params.person_height_m
         draws = [
-            _draw_experiment(scenario, int(s), destinations, h, (cp.distance_m, cp.angle_rad))
+            _draw_experiment(scenario, int(s), destinations, h, cp)
             for s in self.seeds
         ]
         N = scenario.pedestrians
@@ -335,7 +334,7 @@ class World:
         self.boxes = np.broadcast_to(scenario.box_array(), (E, len(scenario.boxes), 6)).copy()
         self.boxes_mask = np.ones(self.boxes.shape[:2], dtype=bool)
 
-        self.human_heading = np.array([d["heading"] for d in draws], dtype=float)
+        self._heading = np.array([d["heading"] for d in draws], dtype=float)  # external drone only
         if scenario.drone_start is not None:
             self.drone_pos = np.tile(np.asarray(scenario.drone_start, dtype=float), (E, 1))
         else:
@@ -347,14 +346,17 @@ class World:
         self.t = 0.0
         self.steps = 0
 
-        # Ring buffer of the human's floor track, one sample per step, pre-filled backwards.
+        # Ring buffer of the human's floor track, one sample per step, pre-filled backwards. Each
+        # sample is written twice (at k and k + R), so the last R samples, oldest first, are always
+        # the contiguous view [k + 1, k + R + 1) after a write at k: no reordering copy per tick.
         p = self.predictor
-        span = (max(int(p.n_history), 2) - 1) * float(p.dt_s)
-        R = int(math.ceil(span / self.dt_s)) + 3
+        R = int(math.ceil(history_span_s(p.dt_s, p.n_history) / self.dt_s)) + 3
         back = -np.arange(R - 1, -1, -1, dtype=float) * self.dt_s
-        self._ring_t = back.copy()
-        self._ring_xy = self.crowd.pos[:, None, 0, :2] + self.crowd.vel[:, None, 0, :2] * back[None, :, None]
-        self._ring_head = 0  # index of the oldest sample
+        xy = self.crowd.pos[:, None, 0, :2] + self.crowd.vel[:, None, 0, :2] * back[None, :, None]
+        self._ring_t = np.concatenate([back, back])
+        self._ring_xy = np.concatenate([xy, xy], axis=1)
+        self._ring_k = R - 1  # index of the newest sample
+        self._ring_n = R
 
         self.last_output = None
         self.ctrl_state = None
@@ -382,35 +384,39 @@ class World:
     def ped_mask(self) -> np.ndarray:
         return self.crowd.mask[:, 1:]
 
+    @property
+    def human_heading(self) -> np.ndarray:
+        """(E,) θ_h [rad] of the companion point: with an internal drone the controller's held
+        heading (``ControllerState.heading``, the one its last step flew to), else the same rule
+        (:func:`~asfm.daemon.model.companion.update_heading`, deadband and rate limit of
+        ``params.companion``) applied to the human's velocity every step."""
+        return self._heading if self.ctrl_state is None else self.ctrl_state.heading
+
     def human_history(self) -> np.ndarray:
         """(E, H, 2) the human's floor positions at t − (H−1−k)·dt_p, k = 0..H−1 (oldest first),
-        linearly interpolated between steps; H = predictor.n_history, dt_p = predictor.dt_s."""
+        H = predictor.n_history, dt_p = predictor.dt_s: the tracker's resampler
+        (:func:`asfm.daemon.model.scene.resample_history`) on the ring of past steps."""
         p = self.predictor
-        H = max(int(p.n_history), 2)
-        order = (self._ring_head + np.arange(self._ring_t.size)) % self._ring_t.size
-        times = self._ring_t[order]
-        xy = self._ring_xy[:, order]
-        tq = self.t - (H - 1 - np.arange(H, dtype=float)) * float(p.dt_s)
-        j = np.clip(np.searchsorted(times, tq, side="right") - 1, 0, times.size - 2)
-        w = np.clip((tq - times[j]) / (times[j + 1] - times[j]), 0.0, 1.0)
-        return xy[:, j] * (1.0 - w)[None, :, None] + xy[:, j + 1] * w[None, :, None]
+        a, b = self._ring_k + 1, self._ring_k + 1 + self._ring_n
+        return resample_history(self._ring_t[a:b], self._ring_xy[:, a:b], p.dt_s, max(int(p.n_history), 2))
 
     def scene(self) -> ctl.Scene:
-        """The controller's view of every experiment now (batched over E)."""
-        return ctl.Scene(
+        """The controller's view of every experiment now (batched over E), assembled as the live
+        tracker assembles it (:func:`asfm.daemon.model.scene.scene_fields`)."""
+        return ctl.Scene(**scene_fields(
             drone_pos=self.drone_pos,
             drone_vel=self.drone_vel,
             human_pos=self.human_pos,
             human_vel=self.human_vel,
             human_history=self.human_history(),
             people_pos=self.ped_pos,
+            people_vel=self.ped_vel,  # as the live tracker gives the daemon
             people_mask=self.ped_mask,
             cylinders=self.cylinders,
             cylinders_mask=self.cylinders_mask,
             boxes=self.boxes,
             boxes_mask=self.boxes_mask,
-            people_vel=self.ped_vel,  # as the live tracker gives the daemon
-        )
+        ))
 
     # -- stepping -----------------------------------------------------------------------------
     def _control(self) -> ctl.StepOutput:
@@ -477,12 +483,15 @@ class World:
             self._vehicle = m
             self.drone_vel = m.vel.copy()
 
-        self.human_heading = update_heading(
-            self.human_vel[:, :2], self.human_heading, self.params.companion.heading_deadband_mps
-        )
-        self._ring_t[self._ring_head] = self.t
-        self._ring_xy[:, self._ring_head] = self.human_pos[:, :2]
-        self._ring_head = (self._ring_head + 1) % self._ring_t.size
+        if self.ctrl_state is None:
+            cp = self.params.companion
+            self._heading = update_heading(
+                self.human_vel[:, :2], self._heading, cp.heading_deadband_mps, cp.heading_rate_max_radps * dt
+            )
+        k, R = (self._ring_k + 1) % self._ring_n, self._ring_n
+        self._ring_t[k] = self._ring_t[k + R] = self.t
+        self._ring_xy[:, k] = self._ring_xy[:, k + R] = self.human_pos[:, :2]
+        self._ring_k = k
         return out
 
     def _update_goals(self) -> None:

@@ -4,6 +4,7 @@ doctor; the long jobs' progress and quick paths."""
 
 import argparse
 import io
+import os
 import re
 import socket
 import subprocess
@@ -21,9 +22,9 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ethucy"
 # and commands table that lives in the cli modules checked here).
 
 
-def asfm(*argv, timeout=120, cwd=None):
+def asfm(*argv, timeout=120, cwd=None, env=None):
     return subprocess.run([sys.executable, "-m", "asfm.cli", *argv], capture_output=True, text=True,
-                          timeout=timeout, cwd=cwd)
+                          timeout=timeout, cwd=cwd, env=env)
 
 
 def leaves(parser=None, path=()):
@@ -141,8 +142,8 @@ def test_bad_arguments_are_one_line_before_any_work(tmp_path):
 def test_doctor_checks_the_installation():
     p = asfm("doctor", timeout=120)
     assert p.returncode == 0, p.stdout + p.stderr
-    for what in ("imports", "shipped predictor weights", "loopback Zenoh session", "free loopback port",
-                 "MAVLink serial links", "PM QoS"):
+    for what in ("imports", "command groups", "shipped predictor weights", "loopback Zenoh session",
+                 "free loopback port", "MAVLink serial links", "PM QoS"):
         line = next((ln for ln in p.stdout.splitlines() if what in ln), None)
         assert line is not None, f"doctor says nothing about {what}:\n{p.stdout}"
         assert line.split()[0] in ("ok", "warn"), line
@@ -169,6 +170,59 @@ def test_predict_eval_quick_shows_progress_and_the_full_command(tmp_path):
     assert re.search(r"\d/2 fits, .* elapsed", p.stderr), p.stderr
     assert "(quick:" in p.stdout and "`asfm predict eval`" in p.stdout
     assert "| heading regression + residual MLP |" in p.stdout
+
+
+def test_every_command_group_loads_in_this_installation():
+    """The dev install has every package: a placeholder here is a bug in our own imports."""
+    assert build_parser().unavailable == {}
+
+
+def without(tmp_path, module: str) -> dict:
+    """An environment in which ``import module`` fails as it does when the package is missing."""
+    (tmp_path / f"{module}.py").write_text(
+        f"raise ModuleNotFoundError(\"No module named '{module}'\", name={module!r})\n")
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+
+
+def test_a_missing_optional_package_breaks_only_its_commands(tmp_path):
+    """mcap missing: the MCAP commands are listed as unavailable and say so in one line (with any
+    arguments); every other command still parses and runs."""
+    env = without(tmp_path, "mcap")
+
+    def run(*argv):
+        return asfm(*argv, env=env, cwd=tmp_path)
+
+    h = run("--help")
+    assert h.returncode == 0, h.stderr
+    listing = flat(h.stdout)
+    assert re.search(r"record unavailable: No module named 'mcap'", listing), h.stdout
+    assert "forces print the ASFM force components" in listing and "demo closed-loop" in listing
+    for argv in (["record", "out.mcap", "--duration", "1"], ["export", "in.mcap", "--csv", "d"], ["plot"]):
+        p = run(*argv)
+        assert p.returncode == 2, (argv, p.stdout, p.stderr)
+        err = p.stderr.strip().splitlines()
+        assert len(err) == 1 and "Traceback" not in p.stderr, p.stderr
+        assert err[0].startswith(f"asfm: error: asfm {argv[0]} is unavailable: module 'mcap' does not import")
+    assert not (tmp_path / "out.mcap").exists() and not (tmp_path / "d").exists()
+    assert run("record", "--help").returncode == 0
+    doc = run("doctor")
+    assert doc.returncode == 1, doc.stdout
+    assert re.search(r"FAIL +asfm record: No module named 'mcap'", doc.stdout), doc.stdout
+    f = run("forces")
+    assert f.returncode == 0 and f.stdout.strip(), f.stderr
+    bad = run("forces", "--no-such-option")  # a working command still refuses what it does not know
+    assert bad.returncode == 2 and "unrecognized arguments: --no-such-option" in bad.stderr
+
+
+def test_a_package_imported_when_the_command_runs_is_one_line_too(tmp_path):
+    """foxglove-sdk is imported only by ``asfm foxglove`` itself: missing, that is one line."""
+    env = without(tmp_path, "foxglove")
+    p = asfm("foxglove", "--write-layout", str(tmp_path / "l.json"), env=env)
+    assert p.returncode == 2, p.stdout + p.stderr
+    err = p.stderr.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert err[0].startswith("asfm: error: asfm foxglove is unavailable: module 'foxglove' does not import")
+    assert not (tmp_path / "l.json").exists()
 
 
 def test_progress_bar_plain_lines_with_eta():

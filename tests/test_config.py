@@ -113,3 +113,16 @@ def test_a_file_that_is_not_utf8_is_one_line(tmp_path):
     bad.write_bytes('site = "caf\xe9"\n'.encode("latin-1"))
     with pytest.raises(ConfigError, match=r"latin1.toml: not UTF-8 text \(byte 11"):
         load_config(bad)
+
+
+def test_a_named_weight_set_sets_six_keys_and_a_key_of_its_own_wins():
+    from asfm.daemon.model.params import WEIGHT_SETS, ControllerParams, weights_of
+
+    assert weights_of(ControllerParams()) == WEIGHT_SETS["shipped"]  # the daemon flies "shipped"
+    m = load_config(None, {"model": {"weights": "random_search_30s", "gamma": 0.5,
+                                     "height": {"c_h": 1.1}}}).model
+    w = WEIGHT_SETS["random_search_30s"]
+    assert (m.alpha, m.beta, m.delta, m.height.k_h) == (w.alpha, w.beta, w.delta, w.k_h)
+    assert (m.gamma, m.height.c_h) == (0.5, 1.1)
+    with pytest.raises(ConfigError, match=r"^model\.weights: unknown weight set 'tuned' \(one of shipped"):
+        load_config(None, {"model": {"weights": "tuned"}})

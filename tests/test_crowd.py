@@ -8,7 +8,7 @@ import pytest
 
 from asfm.daemon.model import forces as fm
 from asfm.sim.crowd import Crowd, CrowdParams, crowd_accel, neighbours_dense, neighbours_kdtree
-from asfm.sim.scenario import Scenario, ScenarioError, load_scenario, scenario_from_dict, shipped_scenarios
+from asfm.sim.scenario import ScenarioError, load_scenario, scenario_from_dict, shipped_scenarios
 from asfm.sim.world import ConstantVelocityPredictor, World
 
 
@@ -159,9 +159,8 @@ def test_history_is_resampled_at_the_predictor_step():
 
 
 def test_external_drone_is_taken_from_the_caller_and_people_react_to_it():
-    scn = Scenario(
-        name="t", x_bounds=(-10, 10), y_bounds=(-10, 10), waypoints=((-5.0, 0.0), (5.0, 0.0)), loop=False
-    )
+    scn = scenario_from_dict({"name": "t", "area": {"x": [-10, 10], "y": [-10, 10]},
+                              "human": {"waypoints": [[-5, 0], [5, 0]], "loop": False}})
     w = World(scn, drone="external")
     with pytest.raises(ValueError, match="drone_pos"):
         w.step()
@@ -195,12 +194,31 @@ def test_scenarios_load_by_name_and_bad_keys_are_named():
         scenario_from_dict(
             {**base, "obstacles": {"cylinders": [{"x": 1, "y": 1, "radius": "big", "height": 2}]}}
         )
-    with pytest.raises(ScenarioError, match="'pedestrians.cout'"):
+    with pytest.raises(ScenarioError, match="^pedestrians.cout: unknown key"):
         scenario_from_dict({**base, "pedestrians": {"cout": 3}})
-    with pytest.raises(ScenarioError, match="'colour'"):
+    with pytest.raises(ScenarioError, match="^colour: unknown key"):
         scenario_from_dict({**base, "colour": "red"})
     with pytest.raises(ScenarioError, match="outside the area"):
         scenario_from_dict({**base, "human": {"waypoints": [[1, 1], [20, 9]]}})
     with pytest.raises(ScenarioError, match="unknown scenario"):
         load_scenario("no-such-place")
     assert load_scenario("sweep").with_density(0.25).pedestrians == 36
+
+
+def test_the_simulated_feed_puts_people_at_the_models_person_height():
+    """The crowd, the feed's markers and the controller all use one person height h_p."""
+    from asfm.daemon.model.params import ControllerParams
+    from asfm.schemas import Keys
+    from asfm.sim.feed import MocapFeed
+
+    class NoVehicle:
+        def true_state(self):
+            return None
+
+    h_p = ControllerParams().person_height_m
+    assert CrowdParams().person_height_m == h_p
+    frames = []
+    feed = MocapFeed(load_scenario("promenade"), None, Keys(), NoVehicle(), noise_m=0.0, sink=frames.append)
+    feed.tick(1 / 120)
+    people = [b for b in frames[-1].bodies if b.kind in ("human", "pedestrian")]
+    assert len(people) > 1 and {b.position[2] for b in people} == {h_p}

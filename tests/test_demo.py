@@ -21,12 +21,13 @@ import zenoh
 from daemon_rig import free_port
 
 from asfm.cli.demo_cmd import VERDICT_RE
+from asfm.daemon.model.params import GuardParams
 from asfm.drivers.zenoh_io import make_config
 from asfm.schemas import Keys, SchemaError, Telemetry, decode
 
 pytestmark = pytest.mark.integration
 
-FLOOR_M = 0.5
+FLOOR_M = GuardParams().separation_floor_m
 # "It accompanies the person", not a performance figure (those are in bench/RESULTS.md): the
 # simulated vehicle is calibrated to be as hard to fly as a real ArduCopter (SITL: median 0.54 m
 # with the daemon's defaults; the simulated one 0.45-0.50 m on the 60 s promenade). A short

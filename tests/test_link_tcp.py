@@ -19,7 +19,7 @@ from collections.abc import AsyncIterator, Callable
 import pytest
 
 from asfm.drivers.mavlink.link import mavutil
-from asfm.drivers.mavlink.vehicle import CommandError, LocalFrame, Vehicle, VehicleEvent
+from asfm.drivers.mavlink.vehicle import CommandError, EventKind, LocalFrame, Vehicle, VehicleEvent
 from asfm.sim.vehicle import SimVehicle
 
 SIM_FAST = dict(
@@ -265,6 +265,8 @@ def test_reboot_in_flight_is_reported_and_landed_state_renewed(downtime_s):
                     assert "link_lost" in ev.kinds()[n:] and "link_restored" in ev.kinds()[n:]
                 # Flyable again: arm and take off after the reboot.
                 await take_off(sim, v, pump)
+            # Typed kinds only: the driver's own renewals (streams silent) are never events.
+            assert all(isinstance(k, EventKind) for k in ev.kinds())
 
     run(body())
 

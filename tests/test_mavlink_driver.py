@@ -3,7 +3,8 @@
 Both autopilot flavours. Each test gets its own port. Time constants are shortened through
 constructor arguments (heartbeats at 20 Hz, short watchdog and command timeouts, a short
 PX4 stream-before-OFFBOARD window) so the file runs in seconds; waits poll for a condition
-with a generous deadline and never assert on durations.
+with a generous deadline and never assert on durations. The driver keeps PX4's real rule
+(> 1 s of setpoints, plus its margin) whatever the simulated window: it is the driver's.
 """
 
 from __future__ import annotations
@@ -18,15 +19,18 @@ from collections.abc import AsyncIterator, Callable
 import pytest
 
 from asfm.drivers.mavlink.dialect import ARDUCOPTER, PX4
+from asfm.drivers.mavlink.offboard import SetpointStream
 from asfm.drivers.mavlink.vehicle import (
     STREAMED_MESSAGES,
     TYPE_MASK_VELOCITY,
     TYPE_MASK_VELOCITY_YAW,
     TYPE_MASK_VELOCITY_YAW_RATE,
     CommandError,
+    EventKind,
     Vehicle,
     VehicleEvent,
 )
+from asfm.schemas import VehicleState
 from asfm.sim.vehicle import SimVehicle
 
 AUTOPILOTS = ["px4", "ardupilot"]
@@ -129,11 +133,9 @@ async def pair(autopilot: str, sim_kw: dict | None = None, drv_kw: dict | None =
 
 
 async def enter_guided(sim: SimVehicle, v: Vehicle, pump: Pump) -> None:
-    """PX4: stream first, then OFFBOARD; ArduCopter: GUIDED straight away."""
+    """PX4: start the stream and ask (the driver waits for its stream rule); ArduCopter: GUIDED."""
     if v.autopilot == "px4":
         pump.velocity = (0.0, 0.0, 0.0)
-        n = sim.counters["setpoints"]
-        await wait_until(lambda: sim.counters["setpoints"] >= n + 25, "setpoints streaming for > 0.3 s")
     await v.start_guided()
     await wait_until(lambda: v.state().guided, "the driver to see the guided mode")
 
@@ -147,11 +149,8 @@ async def take_off(sim: SimVehicle, v: Vehicle, height_m: float) -> None:
     # Settled at the height asked for, above the take-off point (PX4 got it as AMSL).
     assert sim.true_state().position[2] == pytest.approx(height_m, abs=0.1)
     assert v.state().position[2] == pytest.approx(height_m, abs=0.1)
-    # the tick's cheap view agrees with the full state
-    st, fl = v.state(), v.flags()
-    assert (fl.connected, fl.guided, fl.armed, fl.landed_state, fl.battery_pct) == (
-        st.connected, st.guided, st.armed, st.landed_state, st.battery_pct)
-    assert fl.armed and fl.landed_state == "in_air"
+    st = v.state()  # the one typed snapshot, the tick's as telemetry's
+    assert isinstance(st, VehicleState) and st.armed and st.landed_state == "in_air"
 
 
 # ----------------------------------------------------------------------------- connection
@@ -276,12 +275,13 @@ def test_flight_takeoff_guided_velocity_yaw_land(autopilot):
                 await take_off(sim, v, 1.0)
 
                 if autopilot == "px4":
-                    # OFFBOARD without a prior setpoint stream is refused.
+                    # OFFBOARD without a setpoint stream: the driver refuses, and asks nothing.
+                    commands = sim.counters["commands"]
                     with pytest.raises(CommandError) as ei:
-                        await v.start_guided()
+                        await v.start_guided(wait_s=0.0)
                     assert ei.value.command == "DO_SET_MODE"
-                    assert ei.value.result == "MAV_RESULT_TEMPORARILY_REJECTED"
-                    assert sim.mode == "AUTO.LOITER"
+                    assert ei.value.result == "no_setpoint_stream"
+                    assert sim.counters["commands"] == commands and sim.mode == "AUTO.LOITER"
                 await enter_guided(sim, v, pump)
                 assert sim.mode == GUIDED_MODE[autopilot]
 
@@ -319,6 +319,7 @@ def test_flight_takeoff_guided_velocity_yaw_land(autopilot):
             assert not left_guided[0].pilot_takeover  # we asked for it
             assert v.counters["pilot_takeovers"] == 0
             assert v.counters["setpoints_sent"] > 0 and v.last_setpoint_handoff_s is not None
+            assert events and all(isinstance(e.kind, EventKind) for e in events)
 
     run(body())
 
@@ -346,6 +347,119 @@ def test_takeoff_refused_while_disarmed_reports_result(autopilot):
             assert ei.value.command == "NAV_TAKEOFF"
             assert ei.value.result in ("MAV_RESULT_DENIED", "MAV_RESULT_FAILED")
             assert sim.true_state().on_ground
+
+    run(body())
+
+
+# ----------------------------------------------------------------------------- PX4's stream rule
+
+NOT_AVAILABLE = "Switching to Offboard is currently not available"  # PX4's (and the sim's) refusal
+
+
+def test_px4_offboard_is_asked_only_once_the_drivers_own_setpoints_qualify():
+    """Stream and ask at once: the driver holds the request until its own count of sent setpoints
+    satisfies PX4's rule (> 1 s at > 2 Hz, the simulated PX4's real window), so the autopilot
+    accepts the first request and never says it is not available."""
+    async def body():
+        async with pair("px4", {"own_position_estimate": True, "offboard_stream_min_s": 1.0}) as (sim, v):
+            texts: list[str] = []
+            v.on_event(lambda e: texts.append(e.text) if e.kind is EventKind.STATUSTEXT else None)
+            with Pump(sim, v) as pump:
+                assert not v.can_start_guided
+                pump.velocity = (0.0, 0.0, 0.0)
+                await v.start_guided()
+                assert sim.mode == "OFFBOARD"
+                need_s, n_need = v.offboard.required
+                ran_s, n = v.offboard.stream.running(time.monotonic(), 1.0 / PX4.guided_stream_min_rate_hz)
+                assert need_s > PX4.guided_stream_s and ran_s >= need_s and n >= n_need
+                assert v.can_start_guided
+            assert v.counters["offboard_start_retries"] == 0
+            assert not [t for t in texts if NOT_AVAILABLE in t]
+
+    run(body())
+
+
+def test_px4_offboard_is_asked_again_while_the_autopilot_still_refuses():
+    """An autopilot that sees the stream later than the driver sent it (a loaded link): it refuses
+    the first request; the driver asks again while the stream goes on, and gets OFFBOARD."""
+    async def body():
+        async with pair("px4", {"own_position_estimate": True, "offboard_stream_min_s": 1.8}) as (sim, v):
+            with Pump(sim, v) as pump:
+                pump.velocity = (0.0, 0.0, 0.0)
+                await v.start_guided(wait_s=5.0)
+                assert sim.mode == "OFFBOARD"
+            assert v.counters["offboard_start_retries"] >= 1
+
+    run(body())
+
+
+def test_px4_offboard_is_not_asked_when_the_stream_has_gaps():
+    """Setpoints at 1.5 Hz (gaps longer than PX4's 0.5 s) never make a stream: the driver waits out
+    its time and refuses without sending the mode request."""
+    async def body():
+        async with pair("px4", {"own_position_estimate": True}) as (sim, v):
+            async def slow_stream() -> None:
+                while True:
+                    v.send_velocity((0.0, 0.0, 0.0))
+                    await asyncio.sleep(1 / 1.5)
+
+            n_streams = len(STREAMED_MESSAGES)  # the connection's stream requests are answered first
+            await wait_until(lambda: v.counters["acks_accepted"] >= n_streams, "stream requests acked")
+            task = asyncio.ensure_future(slow_stream())
+            try:
+                commands = sim.counters["commands"]
+                with pytest.raises(CommandError) as ei:
+                    await v.start_guided(wait_s=2.0)
+                assert ei.value.result == "no_setpoint_stream" and "needs" in ei.value.detail
+                assert sim.counters["commands"] == commands and sim.mode != "OFFBOARD"
+                assert v.counters["offboard_start_refused"] == 1
+            finally:
+                task.cancel()
+
+    run(body())
+
+
+def test_setpoint_stream_count_restarts_after_a_gap():
+    s = SetpointStream()
+    assert s.running(0.0, 0.5) == (0.0, 0)
+    for i in range(11):
+        s.sent(i * 0.1, 0.5)
+    assert s.running(1.0, 0.5) == (pytest.approx(1.0), 11)
+    assert s.running(1.6, 0.5) == (0.0, 0)  # broken off: nothing sent for longer than the gap
+    s.sent(1.7, 0.5)
+    assert s.running(1.7, 0.5) == (0.0, 1)
+    s.reset()
+    assert s.running(1.7, 0.5) == (0.0, 0)
+
+
+def test_dialects_state_their_stream_rule():
+    assert PX4.needs_stream_before_guided and PX4.guided_stream_s == 1.0
+    assert PX4.guided_stream_min_rate_hz == 2.0
+    assert not ARDUCOPTER.needs_stream_before_guided
+
+
+# ----------------------------------------------------------------------------- typed events and state
+
+
+def test_event_kinds_are_a_closed_set():
+    ev = VehicleEvent("link_lost", 0.0)  # type: ignore[arg-type]
+    assert ev.kind is EventKind.LINK_LOST and ev.kind == "link_lost"
+    with pytest.raises(ValueError):
+        VehicleEvent("_streams_silent", 0.0)  # type: ignore[arg-type]
+
+
+def test_state_is_one_typed_snapshot_in_enu():
+    async def body():
+        sim_kw = {"home_enu": (1.0, 2.0, 0.0), "home_yaw_rad": 0.5}
+        async with pair("px4", sim_kw) as (_sim, v):
+            await wait_until(lambda: v.state().attitude_rpy is not None and v.state().position is not None,
+                             "position and attitude")
+            a, b = v.state(), v.state()
+            assert isinstance(a, VehicleState) and b.seq > a.seq
+            assert a.position == pytest.approx((1.0, 2.0, 0.0), abs=1e-5)
+            assert a.attitude_rpy[2] == pytest.approx(0.5, abs=1e-5)
+            pose = v.pose_enu()
+            assert pose is not None and pose.position == pytest.approx(a.position, abs=1e-5)
 
     run(body())
 
@@ -386,7 +500,7 @@ def test_link_loss_and_return_are_reported(autopilot):
         async with pair(autopilot) as (sim, v):
             sim.pause_link()
             ev = await next_event(v, lambda e: e.kind == "link_lost", "link_lost")
-            assert ev.autopilot == autopilot
+            assert ev.kind is EventKind.LINK_LOST and ev.autopilot == autopilot
             assert not v.state().connected
             sim.resume_link()
             await next_event(v, lambda e: e.kind == "link_restored", "link_restored")

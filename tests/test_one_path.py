@@ -100,3 +100,120 @@ def test_random_scenes_give_the_same_guard_flags_to_hold_and_to_a_zero_target(se
     np.testing.assert_array_equal(h.velocity, ref.velocity)
     assert (h.floor_active, h.approach_limited, h.fence_clamped) == (
         ref.floor_active, ref.approach_limited, ref.fence_clamped)
+
+
+# -- one scene: the daemon's tracker and the simulated world build the same Scene ---------------
+
+
+def _frames_of(world, obstacles, i):
+    """The world's ground truth now as the mocap frame the daemon would receive (no noise)."""
+    from asfm.schemas import Body, MocapFrame
+
+    def pose(p):
+        return tuple(float(c) for c in p)
+
+    bodies = [Body(name="human", kind="human", position=pose(world.human_pos[0])),
+              Body(name="drone1", kind="drone", position=pose(world.drone_pos[0]))]
+    bodies += [Body(name=f"ped{j}", kind="pedestrian", position=pose(p))
+               for j, p in enumerate(world.ped_pos[0]) if world.ped_mask[0, j]]
+    return MocapFrame(seq=i, stamp_s=world.t, source="sim", bodies=bodies + obstacles)
+
+
+def test_tracker_and_world_build_the_same_scene_from_the_same_trajectories():
+    """The world (drone flown by the controller) steps at a mocap rate; every step its truth goes
+    through the live Tracker as a frame. Once the history span is filled, both scenes agree:
+    positions and obstacles exactly, the resampled history within the tracker's store spacing
+    (a sample every dt_p/8: linear-interpolation error ≤ a·s²/8 for s ≤ dt_p/4), velocities
+    within the tracker's low-pass lag (≤ (τ + dt)·a for accelerations up to a)."""
+    from asfm.daemon.model.scene import history_span_s
+    from asfm.daemon.tracker import Tracker
+    from asfm.sim.feed import obstacle_bodies
+    from asfm.sim.world import World
+
+    dt = 0.01
+    w = World("plaza", 1, seeds=[3], dt_s=dt)
+    p = w.predictor
+    tr = Tracker(history_dt_s=p.dt_s, history_len=max(p.n_history, 2))
+    obstacles = obstacle_bodies(w.scenario)
+    span = history_span_s(p.dt_s, p.n_history)
+    err: dict[str, float] = {}
+    a_max, a_human, prev = 0.0, 0.0, None
+    for i in range(int(round((span + 3.0) / dt))):
+        tr.ingest(_frames_of(w, obstacles, i), w.t)
+        a, b = tr.scene(w.t), w.scene()
+        v = np.concatenate([w.human_vel[0][None], w.ped_vel[0][w.ped_mask[0]], w.drone_vel[0][None]])
+        if prev is not None:
+            acc = np.linalg.norm(v - prev, axis=-1) / dt
+            a_max, a_human = max(a_max, float(acc.max())), max(a_human, float(acc[0]))
+        prev = v
+        if w.t > span + 0.2:
+            for k in ("drone_pos", "human_pos", "people_pos", "cylinders", "boxes", "human_history",
+                      "human_vel", "people_vel", "drone_vel"):
+                mine = getattr(b, k)[0]
+                if k.startswith("people"):
+                    mine = mine[w.ped_mask[0]]
+                assert getattr(a, k).shape == mine.shape, k
+                err[k] = max(err.get(k, 0.0), float(np.abs(getattr(a, k) - mine).max(initial=0.0)))
+        w.step()
+    assert w.N > 0 and len(w.scenario.cylinders) > 0 and len(w.scenario.boxes) > 0  # all kinds compared
+    for k in ("drone_pos", "human_pos", "people_pos", "cylinders", "boxes"):
+        assert err[k] <= 1e-12, (k, err[k])
+    s = p.dt_s / 4
+    assert err["human_history"] <= a_human * s * s / 8 + 1e-9, err["human_history"]
+    tol_v = (tr.velocity_tau_s + dt) * a_max
+    for k in ("human_vel", "people_vel", "drone_vel"):
+        assert err[k] <= tol_v, (k, err[k], tol_v)
+
+
+def test_world_history_is_the_tracker_resampler_on_its_ring():
+    """The world's history is resample_history of its ring (oldest first, ending now); the
+    batched resampler is np.interp of each track, as the one-track path the tracker takes."""
+    from asfm.daemon.model.scene import resample_history
+    from asfm.sim.world import World
+
+    rng = np.random.default_rng(5)
+    times = np.cumsum(rng.uniform(0.01, 0.2, 40))
+    xy = rng.normal(0.0, 2.0, (3, 40, 2))
+    h = resample_history(times, xy, 0.4, 8)
+    tq = times[-1] - 0.4 * np.arange(7, -1, -1)
+    for e in range(3):
+        ref = np.c_[np.interp(tq, times, xy[e, :, 0]), np.interp(tq, times, xy[e, :, 1])]
+        np.testing.assert_allclose(h[e], ref, atol=1e-12)
+        np.testing.assert_allclose(resample_history(times, xy[e], 0.4, 8), h[e], atol=1e-12)  # 1 track
+    # before the first sample: the oldest position held (a standing start)
+    young = resample_history(times[-3:], xy[:, -3:], 0.4, 8)
+    np.testing.assert_array_equal(young[:, :-2], np.repeat(xy[:, -3:-2], 6, axis=1))
+    one = resample_history(times[:1], xy[:, :1], 0.4, 8)
+    np.testing.assert_allclose(one, np.repeat(xy[:, :1], 8, axis=1))
+
+    w = World("promenade", 2, drone="external")
+    for _ in range(90):
+        w.step(drone_pos=[0.0, 0.0, 5.0])
+    hist = w.human_history()
+    assert hist.shape == (2, w.predictor.n_history, 2)
+    np.testing.assert_array_equal(hist[:, -1], w.human_pos[:, :2])  # ends now
+
+
+def test_world_flies_to_the_controllers_own_companion_point_and_heading():
+    """No second heading in the world: it is the controller's state; the drone starts on the
+    companion point of the controller's formula."""
+    from asfm.daemon.model.companion import companion_point
+    from asfm.sim.world import World
+
+    w = World("sweep", 3)  # no fixed drone start: the drone is placed on its post
+    cp = w.params.companion
+    start = companion_point(w.human_pos[:, :2], w.human_heading, cp)
+    np.testing.assert_allclose(w.drone_pos[:, :2], start[:, :2], atol=1e-12)
+    for _ in range(20):
+        before = w.human_pos[:, :2].copy()
+        out = w.step()
+        assert w.human_heading is w.ctrl_state.heading
+        np.testing.assert_array_equal(companion_point(before, w.human_heading, cp), out.companion)
+    # external drone (no controller): the same rule, so the heading turns at most ω_max·dt per step
+    w = World("plaza", 2, drone="external")
+    turn = 0.0
+    for _ in range(400):
+        h0 = w.human_heading.copy()
+        w.step(drone_pos=[0.0, 0.0, 5.0])
+        turn = max(turn, float(np.abs(np.remainder(w.human_heading - h0 + np.pi, 2 * np.pi) - np.pi).max()))
+    assert 0.0 < turn <= cp.heading_rate_max_radps * w.dt_s + 1e-12

@@ -27,7 +27,7 @@ import pytest
 from daemon_rig import DaemonRig, free_port, run
 
 from asfm.cli.common import query_status
-from asfm.daemon.config import load_config
+from asfm.daemon.config import ConfigError, load_config
 from asfm.schemas import (
     Body,
     ControlReply,
@@ -106,7 +106,7 @@ class Feed(threading.Thread):
 class Rig(DaemonRig):
     """Daemon + simulated vehicle + the crafted mocap feed above + an operator's Zenoh session."""
 
-    def __init__(self, **overrides) -> None:
+    def __init__(self, sim_kw: dict | None = None, **overrides) -> None:
         udp = free_port(socket.SOCK_DGRAM)
         over = {
             "mavlink": {"url": f"udpin:127.0.0.1:{udp}", "heartbeat_timeout_s": 0.8,
@@ -124,7 +124,7 @@ class Rig(DaemonRig):
         # subject), which would blur what these tests look at.
         sim = SimVehicle(f"udpout:127.0.0.1:{udp}", autopilot="px4", heartbeat_rate_hz=5.0,
                          status_rate_hz=5.0, takeoff_speed_mps=3.0, land_speed_mps=2.0,
-                         velocity_tau_s=0.1)
+                         velocity_tau_s=0.1, **(sim_kw or {}))
         super().__init__(load_config(None, over), sim)
 
     def start_feed(self) -> None:
@@ -517,3 +517,29 @@ def test_stopping_in_flight_with_frames_still_coming_is_clean(caplog):
             assert not late, f"ticks {late} s after the stop"
 
     run(scenario())
+
+
+def test_px4_enters_offboard_on_the_drivers_stream_count_not_a_fixed_wait():
+    """A PX4 that takes OFFBOARD only after 1.6 s of setpoints (its view of the stream lags, as
+    under load): the take-off still ends in OFFBOARD and FOLLOW, because the driver asks once its
+    own count of sent setpoints qualifies and asks again while the autopilot still refuses."""
+    async def scenario():
+        async with Rig(sim_kw={"offboard_stream_min_s": 1.6}) as rig:
+            await rig.take_off()
+            assert [e.to_state for e in rig.transitions()] == ["TAKEOFF", "FOLLOW"]
+            assert rig.sim.mode == "OFFBOARD" and rig.sim_setpoint_age_s() < 0.2
+
+    run(scenario())
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ({"control": {"in_air_height_m": 0.0}}, "control.in_air_height_m: must be > 0"),
+    ({"control": {"in_air_height_m": 2.0}}, "below takeoff_height_m"),
+    ({"control": {"takeoff_reached_fraction": 1.5}}, "control.takeoff_reached_fraction: must be within"),
+    ({"mavlink": {"stream_rate_hz": 0.0}}, "mavlink.stream_rate_hz: must be within"),
+    ({"mavlink": {"offboard_stream_margin_s": -0.1}}, "mavlink.offboard_stream_margin_s: must be ≥ 0"),
+    ({"mavlink": {"offboard_stream_margin_s": 9.0}}, "mavlink.offboard_stream_margin_s: must be within"),
+])
+def test_the_runtimes_named_parameters_are_range_checked(override, message):
+    with pytest.raises(ConfigError, match=message):
+        load_config(None, override)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import jsonschema
 import msgspec
@@ -186,6 +187,30 @@ def test_keys():
     assert k.control == "asfm/lab-2/cf_1/control"
     assert k.sim_truth == "asfm/lab-2/sim/truth"
     assert k.all_drones_telemetry == "asfm/lab-2/*/telemetry"
+    assert k.streams() == [k.telemetry, k.vehicle, k.events]
+    leaves = ("telemetry", "vehicle", "events")
+    assert k.streams(every_drone=True) == [f"asfm/lab-2/*/{leaf}" for leaf in leaves]
+
+
+def test_one_default_site_and_drone_everywhere():
+    """The key chunks a bare ``asfm`` command, the daemon config and the simulator assume agree:
+    each reads ``asfm.schemas.defaults``."""
+    from asfm.cli.main import build_parser
+    from asfm.daemon.config import DaemonConfig
+    from asfm.drivers.zenoh_io import default_endpoint
+    from asfm.schemas import defaults
+
+    assert (Keys().site, Keys().drone) == (defaults.SITE, defaults.DRONE)
+    cfg = DaemonConfig()
+    assert (cfg.site, cfg.drone, cfg.bodies.drone) == (defaults.SITE, defaults.DRONE, defaults.DRONE)
+    assert cfg.mavlink.url.endswith(f":{defaults.MAVLINK_PORT}")
+    parser = build_parser()
+    for argv in (["ctl", "status"], ["watch"], ["sim", "world"], ["demo"]):
+        args = parser.parse_args(argv)
+        assert (args.site, args.drone) == (defaults.SITE, defaults.DRONE), argv
+    assert parser.parse_args(["sim", "world"]).mavlink_url.endswith(f":{defaults.MAVLINK_PORT}")
+    if "ASFM_ZENOH_ENDPOINT" not in os.environ:
+        assert default_endpoint() == defaults.ZENOH_ENDPOINT
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "*", "**", "lab 1", "lab$", "läb", "a?b", "/lab", "lab\n"])

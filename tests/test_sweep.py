@@ -108,12 +108,13 @@ def test_escaping_from_everyone_close_cuts_the_floor_breaches_in_a_crowd():
     is gone (177 → 189 breaches on these seeds; bench/RESULTS.md): the crowd issue revisits it."""
     import dataclasses
 
+    from asfm.daemon.model.params import WEIGHT_SETS, ControllerParams, with_weights
     from asfm.daemon.model.response import first_order
     from asfm.sim.scenario import load_scenario
-    from asfm.sim.sweep import TUNED_ASFM, BatchSpec, asfm_params, run_batch
+    from asfm.sim.sweep import BatchSpec, run_batch
 
     def fly(escape_from_all: bool) -> tuple[int, float]:
-        c = asfm_params(**TUNED_ASFM)
+        c = with_weights(ControllerParams(), WEIGHT_SETS["random_search_30s"])  # the set it was made with
         c = dataclasses.replace(c, guards=dataclasses.replace(c.guards, escape_from_all=escape_from_all))
         spec = BatchSpec("asfm_pred", 0.28, tuple(range(32)), load_scenario("sweep"), 20.0, 0.05, c,
                          vehicle=first_order(0.1, math.inf))
@@ -123,3 +124,29 @@ def test_escaping_from_everyone_close_cuts_the_floor_breaches_in_a_crowd():
     (old_breaches, old_sep), (new_breaches, new_sep) = fly(False), fly(True)
     assert new_breaches <= 0.7 * old_breaches, (old_breaches, new_breaches)
     assert new_sep > old_sep + 0.03, (old_sep, new_sep)
+
+
+def test_the_sweep_flies_the_daemons_parameters_unless_told(tmp_path):
+    """plan() and `asfm sweep` fly ControllerParams() (the daemon's defaults); --config flies a
+    daemon config's [model], --weights a named set on top; a bad one is one line naming it."""
+    import argparse
+
+    from asfm.cli.main import CliError
+    from asfm.cli.sweep import _controller
+    from asfm.daemon.model.params import WEIGHT_SETS, ControllerParams
+    from asfm.sim.sweep import plan
+
+    assert {s.controller for s in plan(36, duration_s=1.0)} == {ControllerParams()}
+    ns = argparse.Namespace
+    assert _controller(ns(config=None, weights=None)) == ControllerParams()
+    cfg = tmp_path / "asfm.toml"
+    cfg.write_text("[model]\ngamma = 0.7\n[model.guards]\nescape_speed_mps = 0.8\n")
+    c = _controller(ns(config=str(cfg), weights=None))
+    assert c.gamma == 0.7 and c.guards.escape_speed_mps == 0.8 and c.alpha == ControllerParams().alpha
+    c = _controller(ns(config=str(cfg), weights="random_search_30s"))
+    assert c.alpha == WEIGHT_SETS["random_search_30s"].alpha and c.guards.escape_speed_mps == 0.8
+    with pytest.raises(CliError, match="^--weights: unknown set 'x'"):
+        _controller(ns(config=None, weights="x"))
+    cfg.write_text("[model]\ngamma = -1\n")
+    with pytest.raises(CliError, match=r"^--config: model\.gamma: must be ≥ 0"):
+        _controller(ns(config=str(cfg), weights=None))

@@ -92,6 +92,30 @@ def test_obstacle_geometry_follows_the_obstacle_when_it_moves():
     assert sc.boxes.tolist() == [[-0.5, 5.0, 0.0, 0.5, 7.0, 0.5]]
 
 
+def test_a_scenarios_obstacles_reach_the_scene_as_the_scenario_has_them():
+    """The simulated feed's obstacle bodies, through the wire, give the tracker's scene exactly
+    the scenario's rows, a raised box (a beam people walk under) included: its bottom height once
+    got lost on the way."""
+    from asfm.schemas import decode, encode
+    from asfm.sim.feed import obstacle_bodies
+    from asfm.sim.scenario import load_scenario, scenario_from_dict
+
+    base = load_scenario("plaza")
+    raw = {"area": {"x": list(base.x_bounds), "y": list(base.y_bounds)},
+           "human": {"waypoints": [[2.0, 2.0], [8.0, 8.0]]},
+           "obstacles": {"boxes": [{"min": [3.0, 3.0, 2.1], "max": [4.0, 5.0, 2.6]},
+                                   {"min": [6.0, 1.0, 0.0], "max": [7.0, 2.0, 1.0]}],
+                         "cylinders": [{"x": 5.0, "y": 8.0, "radius": 0.3, "height": 2.0}]}}
+    scn = scenario_from_dict(raw)
+    bodies = decode(MocapFrame, encode(MocapFrame(seq=1, stamp_s=1.0, bodies=obstacle_bodies(scn)))).bodies
+    tr = Tracker()
+    tr.ingest(frame(1, 1.0, extra=bodies), 1.0)
+    sc = tr.scene(1.0)
+    np.testing.assert_allclose(sc.boxes, scn.box_array())
+    np.testing.assert_allclose(sc.cylinders, scn.cylinder_array())
+    assert sc.boxes[0, 2] == 2.1
+
+
 def test_bodies_joining_leaving_and_turning_invalid_between_frames():
     """The slot map is cached per list of bodies; every change of that list must show."""
     tr = Tracker()

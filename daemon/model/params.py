@@ -7,7 +7,7 @@ TOML, naming any bad key.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
@@ -51,6 +51,35 @@ PRESETS: dict[str, SocialParams] = {
 
 
 @dataclass(frozen=True)
+class ForceWeights:
+    """The ASFM's force weights and height gains.
+
+    The drone's total force F = α·f_goal(predicted companion point) + β·f_goal(current one)
+    + γ·Σ_j f_j(people) + δ·Σ_o f_o(obstacles) + f_h, with the height compensation
+    f_h = −k_h·(z − z_ref) − c_h·v_z. α, β, γ, δ [-]; k_h [1/s²]; c_h [1/s]; all ≥ 0.
+    """
+
+    alpha: float
+    beta: float
+    gamma: float
+    delta: float
+    k_h: float
+    c_h: float
+
+
+# Named weight sets. "shipped" is the daemon's default and what the sweep flies unless told
+# otherwise; the others stay flyable by name ([model] weights = "…", asfm sweep --weights).
+# How "shipped" was chosen, and every set's figures: bench/RESULTS.md, "The weights the daemon flies".
+SHIPPED_WEIGHTS = ForceWeights(alpha=0.4, beta=0.6, gamma=2.0, delta=1.0, k_h=2.0, c_h=1.0)
+WEIGHT_SETS: dict[str, ForceWeights] = {
+    "shipped": SHIPPED_WEIGHTS,
+    # The random search of the former sweep (24 candidates x 48 experiments x 30 s, ideal vehicle).
+    "random_search_30s": ForceWeights(alpha=0.1994, beta=0.5923, gamma=0.333, delta=0.4745,
+                                      k_h=2.017, c_h=1.594),
+}
+
+
+@dataclass(frozen=True)
 class ObstacleParams:
     """Obstacle repulsion f_o = A·exp((d − r_o)/B)·n̂_o. Project defaults (the thesis gives none
     for the drone): A [m/s²], B [m], d [m] clearance at which the force equals A."""
@@ -80,8 +109,8 @@ class CompanionParams:
 class HeightParams:
     """Height compensation f_h = −k_h (z − z_ref) − c_h v_z; z_ref is the companion height."""
 
-    k_h: float = 2.0  # 1/s²
-    c_h: float = 1.0  # 1/s
+    k_h: float = SHIPPED_WEIGHTS.k_h  # 1/s²
+    c_h: float = SHIPPED_WEIGHTS.c_h  # 1/s
 
 
 @dataclass(frozen=True)
@@ -177,10 +206,10 @@ class ControllerParams:
     """
 
     dt_s: float = 0.02
-    alpha: float = 0.4
-    beta: float = 0.6
-    gamma: float = 2.0
-    delta: float = 1.0
+    alpha: float = SHIPPED_WEIGHTS.alpha
+    beta: float = SHIPPED_WEIGHTS.beta
+    gamma: float = SHIPPED_WEIGHTS.gamma
+    delta: float = SHIPPED_WEIGHTS.delta
     drone_person: SocialParams = DRONE_PERSON
     obstacle: ObstacleParams = field(default_factory=ObstacleParams)
     desired_speed_mps: float = 2.5  # v0 of the drone's goal force
@@ -194,3 +223,16 @@ class ControllerParams:
     guards: GuardParams = field(default_factory=GuardParams)
     anticipation: AnticipationParams = field(default_factory=AnticipationParams)
     still_speed_mps: float = 0.05  # below it the anisotropy angle is taken as 0
+
+
+def with_weights(params: ControllerParams, weights: ForceWeights) -> ControllerParams:
+    """``params`` with its force weights and height gains replaced by ``weights``."""
+    return replace(params, alpha=weights.alpha, beta=weights.beta, gamma=weights.gamma,
+                   delta=weights.delta, height=HeightParams(k_h=weights.k_h, c_h=weights.c_h))
+
+
+def weights_of(params: ControllerParams) -> ForceWeights:
+    """The force weights and height gains ``params`` flies."""
+    return ForceWeights(alpha=params.alpha, beta=params.beta, gamma=params.gamma, delta=params.delta,
+                        k_h=params.height.k_h, c_h=params.height.c_h)
+

@@ -1,13 +1,16 @@
 """What differs between PX4 and ArduCopter, as data: mode numbers, the guided mode, take-off altitude.
 
+Every number comes from pymavlink (``mavutil.PX4_CUSTOM_*``, the ardupilotmega dialect's
+``COPTER_MODE`` enum), except PX4's PRECLAND sub mode, which pymavlink lacks.
+
 Sources:
 - PX4 custom modes: ``px4_custom_mode.h`` — the 32-bit custom_mode holds
-  ``main_mode << 16 | sub_mode << 24``; OFFBOARD is main mode 6, AUTO (4) sub-modes
-  TAKEOFF 2, LOITER 3, MISSION 4, RTL 5, LAND 6. OFFBOARD is accepted only while setpoints
-  already stream (> 2 Hz for > 1 s); NAV_TAKEOFF param 7 is an AMSL altitude (NaN: default).
-- ArduCopter flight modes (``mode.h``): STABILIZE 0 … GUIDED 4, LOITER 5, RTL 6, LAND 9,
-  POSHOLD 16, BRAKE 17; NAV_TAKEOFF param 7 in GUIDED is metres above home; velocity
-  commands stop after GUID_TIMEOUT (3 s).
+  ``main_mode << 16 | sub_mode << 24``; OFFBOARD and the AUTO sub modes TAKEOFF, LOITER,
+  MISSION, RTL, LAND. PX4 user guide, "Offboard mode": OFFBOARD is accepted only after a setpoint
+  stream (the "proof of life") has run at > 2 Hz for > 1 s (:attr:`Dialect.guided_stream_s`,
+  :attr:`Dialect.guided_stream_min_rate_hz`); NAV_TAKEOFF param 7 is an AMSL altitude (NaN: default).
+- ArduCopter flight modes (``mode.h``, the COPTER_MODE enum): GUIDED, LOITER, LAND …; NAV_TAKEOFF
+  param 7 in GUIDED is metres above home; velocity commands stop after GUID_TIMEOUT (3 s).
 """
 
 from __future__ import annotations
@@ -21,48 +24,25 @@ MAV_AUTOPILOT_ARDUPILOTMEGA = mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA  # 3
 MAV_AUTOPILOT_PX4 = mavutil.mavlink.MAV_AUTOPILOT_PX4  # 12
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED  # 1
 MAV_MODE_FLAG_SAFETY_ARMED = mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # 128
+PX4_MAIN_MODE_AUTO = mavutil.PX4_CUSTOM_MAIN_MODE_AUTO
 
-PX4_MAIN_MODES: dict[int, str] = {
-    1: "MANUAL",
-    2: "ALTCTL",
-    3: "POSCTL",
-    4: "AUTO",
-    5: "ACRO",
-    6: "OFFBOARD",
-    7: "STABILIZED",
-    8: "RATTITUDE",
-}
-PX4_AUTO_SUB_MODES: dict[int, str] = {
-    1: "READY",
-    2: "TAKEOFF",
-    3: "LOITER",
-    4: "MISSION",
-    5: "RTL",
-    6: "LAND",
-    8: "FOLLOW_TARGET",
-    9: "PRECLAND",
-}
+def _named(prefix: str, values: dict[str, int]) -> dict[int, str]:
+    """number -> name for the constants ``prefix + NAME`` (the name without the prefix)."""
+    return {v: k.removeprefix(prefix) for k, v in values.items() if k.startswith(prefix)}
 
+
+_MAVUTIL_CONSTANTS = {k: v for k, v in vars(mavutil).items() if isinstance(v, int)}
+# PX4 main modes and AUTO sub modes, from pymavlink's copies of px4_custom_mode.h.
+PX4_MAIN_MODES: dict[int, str] = _named("PX4_CUSTOM_MAIN_MODE_", _MAVUTIL_CONSTANTS)
+PX4_AUTO_SUB_MODES: dict[int, str] = _named("PX4_CUSTOM_SUB_MODE_AUTO_", _MAVUTIL_CONSTANTS)
+# PX4's AUTO_PRECLAND sub mode (px4_custom_mode.h), which pymavlink does not define.
+PX4_AUTO_SUB_MODES.setdefault(9, "PRECLAND")
+
+# ArduCopter flight modes: the ardupilotmega dialect's COPTER_MODE enum.
 ARDUCOPTER_MODES: dict[int, str] = {
-    0: "STABILIZE",
-    1: "ACRO",
-    2: "ALT_HOLD",
-    3: "AUTO",
-    4: "GUIDED",
-    5: "LOITER",
-    6: "RTL",
-    7: "CIRCLE",
-    9: "LAND",
-    11: "DRIFT",
-    13: "SPORT",
-    14: "FLIP",
-    15: "AUTOTUNE",
-    16: "POSHOLD",
-    17: "BRAKE",
-    18: "THROW",
-    19: "AVOID_ADSB",
-    20: "GUIDED_NOGPS",
-    21: "SMART_RTL",
+    number: entry.name.removeprefix("COPTER_MODE_")
+    for number, entry in mavutil.mavlink.enums["COPTER_MODE"].items()
+    if not entry.name.endswith("_ENUM_END")
 }
 
 
@@ -86,7 +66,10 @@ class Dialect:
     hold_mode: str
     takeoff_mode: str  # the mode NAV_TAKEOFF switches to ("" if it does not switch)
     takeoff_altitude_amsl: bool  # NAV_TAKEOFF param 7 is AMSL (PX4) or relative to home (ArduCopter)
-    needs_stream_before_guided: bool
+    # The guided mode is accepted only after setpoints have streamed this long [s] (0: no such
+    # rule), with no gap longer than 1 / guided_stream_min_rate_hz [Hz] (PX4: > 1 s at > 2 Hz).
+    guided_stream_s: float
+    guided_stream_min_rate_hz: float
     guided_timeout_s: float | None  # the autopilot stops a velocity command this long after it (ArduCopter)
     modes: dict[str, int] = field(default_factory=dict)  # name -> custom_mode
 
@@ -98,7 +81,7 @@ class Dialect:
         if self.name == "px4":
             main, sub = px4_split(custom_mode)
             m = PX4_MAIN_MODES.get(main, f"MAIN{main}")
-            return f"{m}.{PX4_AUTO_SUB_MODES.get(sub, f'SUB{sub}')}" if main == 4 else m
+            return f"{m}.{PX4_AUTO_SUB_MODES.get(sub, f'SUB{sub}')}" if main == PX4_MAIN_MODE_AUTO else m
         return f"MODE_{custom_mode}"
 
     def custom_mode(self, name: str) -> int:
@@ -118,6 +101,10 @@ class Dialect:
             return float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub)
         return float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(cm), 0.0
 
+    @property
+    def needs_stream_before_guided(self) -> bool:
+        return self.guided_stream_s > 0
+
     def is_guided(self, mode: str) -> bool:
         return mode == self.guided_mode
 
@@ -135,8 +122,9 @@ class Dialect:
 
 
 def _px4_modes() -> dict[str, int]:
-    modes = {name: px4_custom_mode(main) for main, name in PX4_MAIN_MODES.items() if main != 4}
-    modes.update({f"AUTO.{name}": px4_custom_mode(4, sub) for sub, name in PX4_AUTO_SUB_MODES.items()})
+    auto = PX4_MAIN_MODE_AUTO
+    modes = {name: px4_custom_mode(main) for main, name in PX4_MAIN_MODES.items() if main != auto}
+    modes.update({f"AUTO.{name}": px4_custom_mode(auto, sub) for sub, name in PX4_AUTO_SUB_MODES.items()})
     return modes
 
 
@@ -148,7 +136,8 @@ PX4 = Dialect(
     hold_mode="AUTO.LOITER",
     takeoff_mode="AUTO.TAKEOFF",
     takeoff_altitude_amsl=True,
-    needs_stream_before_guided=True,
+    guided_stream_s=1.0,
+    guided_stream_min_rate_hz=2.0,
     guided_timeout_s=None,
     modes=_px4_modes(),
 )
@@ -161,7 +150,8 @@ ARDUCOPTER = Dialect(
     hold_mode="LOITER",
     takeoff_mode="",
     takeoff_altitude_amsl=False,
-    needs_stream_before_guided=False,
+    guided_stream_s=0.0,
+    guided_stream_min_rate_hz=0.0,
     guided_timeout_s=3.0,
     modes={name: number for number, name in ARDUCOPTER_MODES.items()},
 )

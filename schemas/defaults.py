@@ -1,0 +1,15 @@
+"""The defaults every floor shares, defined once: the site and drone key chunks, the daemon's
+Zenoh endpoint and the MAVLink UDP port (config, command-line defaults, simulator and drivers
+all read them from here)."""
+
+from __future__ import annotations
+
+SITE = "lab"  # the capture space's key chunk: asfm/<site>/...
+DRONE = "drone1"  # the vehicle's key chunk and its mocap body name: asfm/<site>/<drone>/...
+
+ZENOH_PORT = 7450  # TCP port of the daemon's Zenoh peer
+ZENOH_ENDPOINT = f"tcp/127.0.0.1:{ZENOH_PORT}"  # loopback: the single-machine setup
+
+MAVLINK_PORT = 14540  # UDP port of the MAVLink link (PX4's offboard API port)
+MAVLINK_URL = f"udpin:127.0.0.1:{MAVLINK_PORT}"  # the daemon listens here ...
+SIM_MAVLINK_URL = f"udpout:127.0.0.1:{MAVLINK_PORT}"  # ... and the simulated vehicle sends here
