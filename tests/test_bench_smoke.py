@@ -71,3 +71,17 @@ def test_companion_bench_flies_both_variants_on_the_same_seeds(tmp_path):
         assert 0 < v["median_error_m"] <= v["worst_median_error_m"]
         assert 0 <= v["share_over_1m"] <= 1 and v["seconds_over_2m_mean"] <= v["seconds_over_2m_worst"]
         assert v["min_separation_m"] > 0
+
+
+def test_sweep_diff_pairs_by_seed(tmp_path):
+    """Only the seeds in both files are paired; the difference is B − A of each pair."""
+    head = "method,pedestrians,density,seed,performance,min_separation_m,personal_space_time_s," \
+           "floor_breaches,geofence_exits\n"
+    a = ["asfm_pred,10,0.07,1,0.5,1,0,2,0", "asfm_pred,10,0.07,2,0.7,1,0,1,0",
+         "asfm_pred,10,0.07,3,0.9,1,0,0,0"]
+    b = ["asfm_pred,10,0.07,2,0.6,1,0,4,1", "asfm_pred,10,0.07,1,0.7,1,0,0,0"]
+    (tmp_path / "a.csv").write_text(head + "\n".join(a) + "\n")
+    (tmp_path / "b.csv").write_text(head + "\n".join(b) + "\n")
+    out = run([str(BENCH / "sweep_diff.py"), str(tmp_path / "a.csv"), str(tmp_path / "b.csv")]).stdout
+    row = out.strip().splitlines()[-1]
+    assert row.startswith("| asfm_pred | 0.07 | 2 | 0.600 | 0.650 | +0.050 ± 0.294 | 3 → 4 | 0 → 1 |"), out

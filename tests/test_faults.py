@@ -415,6 +415,35 @@ def test_drone_pose_from_the_vehicle_flies_and_mocap_drone_bodies_are_ignored():
     run(scenario(), 120.0)
 
 
+def test_a_world_without_a_vehicle_sees_the_drone_where_the_daemon_says():
+    """`asfm sim world --vehicle none` beside a daemon whose drone pose comes from its vehicle
+    (a real autopilot in SITL): the feed publishes the crowd and the human only, and the drone its
+    people react to (and wait for, before walking) is where the daemon's telemetry puts it."""
+    from asfm.sim.external_vehicle import TelemetryDroneSource
+
+    class WorldWithoutVehicle(Flight):
+        def start_feed(self) -> None:
+            self.feed_vehicle = TelemetryDroneSource(self.session, self.keys)
+            super().start_feed()
+
+        def stop_feed(self) -> None:
+            super().stop_feed()
+            self.feed_vehicle.close()
+
+    async def scenario():
+        async with WorldWithoutVehicle([], mavlink={"drone_pose": "vehicle"}) as fl:
+            fl.sim.set_own_position_estimate(True)
+            await fl.take_off()  # FOLLOW, and the world walking: it saw the drone 1.2 m up
+            await fl.until(2.0)
+            seen, true = fl.feed_vehicle.true_state(), np.array(fl.sim.true_state().position)
+            assert seen is not None and np.linalg.norm(np.array(seen.position) - true) < 0.3, (seen, true)
+            assert not fl.feed_vehicle.publish_as_mocap
+            assert fl.latest().counters["sources"] == 2  # the world's mocap (no drone in it) and the vehicle
+            assert fl.latest().state == "FOLLOW"
+
+    run(scenario(), 120.0)
+
+
 @pytest.mark.parametrize("fault", ["deny", "ignore"])
 def test_arming_denied_or_never_acknowledged_ends_the_takeoff_with_the_reason(fault):
     """Bounded retries, then a clear failure: TAKEOFF → IDLE with the arm command's result."""
