@@ -45,11 +45,17 @@ class _Msg(Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
 # --------------------------------------------------------------------------- mocap
 
 
+# Any obstacle dimension [m] is at most this: bounds out inf (and sums that overflow), which the
+# controller's geometry would turn into a NaN command.
+SHAPE_MAX_M = 1e4
+_Length = Annotated[float, Meta(gt=0, le=SHAPE_MAX_M)]
+
+
 class Cylinder(Struct, frozen=True, forbid_unknown_fields=True, tag="cylinder"):
     """Vertical cylinder standing on the floor (z = 0) with its axis through the body's x, y."""
 
-    radius_m: Annotated[float, Meta(gt=0)]
-    height_m: Annotated[float, Meta(gt=0)] = 3.0
+    radius_m: _Length
+    height_m: _Length = 3.0
 
 
 class Box(Struct, frozen=True, forbid_unknown_fields=True, tag="box", omit_defaults=True):
@@ -57,10 +63,8 @@ class Box(Struct, frozen=True, forbid_unknown_fields=True, tag="box", omit_defau
     (0: standing on the floor; > 0: overhead, e.g. a shelf or a beam people walk under).
     :mod:`asfm.schemas.shapes` converts it to and from the model's [min xyz, max xyz] row."""
 
-    size_m: tuple[
-        Annotated[float, Meta(gt=0)], Annotated[float, Meta(gt=0)], Annotated[float, Meta(gt=0)]
-    ]
-    bottom_m: Annotated[float, Meta(ge=0)] = 0.0
+    size_m: tuple[_Length, _Length, _Length]
+    bottom_m: Annotated[float, Meta(ge=0, le=SHAPE_MAX_M)] = 0.0
 
 
 class Body(Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 
 import jsonschema
@@ -219,3 +220,46 @@ def test_keys_reject_bad_site_and_drone_names(bad):
         Keys(site=bad)
     with pytest.raises(ValueError, match="drone"):
         Keys(drone=bad)
+
+
+@pytest.mark.parametrize("shape", [
+    {"type": "box", "size_m": [1.0, 1.0, 1.0], "bottom_m": math.inf},
+    {"type": "box", "size_m": [1.0, 1.0, 1e308], "bottom_m": 1e308},
+    {"type": "box", "size_m": [math.inf, 1.0, 1.0]},
+    {"type": "cylinder", "radius_m": math.inf},
+    {"type": "cylinder", "radius_m": 0.3, "height_m": math.nan},
+])
+def test_an_obstacle_shape_beyond_any_site_is_one_schema_error(shape):
+    """A box raised to inf once reached the controller and made its command NaN."""
+    import msgspec
+
+    raw = msgspec.msgpack.encode({"seq": 1, "stamp_s": 1.0, "source": "x", "bodies": [
+        {"name": "o", "kind": "obstacle", "position": [0.0, 0.0, 0.0], "shape": shape}]})
+    with pytest.raises(SchemaError, match=r"shape\.(bottom_m|size_m\[\d\]|radius_m|height_m)"):
+        decode(MocapFrame, raw)
+
+
+def test_the_largest_obstacle_shape_keeps_the_command_finite():
+    import numpy as np
+
+    from asfm.daemon.controller import ControllerState, step
+    from asfm.daemon.model.params import ControllerParams
+    from asfm.daemon.tracker import Tracker
+    from asfm.schemas.messages import SHAPE_MAX_M
+    from asfm.sim.world import default_predictor
+
+    pred = default_predictor()
+    big = SHAPE_MAX_M
+    for shape in (Box(size_m=(1.0, 1.0, big), bottom_m=big), Box(size_m=(big, big, big)),
+                  Cylinder(radius_m=big, height_m=big)):
+        tr = Tracker(history_dt_s=pred.dt_s, history_len=pred.n_history)
+        for i in range(500):
+            t = i / 100
+            tr.ingest(MocapFrame(seq=i + 1, stamp_s=t, bodies=[
+                Body(name="human", kind="human", position=(0.2 * t, 0.0, 1.7)),
+                Body(name="drone1", kind="drone", position=(0.0, 1.2, 1.8)),
+                Body(name="o", kind="obstacle", position=(1.0, 1.0, 0.0), shape=shape)]), t)
+        sc = tr.scene(5.0)
+        p = ControllerParams()
+        out, _ = step(sc, ControllerState.initial(sc, p), p, pred)
+        assert np.isfinite(out.velocity).all(), (shape, out.velocity)
