@@ -435,8 +435,11 @@ def test_a_world_without_a_vehicle_sees_the_drone_where_the_daemon_says():
             fl.sim.set_own_position_estimate(True)
             await fl.take_off()  # FOLLOW, and the world walking: it saw the drone 1.2 m up
             await fl.until(2.0)
-            seen, true = fl.feed_vehicle.true_state(), np.array(fl.sim.true_state().position)
-            assert seen is not None and np.linalg.norm(np.array(seen.position) - true) < 0.3, (seen, true)
+            seen = fl.feed_vehicle.true_state()
+            assert seen is not None
+            with fl.lock:  # the very position one of the daemon's telemetry messages carried
+                told = [tuple(t.drone_position) for _, t in fl.telemetry if t.drone_position is not None]
+            assert seen.position in told, (seen.position, told[-3:])
             assert not fl.feed_vehicle.publish_as_mocap
             assert fl.latest().counters["sources"] == 2  # the world's mocap (no drone in it) and the vehicle
             assert fl.latest().state == "FOLLOW"
