@@ -419,27 +419,32 @@ def mavlink_url_error(url: str) -> str:
             f"tcp:HOST:PORT, tcpin:HOST:PORT, or a serial device such as /dev/ttyUSB0,921600)")
 
 
+def _read_toml(p: Path, label: str) -> dict[str, Any]:
+    """The TOML table of file ``p``; any failure is one ConfigError, file errors led by ``label``
+    (what the file is: "config file", "model_file:"), content errors by the file's path."""
+    try:
+        return tomllib.loads(p.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{label} {p} does not exist") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{label} {p} is a directory") from None
+    except PermissionError:
+        raise ConfigError(f"{label} {p}: permission denied") from None
+    except OSError as exc:  # a name too long, a device that fails to read, …
+        raise ConfigError(f"{label} {p}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}: {exc.reason})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    except ValueError as exc:  # a path with a NUL byte in it
+        raise ConfigError(f"{label} {p}: {exc}") from None
+
+
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> DaemonConfig:
     """Read a TOML config (None: all defaults). ``overrides`` is merged on top (CLI flags)."""
     data: dict[str, Any] = {}
     if path is not None:
-        p = Path(path)
-        try:
-            data = tomllib.loads(p.read_bytes().decode("utf-8"))
-        except FileNotFoundError:
-            raise ConfigError(f"config file {p} does not exist") from None
-        except IsADirectoryError:
-            raise ConfigError(f"config file {p} is a directory") from None
-        except PermissionError:
-            raise ConfigError(f"config file {p}: permission denied") from None
-        except OSError as exc:  # a name too long, a device that fails to read, …
-            raise ConfigError(f"config file {p}: {exc.strerror or exc}") from None
-        except UnicodeDecodeError as exc:
-            raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}: {exc.reason})") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-        except ValueError as exc:  # a path with a NUL byte in it
-            raise ConfigError(f"config file {p}: {exc}") from None
+        data = _read_toml(Path(path), "config file")
     if overrides:
         data = _merge(data, overrides)
     data = _with_model_file(data, Path(path).parent if path is not None else Path.cwd())
@@ -487,18 +492,7 @@ def read_model_file(path: str | Path) -> dict[str, Any]:
     and the key). An ``[apf]`` table (the sweep's APF baseline) is allowed and not the daemon's
     business; any other top-level key is an error."""
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_bytes().decode("utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"model_file: {p} does not exist") from None
-    except OSError as exc:  # a directory, no permission, a name too long, …
-        raise ConfigError(f"model_file: {p}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}: {exc.reason})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-    except ValueError as exc:  # a path with a NUL byte in it
-        raise ConfigError(f"model_file: {p}: {exc}") from None
+    data = _read_toml(p, "model_file:")
     extra = sorted(set(data) - {"model", "apf"})
     if extra:
         raise ConfigError(f"{p}: {extra[0]}: unknown key (a parameter file holds [model], and [apf] "
