@@ -32,6 +32,7 @@ from .model.companion import companion_point, update_heading
 from .model.guards import approach_limit, escape_direction, geofence_clamp, nearest_of, separation_floor
 from .model.params import ControllerParams
 from .model.response import ResponseModel, model_step
+from .model.scene import Scene  # noqa: F401  (re-exported: the step's input)
 from .model.shaping import ShapingState, limit_velocity, lowpass
 
 
@@ -44,34 +45,6 @@ class Predictor(Protocol):
     def n_history(self) -> int: ...
 
     def predict(self, history: np.ndarray, steps: int = 10) -> np.ndarray: ...
-
-
-@dataclass(frozen=True)
-class Scene:
-    """What the tracker (or the simulator) knows at one tick, ENU metres and m/s.
-
-    drone_pos, drone_vel, human_pos, human_vel: (..., 3).
-    human_history: (..., H, 2) the human's floor positions resampled at the predictor's step,
-    oldest first, the last row being now; H ≥ predictor.n_history.
-    people_pos (..., P, 3) other persons (not the accompanied human), people_mask (..., P),
-    people_vel (..., P, 3) their velocities where known (the approach envelope then brakes on the
-    closing speed, so the drone gives way to someone walking at it).
-    cylinders (..., C, 4) [x, y, radius, height] and boxes (..., K, 6) [min xyz, max xyz],
-    with masks; all masks are False for padding.
-    """
-
-    drone_pos: np.ndarray
-    drone_vel: np.ndarray
-    human_pos: np.ndarray
-    human_vel: np.ndarray
-    human_history: np.ndarray
-    people_pos: np.ndarray
-    people_mask: np.ndarray
-    cylinders: np.ndarray
-    cylinders_mask: np.ndarray
-    boxes: np.ndarray
-    boxes_mask: np.ndarray
-    people_vel: np.ndarray | None = None  # (..., P, 3) other persons' velocities (None: unknown)
 
 
 @dataclass(frozen=True)

@@ -51,11 +51,10 @@ import numpy as np
 
 from asfm.schemas import Box, Cylinder, MocapFrame
 
-from .controller import Scene
 from .model.scene import BOX as _BOX
 from .model.scene import CYLINDER as _CYLINDER
 from .model.scene import NO_SHAPE as _NO_SHAPE
-from .model.scene import obstacles_from_bodies, resample_history, scene_fields
+from .model.scene import Scene, build_scene, obstacles_from_bodies, resample_history
 
 log = logging.getLogger("asfm.daemon.tracker")
 
@@ -511,10 +510,10 @@ class Tracker:
         obstacle = live & (code == 3)
         pos = self._pos[:n]
         cylinders, boxes = obstacles_from_bodies(pos, self._shape_kind[:n], self._shape_par[:n], obstacle)
-        return Scene(**scene_fields(
+        return build_scene(
             drone_pos=self._pos[d].copy(), drone_vel=self._vel[d].copy(),
             human_pos=self._pos[h].copy(), human_vel=self._vel[h].copy(),
             human_history=self.human_history(),
             people_pos=pos[is_person], people_vel=self._vel[:n][is_person],
             cylinders=cylinders, boxes=boxes,
-        ))
+        )

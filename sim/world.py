@@ -52,7 +52,7 @@ from asfm.daemon.model.companion import companion_point, update_heading
 from asfm.daemon.model.params import CompanionParams, ControllerParams
 from asfm.daemon.model.predictor import ConstantVelocity
 from asfm.daemon.model.response import ARDUCOPTER_RESPONSE, ResponseModel, VehicleResponse, model_step
-from asfm.daemon.model.scene import history_span_s, resample_history, scene_fields
+from asfm.daemon.model.scene import build_scene, history_span_s, resample_history
 
 from .crowd import Crowd, CrowdParams
 from .scenario import Scenario, load_scenario
@@ -402,8 +402,8 @@ class World:
 
     def scene(self) -> ctl.Scene:
         """The controller's view of every experiment now (batched over E), assembled as the live
-        tracker assembles it (:func:`asfm.daemon.model.scene.scene_fields`)."""
-        return ctl.Scene(**scene_fields(
+        tracker assembles it (:func:`asfm.daemon.model.scene.build_scene`)."""
+        return build_scene(
             drone_pos=self.drone_pos,
             drone_vel=self.drone_vel,
             human_pos=self.human_pos,
@@ -416,7 +416,7 @@ class World:
             cylinders_mask=self.cylinders_mask,
             boxes=self.boxes,
             boxes_mask=self.boxes_mask,
-        ))
+        )
 
     # -- stepping -----------------------------------------------------------------------------
     def _control(self) -> ctl.StepOutput:

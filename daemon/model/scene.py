@@ -2,7 +2,7 @@
 
 The daemon's tracker (:mod:`asfm.daemon.tracker`) and the simulated world (:mod:`asfm.sim.world`)
 each keep their own record of the bodies (validated mocap poses, ground truth); from those records
-both build the controller's :class:`~asfm.daemon.controller.Scene` with these functions, batched
+both build the controller's :class:`Scene` with these functions, batched
 over any leading dimensions (E experiments in the world, none in the daemon):
 
 - :func:`resample_history`: the human's floor track as the predictor's input, H positions at the
@@ -13,7 +13,7 @@ over any leading dimensions (E experiments in the world, none in the daemon):
   p linear between samples and held at the ends (a standing start while the record is shorter
   than (H − 1)·dt_p);
 - :func:`obstacles_from_bodies`: cylinders and boxes placed at obstacle bodies' positions;
-- :func:`scene_fields`: the Scene's arrays, with the masks and empty obstacle sets filled in.
+- :func:`build_scene`: the :class:`Scene`, with the masks and empty obstacle sets filled in.
 
 Pure numpy: no I/O, no clock (times are given by the caller, seconds).
 """
@@ -21,10 +21,39 @@ Pure numpy: no I/O, no clock (times are given by the caller, seconds).
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 
 import numpy as np
 
 NO_SHAPE, CYLINDER, BOX = 0, 1, 2  # obstacle shape codes of :func:`obstacles_from_bodies`
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What the tracker (or the simulator) knows at one tick, ENU metres and m/s.
+
+    drone_pos, drone_vel, human_pos, human_vel: (..., 3).
+    human_history: (..., H, 2) the human's floor positions resampled at the predictor's step,
+    oldest first, the last row being now; H ≥ predictor.n_history.
+    people_pos (..., P, 3) other persons (not the accompanied human), people_mask (..., P),
+    people_vel (..., P, 3) their velocities where known (the approach envelope then brakes on the
+    closing speed, so the drone gives way to someone walking at it).
+    cylinders (..., C, 4) [x, y, radius, height] and boxes (..., K, 6) [min xyz, max xyz],
+    with masks; all masks are False for padding.
+    """
+
+    drone_pos: np.ndarray
+    drone_vel: np.ndarray
+    human_pos: np.ndarray
+    human_vel: np.ndarray
+    human_history: np.ndarray
+    people_pos: np.ndarray
+    people_mask: np.ndarray
+    cylinders: np.ndarray
+    cylinders_mask: np.ndarray
+    boxes: np.ndarray
+    boxes_mask: np.ndarray
+    people_vel: np.ndarray | None = None  # (..., P, 3) other persons' velocities (None: unknown)
 
 
 def history_span_s(dt_s: float, n: int) -> float:
@@ -92,7 +121,7 @@ def _mask(mask: np.ndarray | None, a: np.ndarray) -> np.ndarray:
     return np.ones(a.shape[:-1], dtype=bool) if mask is None else mask
 
 
-def scene_fields(
+def build_scene(
     *,
     drone_pos: np.ndarray,
     drone_vel: np.ndarray,
@@ -106,24 +135,13 @@ def scene_fields(
     cylinders_mask: np.ndarray | None = None,
     boxes: np.ndarray | None = None,
     boxes_mask: np.ndarray | None = None,
-) -> dict[str, np.ndarray]:
-    """The keyword arguments of :class:`~asfm.daemon.controller.Scene` (ENU m, m/s; shapes there):
-    ``Scene(**scene_fields(...))``. The human is not among ``people_*`` (the controller adds it);
-    a missing mask is all True, a missing obstacle set empty (with the batch dims of drone_pos)."""
+) -> Scene:
+    """The :class:`Scene` (ENU m, m/s; shapes there). The human is not among ``people_*`` (the
+    controller adds it); a missing mask is all True, a missing obstacle set empty (with the batch
+    dims of drone_pos)."""
     batch = np.shape(drone_pos)[:-1]
     cylinders = np.zeros(batch + (0, 4)) if cylinders is None else cylinders
     boxes = np.zeros(batch + (0, 6)) if boxes is None else boxes
-    return {
-        "drone_pos": drone_pos,
-        "drone_vel": drone_vel,
-        "human_pos": human_pos,
-        "human_vel": human_vel,
-        "human_history": human_history,
-        "people_pos": people_pos,
-        "people_mask": _mask(people_mask, people_pos),
-        "cylinders": cylinders,
-        "cylinders_mask": _mask(cylinders_mask, cylinders),
-        "boxes": boxes,
-        "boxes_mask": _mask(boxes_mask, boxes),
-        "people_vel": people_vel,
-    }
+    return Scene(drone_pos, drone_vel, human_pos, human_vel, human_history, people_pos,
+                 _mask(people_mask, people_pos), cylinders, _mask(cylinders_mask, cylinders), boxes,
+                 _mask(boxes_mask, boxes), people_vel)
