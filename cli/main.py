@@ -23,6 +23,7 @@ GROUPS = [
     "forces_cmd",  # asfm forces (print the forces of an example scene)
     "predict",  # asfm predict eval|train (human path predictor on ETH/UCY)
     "run_cmd",  # asfm run --config FILE (the daemon)
+    "config_cmd",  # asfm config check FILE | example | reference (the daemon's config)
     "demo_cmd",  # asfm demo (closed-loop simulated demo)
     "sim_cmd",  # asfm sim world|vehicle (the simulated world on its own)
     "ctl_cmd",  # asfm ctl status|takeoff|follow|hold|land|resume

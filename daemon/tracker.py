@@ -46,6 +46,7 @@ import itertools
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -61,7 +62,8 @@ log = logging.getLogger("asfm.daemon.tracker")
 RESET_GAP_S = 0.5  # a body unseen this long starts a fresh track (no velocity across the gap)
 PEOPLE_TIMEOUT_S = 1.0  # other bodies unseen this long are forgotten
 LOG_EVERY_S = 5.0  # at most one log line per drop reason this often (every drop is counted)
-CLOCKS = ("shared", "per_source")
+Clock = Literal["shared", "per_source"]
+CLOCKS: tuple[str, ...] = Clock.__args__
 
 
 @dataclass

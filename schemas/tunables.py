@@ -25,15 +25,20 @@ Pure Python + msgspec (floor 1: imports nothing of ours), so every floor can use
 
 from __future__ import annotations
 
+import functools
+import json
 import math
+import operator
 import re
-from dataclasses import dataclass
+import textwrap
+from dataclasses import dataclass, is_dataclass
 from typing import Annotated, Any
 
 import msgspec
 from msgspec import inspect as mi
 
-__all__ = ["FieldDoc", "convert", "error_line", "fields", "markdown_table", "range_text", "tunable"]
+__all__ = ["FieldDoc", "check", "convert", "error_line", "example_toml", "fields", "markdown_table",
+           "range_text", "tunable"]
 
 _AT = re.compile(r"^(?P<msg>.*?)(?: - at `\$(?P<path>[^`]*)`)?$", re.S)
 _SEG = re.compile(r"\.([^.\[]+)|\[(\d+)\]")
@@ -54,11 +59,71 @@ def tunable(tp: Any, description: str, **limits: Any) -> Any:
 
 
 def convert(data: Any, type_: Any, *, error: type[Exception] = ValueError) -> Any:
-    """``msgspec.convert(data, type_)``; a ValidationError becomes ``error(error_line(...))``."""
+    """``msgspec.convert(data, type_)``; a ValidationError becomes ``error(error_line(...))``.
+
+    Tables may be Structs or dataclasses (the model's parameter sets are dataclasses). msgspec
+    ignores a dataclass's unknown keys; here they are an error, as a Struct's with
+    ``forbid_unknown_fields``: a typo must not silently keep a default."""
+    unknown = _unknown_key(data, mi.type_info(type_), [])
+    if unknown:
+        raise error(unknown)
     try:
         return msgspec.convert(data, type_)
     except msgspec.ValidationError as exc:
         raise error(error_line(exc, data, type_)) from None
+
+
+def _tables(t: Any) -> list[Any]:
+    """The table types (Struct, dataclass) ``t`` may decode into, optional and unions included."""
+    t = _unwrap(t)
+    if isinstance(t, mi.UnionType):
+        return [x for u in t.types for x in _tables(u)]
+    return [t] if isinstance(t, mi.StructType | mi.DataclassType) else []
+
+
+def _unknown_key(data: Any, t: Any, segs: list[str | int]) -> str:
+    """'key: unknown key (…)' for the first key of ``data`` no table on its path declares."""
+    t = _unwrap(t)
+    if isinstance(data, dict):
+        tables = _tables(t)
+        if len(tables) != 1:
+            return ""
+        names = {f.encode_name: f.type for f in tables[0].fields}
+        for k, v in data.items():
+            if k not in names:
+                return f"{_key([*segs, k])}: unknown key (expected one of: {', '.join(sorted(names))})"
+            if found := _unknown_key(v, names[k], [*segs, k]):
+                return found
+    elif isinstance(data, list):
+        t = _strip_optional(t)
+        for i, v in enumerate(data):
+            item = (t.item_type if isinstance(t, mi.ListType | mi.VarTupleType) else
+                    t.item_types[i] if isinstance(t, mi.TupleType) and i < len(t.item_types) else None)
+            if item is not None and (found := _unknown_key(v, item, [*segs, i])):
+                return found
+    return ""
+
+
+def check(obj: Any) -> None:
+    """Check a dataclass or Struct built in code against its fields' declared limits (decoding
+    checks them already; a direct construction does not): ValueError ``field: must be …``."""
+    for f in _info(type(obj)).fields:
+        num = _number(f.type)
+        v = getattr(obj, f.name)
+        if num is None or isinstance(v, bool) or not isinstance(v, int | float):
+            continue
+        ok = not math.isnan(v) and all(
+            lim is None or op(v, lim) for lim, op in ((num.ge, operator.ge), (num.gt, operator.gt),
+                                                    (num.le, operator.le), (num.lt, operator.lt)))
+        if not ok:
+            unit = _split_unit(_description(f.type))[1]
+            raise ValueError(f"{f.encode_name}: must be {range_text(num)}{' ' + unit if unit else ''}, "
+                             f"got {_show(v)}")
+
+
+@functools.cache
+def _info(cls: type) -> Any:
+    return mi.type_info(cls)
 
 
 def error_line(exc: msgspec.ValidationError, data: Any, type_: Any) -> str:
@@ -81,6 +146,8 @@ def error_line(exc: msgspec.ValidationError, data: Any, type_: Any) -> str:
     if mm := re.match(r"Expected `(?P<t>\w+)` of length (?P<op>>=|<=) (?P<n>\d+)$", msg):
         what = "characters" if mm["t"] == "str" else "items"
         least = "at least" if mm["op"] == ">=" else "at most"
+        if mm["op"] == ">=" and mm["n"] == "1":
+            return f"{_key(segs)}: must not be empty{got}"
         return f"{_key(segs)}: must have {least} {mm['n']} {what}{got}"
     if mm := re.match(r"Expected `(?P<t>\w+)` (?:>=|>|<=|<) \S+$", msg):
         num = _number(t)
@@ -93,6 +160,11 @@ def error_line(exc: msgspec.ValidationError, data: Any, type_: Any) -> str:
         if kinds == ["array"]:
             want = f"a list{_items_text(_strip_optional(t), of=True)}"
         return f"{_key(segs)}: expected {want}{got}"
+    if mm := re.match(r"Invalid enum value (?P<v>.+)$", msg):
+        lit = _strip_optional(t)
+        values = ", ".join(str(v) for v in lit.values) if isinstance(lit, mi.LiteralType) else ""
+        return f"{_key(segs)}: must be one of {values}, got {mm['v']}" if values else \
+            f"{_key(segs)}: invalid value {mm['v']}"
     if mm := _REL_KEY.match(msg):  # a __post_init__ naming a field of its table
         return f"{_key([*segs, *_segments('.' + mm['key'])])}: {mm['rest']}"
     return f"{_key(segs)}: {msg[:1].lower()}{msg[1:]}"
@@ -141,7 +213,7 @@ def _strip_optional(t: Any) -> Any:
 
 def _child(t: Any, seg: str | int) -> Any:
     t = _strip_optional(t)
-    if isinstance(t, mi.StructType) and isinstance(seg, str):
+    if isinstance(t, mi.StructType | mi.DataclassType) and isinstance(seg, str):
         return next((f.type for f in t.fields if f.encode_name == seg), None)
     if isinstance(t, mi.ListType | mi.VarTupleType | mi.SetType | mi.FrozenSetType) and isinstance(seg, int):
         return t.item_type
@@ -240,13 +312,14 @@ def _type_text(t: Any) -> str:
         return "string"
     if isinstance(t, mi.LiteralType):
         return " or ".join(repr(v) for v in t.values)
-    if isinstance(t, mi.StructType):
+    if isinstance(t, mi.StructType | mi.DataclassType):
         return "table"
     if isinstance(t, mi.TupleType):
         return "[" + ", ".join(_type_text(i) for i in t.item_types) + "]"
     if isinstance(t, mi.ListType | mi.VarTupleType):
         inner = _unwrap(t.item_type)
-        return "array of tables" if isinstance(inner, mi.StructType) else f"list of {_type_text(inner)}"
+        return ("array of tables" if isinstance(inner, mi.StructType | mi.DataclassType) else
+                f"list of {_type_text(inner)}")
     return type(t).__name__
 
 
@@ -260,6 +333,8 @@ def _range_of(t: Any) -> str:
     if isinstance(t, mi.StrType):
         if t.max_length is not None:
             return f"{t.min_length or 0}–{t.max_length} characters"
+        if t.min_length == 1:
+            return "not empty"
         return f"≥ {t.min_length} characters" if t.min_length else ""
     if isinstance(t, mi.TupleType):
         parts = [_range_of(i) for i in t.item_types]
@@ -276,7 +351,7 @@ def _default_text(f: mi.Field) -> str:
     if f.required:
         return "required"
     v = f.default if f.default is not msgspec.NODEFAULT else f.default_factory()
-    if isinstance(v, msgspec.Struct):
+    if isinstance(v, msgspec.Struct) or is_dataclass(v):
         return "—"
     return _toml(msgspec.to_builtins(v))
 
@@ -302,10 +377,9 @@ def fields(type_: Any, prefix: str = "") -> list[FieldDoc]:
         text, unit = _split_unit(_description(f.type))
         inner = _strip_optional(f.type)
         out.append(FieldDoc(key, _type_text(f.type), unit, _default_text(f), _range_of(f.type), text))
-        if isinstance(inner, mi.StructType):
+        if isinstance(inner, mi.StructType | mi.DataclassType):
             out += fields(inner, key + ".")
-        elif isinstance(inner, mi.ListType | mi.VarTupleType) and isinstance(_unwrap(inner.item_type),
-                                                                             mi.StructType):
+        elif isinstance(inner, mi.ListType | mi.VarTupleType) and _tables(inner.item_type):
             out += fields(_unwrap(inner.item_type), key + "[].")
     return out
 
@@ -318,3 +392,54 @@ def markdown_table(type_: Any) -> str:
                  d.default, d.range, d.description)
         rows.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
     return "\n".join(rows) + "\n"
+
+
+def example_toml(obj: Any, header: str = "", width: int = 100) -> str:
+    """``obj`` (a Struct or dataclass tree, e.g. a config with every default) as a TOML file that
+    decodes back into it: every key set, each after a comment with its description, unit and
+    range; a table's scalars first, then its sub-tables (TOML's order), depth first."""
+    out = [f"# {line}".rstrip() for line in header.splitlines()] + [""] if header else []
+    _emit(obj, _info(type(obj)), [], out, width)
+    return "\n".join(out).lstrip("\n") + "\n"
+
+
+def _is_table(v: Any) -> bool:
+    return isinstance(v, msgspec.Struct) or is_dataclass(v)
+
+
+def _comment(f: mi.Field, width: int) -> list[str]:
+    text, unit = _split_unit(_description(f.type))
+    rng = _range_of(f.type)
+    lines = [f"# {w}" for w in textwrap.wrap(text + (f" [{unit}]" if unit else ""), width - 2)]
+    if rng:  # kept on one line
+        if lines and len(lines[-1]) + len(rng) + 2 <= width:
+            lines[-1] += f"; {rng}"
+        else:
+            lines.append(f"# {rng}")
+    return lines
+
+
+def _emit(obj: Any, info: Any, path: list[str], out: list[str], width: int) -> None:
+    subs = []
+    for f in info.fields:
+        v = getattr(obj, f.name)
+        if _is_table(v):
+            subs.append((f, v))
+            continue
+        out += _comment(f, width)
+        out.append(f"{f.encode_name} = {_toml_value(msgspec.to_builtins(v))}")
+    for f, v in subs:
+        out.append("")
+        out += _comment(f, width)
+        out.append(f"[{'.'.join([*path, f.encode_name])}]")
+        _emit(v, _strip_optional(f.type), [*path, f.encode_name], out, width)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)  # a TOML basic string takes JSON's escapes
+    if isinstance(v, float):
+        return "inf" if v == math.inf else "-inf" if v == -math.inf else repr(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return _toml(v)

@@ -33,27 +33,23 @@ from asfm.daemon.controller import (
 from asfm.daemon.model import forces as fm
 from asfm.daemon.model.params import ControllerParams
 from asfm.daemon.model.shaping import lowpass
+from asfm.schemas.tunables import check, tunable
 
 
 @dataclass(frozen=True)
 class ApfParams:
-    """APF gains (module docstring): xi [1/s], saturation_m [m], eta [m³/s], rho0_m [m];
-    rho_min_m [m] floors ρ so the field stays finite on contact; pred_weight w ∈ [0, 1]."""
+    """APF gains (module docstring); ρ is floored at rho_min_m so the field stays finite on contact."""
 
-    xi: float = 1.5
-    saturation_m: float = 2.0
-    eta: float = 0.3
-    rho0_m: float = 1.5
-    rho_min_m: float = 0.05
-    pred_weight: float = 0.4
-    guards: bool = False
+    xi: tunable(float, "attraction gain ξ [1/s]", gt=0, le=100) = 1.5
+    saturation_m: tunable(float, "the attraction saturates at this distance [m]", gt=0, le=100) = 2.0
+    eta: tunable(float, "repulsion gain η [m³/s]", gt=0, le=100) = 0.3
+    rho0_m: tunable(float, "repulsion range ρ0 [m]", gt=0, le=100) = 1.5
+    rho_min_m: tunable(float, "floor of the distance ρ in the repulsion [m]", gt=0, le=10) = 0.05
+    pred_weight: tunable(float, "weight w of the predicted companion point", ge=0, le=1) = 0.4
+    guards: tunable(bool, "fly the daemon's guards over the APF's command") = False
 
     def __post_init__(self) -> None:
-        for name in ("xi", "saturation_m", "eta", "rho0_m", "rho_min_m"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"ApfParams.{name} must be > 0, got {getattr(self, name)}")
-        if not 0.0 <= self.pred_weight <= 1.0:
-            raise ValueError(f"ApfParams.pred_weight must be in [0, 1], got {self.pred_weight}")
+        check(self)
 
 
 def attraction(pos: np.ndarray, goal: np.ndarray, xi: float, saturation_m: float) -> np.ndarray:

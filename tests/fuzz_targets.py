@@ -73,23 +73,21 @@ _leaf = st.one_of(
     st.text(max_size=12), st.lists(st.floats(-100, 100), max_size=4),
 )
 def _config_tables():
-    import dataclasses
-    import typing
+    from msgspec import inspect as mi
 
-    def table(cls, depth):
-        hints = typing.get_type_hints(cls)
+    def table(info, depth):
         fields = {}
-        for f in dataclasses.fields(cls):
-            tp = hints[f.name]
-            if dataclasses.is_dataclass(tp) and depth < 3:
-                fields[f.name] = st.one_of(table(tp, depth + 1), _leaf)
+        for f in info.fields:
+            tp = f.type.type if isinstance(f.type, mi.Metadata) else f.type
+            if isinstance(tp, mi.StructType | mi.DataclassType) and depth < 3:
+                fields[f.encode_name] = st.one_of(table(tp, depth + 1), _leaf)
             else:
-                fields[f.name] = _leaf
+                fields[f.encode_name] = _leaf
         names = list(fields) + ["no_such_key"]
         return st.lists(st.sampled_from(names), max_size=4, unique=True).flatmap(
             lambda ks: st.fixed_dictionaries({k: fields.get(k, _leaf) for k in ks}))
 
-    return table(DaemonConfig, 0)
+    return table(mi.type_info(DaemonConfig), 0)
 
 
 config_overrides = _config_tables()

@@ -162,8 +162,8 @@ def test_config_names_the_vehicle_preset_or_takes_a_table():
     assert got.delay_s == 0.2 and got.tau_s == 0.4
     for bad, words in [({"response": "betaflight"}, "model.anticipation.response: unknown preset"),
                        ({"response": {"delay_s": 5.0}},
-                        "model.anticipation.response: VehicleResponse.delay_s"),
-                       ({"lead_gain": 1.5}, "model.anticipation.lead_gain: must be within 0…1")]:
+                        r"model.anticipation.response.delay_s: must be in \[0, 2\] s, got 5.0"),
+                       ({"lead_gain": 1.5}, r"model.anticipation.lead_gain: must be in \[0, 1\], got 1.5")]:
         with pytest.raises(ConfigError, match=words):
             load_config(None, {"model": {"anticipation": bad}})
 

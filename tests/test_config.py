@@ -20,15 +20,17 @@ def test_shipped_example_config_loads_and_sets_the_tick():
     [
         ({"model": {"shaping": {"max_jerk": 1.0}}}, "model.shaping.max_jerk: unknown key"),
         ({"control": {"rate_hz": "fast"}}, "control.rate_hz: expected a number"),
-        ({"control": {"rate_hz": 0}}, "control.rate_hz: must be > 0"),
+        ({"control": {"rate_hz": 0}}, "control.rate_hz: must be in (0, 500] Hz, got 0"),
         ({"model": {"drone_person": "bird"}}, "model.drone_person: unknown preset 'bird'"),
         ({"model": {"guards": {"fence_min": [0, 0]}}}, "model.guards.fence_min: expected a list of 3"),
         ({"supervisor": {"auto_takeoff": "yes"}}, "supervisor.auto_takeoff: expected true or false"),
         ({"site": "my site"}, "site: site 'my site' must be one key chunk"),
         ({"mavlink": {"command_retries": 1.5}}, "mavlink.command_retries: expected an integer"),
-        ({"model": {"guards": {"escape_speed_mps": -1.5}}}, "model.guards.escape_speed_mps: must be ≥ 0"),
-        ({"model": {"guards": {"give_way_gain": -1}}}, "model.guards.give_way_gain: must be ≥ 0"),
-        ({"model": {"beta": -0.6}}, "model.beta: must be ≥ 0"),
+        ({"model": {"guards": {"escape_speed_mps": -1.5}}},
+         "model.guards.escape_speed_mps: must be in [0, 20] m/s"),
+        ({"model": {"guards": {"give_way_gain": -1}}},
+         "model.guards.give_way_gain: must be in [0, 10], got -1"),
+        ({"model": {"beta": -0.6}}, "model.beta: must be in [0, 100], got -0.6"),
         ({"model": {"companion": {"heading_rate_max_radps": -1}}},
          "model.companion.heading_rate_max_radps: must be ≥ 0"),
     ],
@@ -54,7 +56,7 @@ def test_cli_run_reports_config_error(tmp_path, capsys):
     cfg = tmp_path / "c.toml"
     cfg.write_text("[control]\nrate_hz = -1\n")
     assert main(["run", "--config", str(cfg)]) == 2
-    assert "control.rate_hz: must be > 0" in capsys.readouterr().err
+    assert "control.rate_hz: must be in (0, 500] Hz, got -1" in capsys.readouterr().err
 
 
 def test_demo_names_a_bad_scenario_before_starting_anything(capsys):
@@ -75,22 +77,25 @@ def test_demo_names_a_bad_scenario_before_starting_anything(capsys):
          "model.guards.fence_max[0]: the fence is 2 m wide in x"),
         ({"control": {"takeoff_height_m": 10}}, "control.takeoff_height_m: 10 m is outside the fence"),
         ({"model": {"companion": {"height_m": 5.0}}}, "model.companion.height_m: 5 m is outside the fence"),
-        ({"control": {"rate_hz": float("inf")}}, "control.rate_hz: must be finite"),
-        ({"control": {"rate_hz": 1e9}}, "control.rate_hz: must be ≤ 500 Hz"),
-        ({"control": {"frame_grace_s": 10}}, "control.frame_grace_s: must be below one control period"),
+        ({"control": {"rate_hz": float("inf")}}, "control.rate_hz: must be in (0, 500] Hz, got inf"),
+        ({"control": {"rate_hz": 1e9}}, "control.rate_hz: must be in (0, 500] Hz, got 1000000000.0"),
+        ({"control": {"frame_grace_s": 10}}, "control.frame_grace_s: must be in [0, 1) s, got 10"),
         ({"supervisor": {"battery_land_pct": 150}},
-         "supervisor.battery_land_pct: a percentage must be within"),
+         "supervisor.battery_land_pct: must be in [0, 100] %, got 150"),
         ({"bodies": {"human": "drone1"}}, "bodies.drone: must differ from bodies.human"),
-        ({"mavlink": {"command_retries": -1}}, "mavlink.command_retries: must be within 0–100"),
+        ({"mavlink": {"command_retries": -1}}, "mavlink.command_retries: must be in [0, 100], got -1"),
         ({"mavlink": {"url": "udp://127.0.0.1:14540"}}, "mavlink.url: 'udp://127.0.0.1:14540'"),
         ({"mavlink": {"url": "tcp:127.0.0.1:99999"}}, "mavlink.url: 'tcp:127.0.0.1:99999': port"),
         ({"mavlink": {"url": "pixhawk"}}, "mavlink.url: 'pixhawk' is not a MAVLink connection string"),
         ({"mavlink": {"url": "/dev/ttyUSB0,fast"}}, "mavlink.url: '/dev/ttyUSB0,fast': baud rate"),
-        ({"model": {"drone_person": {"k": 5.0, "A": 2.0}}}, "model.drone_person: missing B, d, lam"),
-        ({"tracker": {"clock": "gps"}}, "tracker.clock: must be one of shared, per_source"),
-        ({"tracker": {"resync_frames": 0}}, "tracker.resync_frames: must be within 1–100"),
+        ({"model": {"drone_person": {"k": 5.0, "A": 2.0}}}, "model.drone_person.B: missing (required)"),
+        ({"tracker": {"clock": "gps"}}, "tracker.clock: must be one of per_source, shared, got 'gps'"),
+        ({"tracker": {"resync_frames": 0}}, "tracker.resync_frames: must be in [1, 100], got 0"),
         ({"model": {"guards": {"fence_max": [50, 50, float("inf")]}}},
-         "model.guards.fence_max[2]: must be finite"),
+         "model.guards.fence_max[2]: must be in [-10000, 10000] m, got inf"),
+        ({"control": {"frame_grace_s": 0.03}}, "control.frame_grace_s: must be below one control period"),
+        ({"bodies": {"human": ""}}, "bodies.human: must not be empty"),
+        ({"model": {"shaping": {"max_jerk_mps3": float("nan")}}}, "model.shaping.max_jerk_mps3: must be > 0"),
         ({"supervisor": {"drone_land_timeout_s": 0.1}}, "supervisor.drone_land_timeout_s: must be ≥"),
     ],
 )
@@ -126,3 +131,61 @@ def test_a_named_weight_set_sets_six_keys_and_a_key_of_its_own_wins():
     assert (m.gamma, m.height.c_h) == (0.5, 1.1)
     with pytest.raises(ConfigError, match=r"^model\.weights: unknown weight set 'tuned' \(one of shipped"):
         load_config(None, {"model": {"weights": "tuned"}})
+
+
+def test_the_example_and_the_reference_are_generated_from_the_code():
+    from asfm.daemon.config import example_config, reference_markdown
+
+    assert (ROOT / "deploy" / "asfm.toml").read_text() == example_config(), \
+        "asfm config example > deploy/asfm.toml"
+    assert (ROOT / "docs" / "config-reference.md").read_text() == reference_markdown(), \
+        "asfm config reference > docs/config-reference.md"
+
+
+def test_the_example_decodes_back_into_the_config_it_shows(tmp_path):
+    from asfm.daemon.config import DEPLOYED, example_config
+
+    other = {"model": {"anticipation": {"response": "px4"}, "drone_person": "per_per_luber"},
+             "mavlink": {"url": "tcp:10.0.0.2:5760"}}
+    for over in ({}, DEPLOYED, other):
+        p = tmp_path / "example.toml"
+        p.write_text(example_config(over))
+        assert load_config(p) == load_config(None, over)
+    assert load_config(None, DEPLOYED) != load_config()  # the shipped file differs where it says
+
+
+def test_every_key_has_a_description_and_every_number_a_range():
+    from asfm.daemon.config import DaemonConfig
+    from asfm.schemas.tunables import fields
+
+    docs = fields(DaemonConfig)
+    assert len(docs) > 100
+    for d in docs:
+        assert d.description, d.key
+        if d.type in ("float", "int") or d.type.startswith("[float"):
+            assert d.range, d.key
+
+
+def test_cli_config_check_says_ok_or_names_the_key(tmp_path, capsys):
+    from asfm.cli.main import main
+
+    assert main(["config", "check", str(ROOT / "deploy" / "asfm.toml")]) == 0
+    assert "asfm.toml: ok (site lab" in capsys.readouterr().out
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[model.guards]\nescape_speed_mps = -1\n")
+    assert main(["config", "check", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"asfm: error: {bad}: model.guards.escape_speed_mps: must be in [0, 20] m/s, got -1"], err
+    bad.write_text("[model\n")
+    assert main(["config", "check", str(bad)]) == 2
+    assert capsys.readouterr().err.count(str(bad)) == 1
+
+
+def test_a_model_dataclass_built_in_code_meets_its_declared_limits():
+    from asfm.daemon.model.response import VehicleResponse
+    from asfm.sim.apf import ApfParams
+
+    with pytest.raises(ValueError, match=r"^tau_s: must be in \(0, 10\] s, got 0"):
+        VehicleResponse(tau_s=0.0)
+    with pytest.raises(ValueError, match=r"^pred_weight: must be in \[0, 1\], got nan"):
+        ApfParams(pred_weight=float("nan"))

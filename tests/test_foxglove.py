@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import base64
-import dataclasses
 import json
 import math
 import re
@@ -287,7 +286,7 @@ def test_daemon_sinks_record_rotate_and_serve(tmp_path):
         got += [r.typed() for r in msgs]
     assert got == sent and sinks.dropped == 0 and sinks.errors == 0
     assert sinks.view is None  # server stopped
-    assert dataclasses.asdict(cfg.record)["keep_files"] == 0
+    assert cfg.record.keep_files == 0
 
 
 def test_shipped_layout_is_the_generated_one_and_names_real_fields(tmp_path):

@@ -1,7 +1,9 @@
 """Model parameters: social-force presets (thesis Table 6.1) and the controller's settings.
 
-All dataclasses are frozen; the daemon config (``asfm.daemon.config``) builds them from
-TOML, naming any bad key.
+All dataclasses are frozen. Each field is declared once with its unit, default and range
+(:func:`asfm.schemas.tunables.tunable`); the daemon config (``asfm.daemon.config``) decodes them
+from TOML against those limits, naming any bad key, and its reference (``docs/config-reference.md``)
+and example (``deploy/asfm.toml``) are generated from them.
 """
 
 from __future__ import annotations
@@ -12,7 +14,12 @@ from functools import cached_property
 
 import numpy as np
 
+from asfm.schemas.tunables import tunable
+
 from .response import ARDUCOPTER_RESPONSE, VehicleResponse
+
+_COORD_M = tunable(float, "[m]", ge=-1.0e4, le=1.0e4)  # finite: a site is at most 20 km across
+_XYZ = tuple[_COORD_M, _COORD_M, _COORD_M]
 
 
 def _frozen_array(values) -> np.ndarray:
@@ -29,11 +36,11 @@ class SocialParams:
     range; d [m] body-contact distance; lam [-] anisotropy λ (1 = isotropic).
     """
 
-    k: float
-    A: float
-    B: float
-    d: float
-    lam: float
+    k: tunable(float, "goal-force relaxation k [1/s]", ge=0, le=100)
+    A: tunable(float, "interaction strength A [m/s²]", ge=0, le=1000)
+    B: tunable(float, "interaction range B [m]", gt=0, le=100)
+    d: tunable(float, "body-contact distance d [m]", ge=0, le=100)
+    lam: tunable(float, "anisotropy λ (1 = isotropic)", ge=0, le=1)
 
 
 # Thesis Table 6.1 (k, A, B, d, λ).
@@ -84,9 +91,9 @@ class ObstacleParams:
     """Obstacle repulsion f_o = A·exp((d − r_o)/B)·n̂_o. Project defaults (the thesis gives none
     for the drone): A [m/s²], B [m], d [m] clearance at which the force equals A."""
 
-    A: float = 4.0
-    B: float = 0.4
-    d: float = 0.3
+    A: tunable(float, "obstacle repulsion strength A [m/s²]", ge=0, le=1000) = 4.0
+    B: tunable(float, "obstacle repulsion range B [m]", gt=0, le=100) = 0.4
+    d: tunable(float, "clearance at which the obstacle force equals A [m]", ge=-10, le=10) = 0.3
 
 
 @dataclass(frozen=True)
@@ -98,30 +105,33 @@ class CompanionParams:
     heading_rate_max_radps: the companion point's heading turns at most this fast (inf: no limit).
     """
 
-    distance_m: float = 1.2
-    angle_rad: float = math.pi / 2
-    height_m: float = 1.8
-    heading_deadband_mps: float = 0.2
-    heading_rate_max_radps: float = 1.0
+    distance_m: tunable(float, "companion distance d_c from the human [m]", ge=0, le=100) = 1.2
+    angle_rad: tunable(float, "companion angle φ_c from the human's heading, + = the human's left [rad]",
+                       ge=-math.pi, le=math.pi) = math.pi / 2
+    height_m: tunable(float, "companion height h_c above the floor [m]", ge=0, le=100) = 1.8
+    heading_deadband_mps: tunable(float, "below this walking speed the human's heading is held [m/s]",
+                                  ge=0, le=10) = 0.2
+    heading_rate_max_radps: tunable(float, "the companion point swings round the human at most this fast "
+                                    "(inf: no limit) [rad/s]", ge=0) = 1.0
 
 
 @dataclass(frozen=True)
 class HeightParams:
     """Height compensation f_h = −k_h (z − z_ref) − c_h v_z; z_ref is the companion height."""
 
-    k_h: float = SHIPPED_WEIGHTS.k_h  # 1/s²
-    c_h: float = SHIPPED_WEIGHTS.c_h  # 1/s
+    k_h: tunable(float, "height stiffness k_h [1/s²]", ge=0, le=100) = SHIPPED_WEIGHTS.k_h
+    c_h: tunable(float, "height damping c_h [1/s]", ge=0, le=100) = SHIPPED_WEIGHTS.c_h
 
 
 @dataclass(frozen=True)
 class ShapingParams:
     """Command shaping: force low-pass and velocity-command limits (inf disables a limit)."""
 
-    force_tau_s: float = 0.08
-    max_speed_h_mps: float = 2.5
-    max_speed_v_mps: float = 1.0
-    max_accel_mps2: float = 3.0
-    max_jerk_mps3: float = 20.0
+    force_tau_s: tunable(float, "low-pass time constant of the force (0: none) [s]", ge=0, le=10) = 0.08
+    max_speed_h_mps: tunable(float, "horizontal speed limit of the command (inf: none) [m/s]", gt=0) = 2.5
+    max_speed_v_mps: tunable(float, "vertical speed limit of the command (inf: none) [m/s]", gt=0) = 1.0
+    max_accel_mps2: tunable(float, "acceleration limit of the command (inf: none) [m/s²]", gt=0) = 3.0
+    max_jerk_mps3: tunable(float, "jerk limit of the command (inf: none) [m/s³]", gt=0) = 20.0
 
 
 @dataclass(frozen=True)
@@ -149,19 +159,26 @@ class GuardParams:
     fence_margin_m)); outside the box the command returns inward at return_speed_mps.
     """
 
-    separation_floor_m: float = 0.5
-    floor_reaction_m: float = 0.3
-    escape_speed_mps: float = 1.5
-    approach_brake_mps2: float = 1.5
-    approach_buffer_m: float = 0.2
-    escape_from_all: bool = True
-    give_way_gain: float = 1.0
-    give_way_min_tangential_mps: float = 0.1
-    fence_min: tuple[float, float, float] = (-50.0, -50.0, 0.3)
-    fence_max: tuple[float, float, float] = (50.0, 50.0, 4.0)
-    fence_margin_m: float = 0.3
-    fence_brake_mps2: float = 2.0
-    return_speed_mps: float = 0.5
+    separation_floor_m: tunable(float, "hard floor on the drone–person body distance [m]", ge=0, le=10) = 0.5
+    floor_reaction_m: tunable(float, "the floor's escape starts this far before it [m]", ge=0, le=10) = 0.3
+    escape_speed_mps: tunable(float, "speed of the floor's escape [m/s]", ge=0, le=20) = 1.5
+    approach_brake_mps2: tunable(float, "approach speed towards a person ≤ √(2·a·(r − floor − buffer)) "
+                                 "[m/s²]", ge=0, le=100) = 1.5
+    approach_buffer_m: tunable(float, "distance the approach braking keeps for the vehicle's lag [m]",
+                               ge=0, le=10) = 0.2
+    escape_from_all: tunable(bool, "the escape leaves everyone inside the floor's reach (false: the "
+                             "nearest only)") = True
+    give_way_gain: tunable(float, "the cut closing speed, added back sideways (0: brake only)",
+                           ge=0, le=10) = 1.0
+    give_way_min_tangential_mps: tunable(float, "pass on the side already passing at this tangential "
+                                         "speed, else away from the human [m/s]", ge=0, le=10) = 0.1
+    fence_min: tunable(_XYZ, "geofence box, lower corner (ENU): set it to the capture volume [m]") = \
+        (-50.0, -50.0, 0.3)
+    fence_max: tunable(_XYZ, "geofence box, upper corner (ENU) [m]") = (50.0, 50.0, 4.0)
+    fence_margin_m: tunable(float, "the fence brakes to a stop this far inside its walls [m]",
+                            ge=0, le=10) = 0.3
+    fence_brake_mps2: tunable(float, "deceleration of the fence's braking curve [m/s²]", ge=0, le=100) = 2.0
+    return_speed_mps: tunable(float, "speed back inside when outside the fence [m/s]", ge=0, le=10) = 0.5
 
     @cached_property
     def fence_min_array(self) -> np.ndarray:
@@ -188,8 +205,9 @@ class AnticipationParams:
     turns it off; bench/RESULTS.md has what it does in the batched world and in the demo.
     """
 
-    response: VehicleResponse = ARDUCOPTER_RESPONSE
-    lead_gain: float = 0.0
+    response: tunable(VehicleResponse, "how the vehicle's velocity follows the command: a table, or "
+                      "a preset name (ardupilot, px4)") = ARDUCOPTER_RESPONSE
+    lead_gain: tunable(float, "share of the vehicle's lag the goals anticipate (0: off)", ge=0, le=1) = 0.0
 
     @property
     def lead_s(self) -> float:
@@ -205,24 +223,34 @@ class ControllerParams:
     point, β on the current one, γ on people, δ on obstacles.
     """
 
-    dt_s: float = 0.02
-    alpha: float = SHIPPED_WEIGHTS.alpha
-    beta: float = SHIPPED_WEIGHTS.beta
-    gamma: float = SHIPPED_WEIGHTS.gamma
-    delta: float = SHIPPED_WEIGHTS.delta
-    drone_person: SocialParams = DRONE_PERSON
-    obstacle: ObstacleParams = field(default_factory=ObstacleParams)
-    desired_speed_mps: float = 2.5  # v0 of the drone's goal force
-    slow_radius_m: float = 1.2  # r_slow: inside it the desired speed falls linearly to 0
-    person_height_m: float = 1.8
-    prediction_horizon_s: float = 1.2
-    prediction_steps: int = 10
-    companion: CompanionParams = field(default_factory=CompanionParams)
-    height: HeightParams = field(default_factory=HeightParams)
-    shaping: ShapingParams = field(default_factory=ShapingParams)
-    guards: GuardParams = field(default_factory=GuardParams)
-    anticipation: AnticipationParams = field(default_factory=AnticipationParams)
-    still_speed_mps: float = 0.05  # below it the anisotropy angle is taken as 0
+    dt_s: tunable(float, "the step's period; the daemon sets it to 1/control.rate_hz [s]", gt=0, le=1) = 0.02
+    alpha: tunable(float, "weight α of the predicted companion point", ge=0, le=100) = SHIPPED_WEIGHTS.alpha
+    beta: tunable(float, "weight β of the current companion point", ge=0, le=100) = SHIPPED_WEIGHTS.beta
+    gamma: tunable(float, "weight γ of the people force", ge=0, le=100) = SHIPPED_WEIGHTS.gamma
+    delta: tunable(float, "weight δ of the obstacle force", ge=0, le=100) = SHIPPED_WEIGHTS.delta
+    drone_person: tunable(SocialParams, "how the drone reacts to people (Table 6.1): a table, or a preset "
+                          "name (drone_person, robot_person_ferrer, per_per_zanlungo, per_per_luber)") = \
+        DRONE_PERSON
+    obstacle: tunable(ObstacleParams, "the obstacles' repulsion") = field(default_factory=ObstacleParams)
+    desired_speed_mps: tunable(float, "desired speed v0 of the drone's goal force [m/s]", ge=0, le=20) = 2.5
+    slow_radius_m: tunable(float, "inside r_slow of a goal the desired speed falls linearly to 0 [m]",
+                           ge=0, le=100) = 1.2
+    person_height_m: tunable(float, "height of a person's body segment h_p [m]", ge=0, le=5) = 1.8
+    prediction_horizon_s: tunable(float, "how far ahead the human's path is predicted [s]",
+                                  ge=0, le=10) = 1.2
+    prediction_steps: tunable(int, "steps of the predicted path", ge=1, le=1000) = 10
+    companion: tunable(CompanionParams, "where the drone flies relative to the human") = \
+        field(default_factory=CompanionParams)
+    height: tunable(HeightParams, "height compensation f_h = −k_h (z − z_ref) − c_h v_z") = \
+        field(default_factory=HeightParams)
+    shaping: tunable(ShapingParams, "command shaping: low-pass and limits") = \
+        field(default_factory=ShapingParams)
+    guards: tunable(GuardParams, "safety guards: separation floor, approach envelope, give way, geofence") = \
+        field(default_factory=GuardParams)
+    anticipation: tunable(AnticipationParams, "the controller's model of its own vehicle") = \
+        field(default_factory=AnticipationParams)
+    still_speed_mps: tunable(float, "below this speed a person's anisotropy angle is taken as 0 [m/s]",
+                             ge=0, le=1) = 0.05
 
 
 def with_weights(params: ControllerParams, weights: ForceWeights) -> ControllerParams:

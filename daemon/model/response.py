@@ -32,28 +32,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from asfm.schemas.tunables import check, tunable
+
 
 @dataclass(frozen=True, slots=True)
 class VehicleResponse:
-    """delay_s [s] dead time (0–2); tau_s [s] horizontal velocity time constant 1/K_v;
-    max_accel_h_mps2, max_jerk_h_mps3 horizontal limits; tau_z_s, max_accel_z_mps2,
-    max_jerk_z_mps3 the vertical ones (inf disables a limit)."""
+    """The response's parameters (module docstring); inf disables a limit."""
 
-    delay_s: float = 0.0
-    tau_s: float = 0.5
-    max_accel_h_mps2: float = 2.5
-    max_jerk_h_mps3: float = 5.0
-    tau_z_s: float = 0.5
-    max_accel_z_mps2: float = 2.5
-    max_jerk_z_mps3: float = 5.0
+    delay_s: tunable(float, "dead time from command to the velocity controller [s]", ge=0, le=2) = 0.0
+    tau_s: tunable(float, "horizontal velocity time constant 1/K_v [s]", gt=0, le=10) = 0.5
+    max_accel_h_mps2: tunable(float, "horizontal acceleration limit [m/s²]", gt=0) = 2.5
+    max_jerk_h_mps3: tunable(float, "horizontal jerk limit [m/s³]", gt=0) = 5.0
+    tau_z_s: tunable(float, "vertical velocity time constant [s]", gt=0, le=10) = 0.5
+    max_accel_z_mps2: tunable(float, "vertical acceleration limit [m/s²]", gt=0) = 2.5
+    max_jerk_z_mps3: tunable(float, "vertical jerk limit [m/s³]", gt=0) = 5.0
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.delay_s) and 0.0 <= self.delay_s <= 2.0):
-            raise ValueError(f"VehicleResponse.delay_s must be in [0, 2] s, got {self.delay_s}")
-        for name in ("tau_s", "max_accel_h_mps2", "max_jerk_h_mps3", "tau_z_s", "max_accel_z_mps2",
-                     "max_jerk_z_mps3"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"VehicleResponse.{name} must be > 0, got {getattr(self, name)}")
+        check(self)  # a response built in code meets the same limits as one read from a file
 
 
 ARDUCOPTER_RESPONSE = VehicleResponse(delay_s=0.15, tau_s=0.5, max_accel_h_mps2=2.5, max_jerk_h_mps3=5.0,
