@@ -1,11 +1,12 @@
 """Two sweeps of the same seeds, compared pair by pair: mean ρ of each, the paired difference
-(B − A, ± the 95 % half-width 1.96·sd/√n), and the floor breaches and geofence exits of each, per
-(method, density).
+(B − A, ± the 95 % half-width 1.96·sd/√n), and the floor breaches, geofence exits and overflights
+of each, per (method, density).
 
     python bench/sweep_diff.py A/results.csv B/results.csv [--names A B]
 
 Both files are what ``asfm sweep`` / ``bench/bench_sweep.py`` write; only the (method, density,
-seed) rows present in both are compared. Prints a Markdown table.
+seed) rows present in both are compared. Prints a Markdown table; a file without the
+``overflights`` column (written before it existed) shows "–" there.
 """
 
 from __future__ import annotations
@@ -20,6 +21,13 @@ from collections import defaultdict
 def read(path: str) -> dict[tuple[str, float, int], dict]:
     with open(path, newline="") as f:
         return {(r["method"], float(r["density"]), int(r["seed"])): r for r in csv.DictReader(f)}
+
+
+def _total(rows: list[dict], key: str) -> int | None:
+    """Σ of an integer column, None when the file has no such column."""
+    if any(key not in r or r[key] in ("", None) for r in rows):
+        return None
+    return sum(int(r[key]) for r in rows)
 
 
 def compare(a: dict, b: dict) -> list[dict]:
@@ -41,8 +49,14 @@ def compare(a: dict, b: dict) -> list[dict]:
             "breaches_b": sum(int(y["floor_breaches"]) for _, y in pairs),
             "exits_a": sum(int(x["geofence_exits"]) for x, _ in pairs),
             "exits_b": sum(int(y["geofence_exits"]) for _, y in pairs),
+            "overflights_a": _total([x for x, _ in pairs], "overflights"),
+            "overflights_b": _total([y for _, y in pairs], "overflights"),
         })
     return rows
+
+
+def _show(n: int | None) -> str:
+    return "–" if n is None else str(n)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -61,12 +75,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     na, nb = args.names
     print(f"| method | density /m² | n | ρ {na} | ρ {nb} | {nb} − {na} (paired, 95 %) | "
-          f"breaches {na} → {nb} | exits {na} → {nb} |")
-    print("|---|---|---|---|---|---|---|---|")
+          f"breaches {na} → {nb} | exits {na} → {nb} | overflights {na} → {nb} |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['method']} | {r['density']:.2f} | {r['n']} | {r['rho_a']:.3f} | {r['rho_b']:.3f} | "
               f"{r['diff']:+.3f} ± {r['half']:.3f} | {r['breaches_a']} → {r['breaches_b']} | "
-              f"{r['exits_a']} → {r['exits_b']} |")
+              f"{r['exits_a']} → {r['exits_b']} | "
+              f"{_show(r['overflights_a'])} → {_show(r['overflights_b'])} |")
     return 0
 
 

@@ -66,6 +66,10 @@ def register(sub) -> None:
     p.add_argument("--methods", default=None,
                    help="comma-separated subset of asfm_pred,asfm,apf (default: all three)")
     p.add_argument("--scenario", default="sweep", help="scenario name or TOML file")
+    p.add_argument("--reaction", default=None, metavar="NAME",
+                   help="how pedestrians react to the drone: weak (the drone-person forces, a 0.2-0.3 m "
+                   "step aside), attentive (as from each other) or oblivious (not at all); default: "
+                   "the scenario's pedestrians.drone_reaction (weak). Recorded in results.csv")
     p.add_argument("--batch-size", type=int, default=128, help="experiments per batch")
     p.add_argument("--config", default=None, metavar="FILE",
                    help="fly this daemon config's [model] (and its model_file) instead of the daemon's "
@@ -127,6 +131,11 @@ def _run(args) -> int:
         scenario = load_scenario(args.scenario)
     except ScenarioError as exc:
         raise CliError(str(exc)) from exc
+    if args.reaction is not None:
+        try:
+            scenario = scenario.with_drone_reaction(args.reaction)
+        except ScenarioError as exc:
+            raise CliError(f"--reaction: {exc}") from None
     kw = {"scenario": scenario, "duration_s": args.duration, "dt_s": args.dt, "batch_size": args.batch_size}
     kw["controller"] = _controller(args)
     if args.params:
@@ -156,6 +165,9 @@ def _run(args) -> int:
     if args.dask and importlib.util.find_spec("distributed") is None:
         raise CliError("--dask needs the optional extra: pip install 'asfm[dask]'")
     if args.tune:
+        if args.reaction is not None:
+            raise CliError("--reaction applies to a sweep, not to --tune (the fit flies the scenario's "
+                           "pedestrians.drone_reaction: set it in the scenario file)")
         return _tune(args, sw, scenario, kw)
     n_m = len(kw.get("methods", sw.METHODS))
     n_d = len(kw.get("densities", sw.DEFAULT_DENSITIES))
@@ -164,6 +176,7 @@ def _run(args) -> int:
     how = "" if total == args.experiments else (
         f" ({args.experiments} rounded up to a whole number of paired seeds per cell)")
     print(f"sweep: {total} experiments = {n_m} methods x {n_d} densities x {per} seeds{how}, "
+          f"pedestrians' drone reaction {scenario.drone_reaction}, "
           f"{args.workers} worker(s), writing to {args.out}/", file=sys.stderr, flush=True)
     bars: list = []
 

@@ -9,8 +9,11 @@ Every person (the accompanied human and the pedestrians alike) is a vertical seg
   own desired speed v0,i and relaxation k of the person–person set;
 - f_ij: :func:`~asfm.daemon.model.forces.interaction_forces` with the person–person set
   (thesis Table 6.1, Zanlungo by default), over the agent's neighbour list;
-- f_drone: the same interaction law from the drone (a point at its height) with the drone–person
-  set (Table 6.1), so people step aside from a low drone and barely notice one high above them;
+- f_drone: the same interaction law from the drone (a point at its height) with the set the
+  pedestrians' *drone reaction* names (:data:`DRONE_REACTIONS`): ``"weak"`` (the default) the
+  drone–person set (Table 6.1), so people step aside 0.2–0.3 m from a low drone and barely notice
+  one high above them; ``"attentive"`` the person–person set (they avoid the drone as they avoid
+  each other); ``"oblivious"`` none (f_drone = 0);
 - f_o: :func:`~asfm.daemon.model.forces.obstacle_forces`, horizontal only.
 
 The force laws are the daemon's (``asfm.daemon.model.forces``); this module only gathers the
@@ -31,7 +34,9 @@ canonical list (ascending agent index), so the choice never changes a result.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Literal
 
 import numpy as np
 
@@ -44,19 +49,24 @@ from asfm.daemon.model.params import (
     SocialParams,
 )
 
+# The pedestrians' reaction to the drone, by name (a scenario's ``pedestrians.drone_reaction``);
+# :data:`DRONE_REACTIONS` maps each to its force set.
+DroneReaction = Literal["weak", "attentive", "oblivious"]
+
 
 @dataclass(frozen=True)
 class CrowdParams:
     """Crowd physics and neighbour search. Units: m, s, m/s, m/s².
 
-    person: person–person set; drone: how people react to the drone; obstacle: people's
-    obstacle repulsion (stronger and shorter than the drone's default so walkers graze pillars
-    without entering them); r_slow_m: the goal force's slow-down radius (the human stops at the
-    end of an open route; pedestrians re-draw before they slow down).
+    person: person–person set; drone: how people react to the drone (None: not at all;
+    :meth:`for_reaction` picks it by name); obstacle: people's obstacle repulsion (stronger and
+    shorter than the drone's default so walkers graze pillars without entering them); r_slow_m:
+    the goal force's slow-down radius (the human stops at the end of an open route; pedestrians
+    re-draw before they slow down).
     """
 
     person: SocialParams = PER_PER_ZANLUNGO
-    drone: SocialParams = DRONE_PERSON
+    drone: SocialParams | None = DRONE_PERSON
     obstacle: ObstacleParams = field(default_factory=lambda: ObstacleParams(A=10.0, B=0.2, d=0.35))
     person_height_m: float = ControllerParams.person_height_m  # the model's h_p [m]
     max_speed_mps: float = 2.0
@@ -67,6 +77,16 @@ class CrowdParams:
     rebuild_interval_s: float = 0.4
     max_neighbours: int = 12
     kdtree_above: int = 200
+
+    @classmethod
+    def for_reaction(cls, reaction: DroneReaction, **fields) -> CrowdParams:
+        """CrowdParams(**fields) with the drone force of the named reaction (:data:`DRONE_REACTIONS`);
+        ``"weak"`` with no fields is ``CrowdParams()``. Unknown name: ValueError."""
+        if reaction not in DRONE_REACTIONS:
+            raise ValueError(f"unknown drone reaction {reaction!r}: expected one of "
+                             f"{', '.join(DRONE_REACTIONS)}")
+        base = cls(**fields)
+        return replace(base, drone=DRONE_REACTIONS[reaction](base))
 
     @staticmethod
     def _cutoff(A: float, B: float, d: float, f_min: float) -> float:
@@ -81,13 +101,24 @@ class CrowdParams:
 
     @property
     def drone_cutoff_m(self) -> float:
+        """As :attr:`person_cutoff_m` for the drone force; 0 when people ignore the drone."""
         p = self.drone
+        if p is None:
+            return 0.0
         return self._cutoff(p.A, p.B, p.d, self.negligible_mps2)
 
     @property
     def obstacle_cutoff_m(self) -> float:
         p = self.obstacle
         return self._cutoff(p.A, p.B, p.d, self.negligible_mps2)
+
+
+# How pedestrians react to the drone: the social-force set of f_drone, from the crowd's params.
+DRONE_REACTIONS: dict[str, Callable[[CrowdParams], SocialParams | None]] = {
+    "weak": lambda p: DRONE_PERSON,  # Table 6.1's drone–person set: a 0.2–0.3 m step aside
+    "attentive": lambda p: p.person,  # as they avoid each other
+    "oblivious": lambda p: None,  # no drone force
+}
 
 
 def _canonical(idx: np.ndarray, valid: np.ndarray, n_agents: int) -> tuple[np.ndarray, np.ndarray]:
@@ -221,7 +252,7 @@ def crowd_accel(
                 still_speed=params.still_speed_mps,
             )[:, 0, 0, :]
             acc = _scatter_add(acc, agent, f)
-    if drone_pos is not None:
+    if drone_pos is not None and params.drone is not None:
         dxy = pos[..., :2] - drone_pos[:, None, :2]
         near = (dxy[..., 0] ** 2 + dxy[..., 1] ** 2 < params.drone_cutoff_m**2) & mask
         if drone_mask is not None:

@@ -26,10 +26,15 @@ Per experiment also: ``min_separation_m`` the smallest body distance from the dr
 to any person (a vertical segment of ``person_height_m``) — the distance the daemon's separation
 floor acts on; ``personal_space_time_s`` the time the drone's centre spends inside a personal
 space (horizontal distance < personal_radius_m to any person, the human included);
-``floor_breaches`` the number of times the body distance falls below ``separation_floor_m``
-(an episode ends when it is back above the floor + ``breach_hysteresis_m``, 0.1 m, so jitter at
-the floor counts once); ``geofence_exits`` the number of times the drone leaves the
-geofence box (episodes).
+``overflights`` the number of times the drone is over a person: above the top of their segment
+(drone z > ``person_height_m``) and within ``overflight_radius_m`` (0.5 m) of them horizontally,
+the human included; ``floor_breaches`` the number of breach episodes, where a breach is the body
+distance below ``separation_floor_m`` *or* an overflight (a drone high over a head is a breach
+though its body distance may exceed the floor). Both are counted as episodes with the hysteresis
+``breach_hysteresis_m`` = η (0.1 m), so jitter at a threshold counts once: an overflight lasts
+while some person is within overflight_radius + η horizontally with the drone above their top −
+η; a breach lasts while the body distance is below the floor + η or an overflight lasts.
+``geofence_exits`` the number of times the drone leaves the geofence box (episodes).
 """
 
 from __future__ import annotations
@@ -62,6 +67,7 @@ class MetricParams:
     person_height_m: float = ControllerParams.person_height_m
     separation_floor_m: float = GuardParams.separation_floor_m
     breach_hysteresis_m: float = 0.1
+    overflight_radius_m: float = 0.5
 
 
 def footprint_samples(n: int, radius: float) -> np.ndarray:
@@ -146,7 +152,9 @@ class MetricAccumulator:
         self.ps_time = np.zeros(E)
         self.breaches = np.zeros(E, dtype=np.int64)
         self.exits = np.zeros(E, dtype=np.int64)
+        self.overflights = np.zeros(E, dtype=np.int64)
         self._in_breach = np.zeros(E, dtype=bool)
+        self._in_overflight = np.zeros(E, dtype=bool)
         self._outside = np.zeros(E, dtype=bool)
 
     def update(
@@ -171,19 +179,27 @@ class MetricAccumulator:
         self.min_sep = np.minimum(self.min_sep, dist)
         dxy = everyone[..., :2] - drone_pos[:, None, :2]
         d2 = np.where(mask, dxy[..., 0] ** 2 + dxy[..., 1] ** 2, np.inf)
-        self.ps_time += dt * (d2.min(axis=-1) < p.personal_radius_m**2)
-        # An episode starts below the floor and ends only above floor + hysteresis, so a drone
-        # hovering at the floor is one breach, not one per tick of jitter.
-        start = (dist < p.separation_floor_m) & ~self._in_breach
+        d2_min = d2.min(axis=-1)
+        self.ps_time += dt * (d2_min < p.personal_radius_m**2)
+        # An episode starts past a threshold and ends only when back beyond it by the hysteresis,
+        # so a drone hovering at the floor (or at a head's edge) is one episode, not one per tick.
+        eta, h, z = p.breach_hysteresis_m, p.person_height_m, drone_pos[:, 2]
+        over = (z > h) & (d2_min < p.overflight_radius_m**2)
+        over_held = (z > h - eta) & (d2_min < (p.overflight_radius_m + eta) ** 2)
+        start = over & ~self._in_overflight
+        self.overflights += start
+        self._in_overflight = (self._in_overflight | start) & over_held
+        start = ((dist < p.separation_floor_m) | over) & ~self._in_breach
         self.breaches += start
-        self._in_breach = (self._in_breach | start) & (dist < p.separation_floor_m + p.breach_hysteresis_m)
+        held = (dist < p.separation_floor_m + eta) | self._in_overflight
+        self._in_breach = (self._in_breach | start) & held
         outside = np.any((drone_pos < self.lo) | (drone_pos > self.hi), axis=-1)
         self.exits += outside & ~self._outside
         self._outside = outside
 
     def results(self) -> dict[str, np.ndarray]:
         """performance (mean ρ after settling; NaN if the run was shorter), min_separation_m,
-        personal_space_time_s, floor_breaches, geofence_exits — each (E,)."""
+        personal_space_time_s, floor_breaches, geofence_exits, overflights — each (E,)."""
         perf = self.rho_sum / self.rho_n if self.rho_n else np.full_like(self.rho_sum, np.nan)
         return {
             "performance": perf,
@@ -191,4 +207,5 @@ class MetricAccumulator:
             "personal_space_time_s": self.ps_time.copy(),
             "floor_breaches": self.breaches.copy(),
             "geofence_exits": self.exits.copy(),
+            "overflights": self.overflights.copy(),
         }

@@ -36,6 +36,7 @@ crowd size, the seed and the drone's start. ENU metres, seconds. Example (every 
     count = 6
     speed_mps = 1.2             # mean desired speed, drawn per pedestrian
     speed_sd_mps = 0.15
+    drone_reaction = "weak"     # how they avoid the drone: "weak" | "attentive" | "oblivious"
 
     [drone]
     start = [-6.0, -2.8, 0.0]   # on the floor beside the human's start
@@ -66,6 +67,8 @@ import numpy as np
 from msgspec import Meta, field
 
 from asfm.schemas import shapes, tunables
+
+from .crowd import DRONE_REACTIONS, DroneReaction
 
 
 class ScenarioError(ValueError):
@@ -167,11 +170,15 @@ class Human(_Table, frozen=True):
 
 
 class Pedestrians(_Table, frozen=True):
-    """The crowd: how many, how fast (speeds drawn per pedestrian, normal)."""
+    """The crowd: how many, how fast (speeds drawn per pedestrian, normal), how they react to the
+    drone (:data:`asfm.sim.crowd.DRONE_REACTIONS`)."""
 
     count: _doc(int, "number of pedestrians", ge=0, le=100_000) = 0
     speed_mps: _doc(Speed, "mean desired speed [m/s]") = 1.2
     speed_sd_mps: _doc(float, "standard deviation of the desired speed [m/s]", ge=0.0, le=1.0) = 0.15
+    drone_reaction: _doc(DroneReaction, "their force from the drone: weak = the drone–person set "
+                         "(a 0.2–0.3 m step aside), attentive = the person–person set (as from each "
+                         "other), oblivious = none") = "weak"
 
 
 class Drone(_Table, frozen=True):
@@ -220,6 +227,7 @@ class Scenario(_Table, frozen=True, kw_only=True):
     pedestrians = property(lambda self: self.crowd.count, doc="pedestrians.count")
     pedestrian_speed_mps = property(lambda self: self.crowd.speed_mps, doc="pedestrians.speed_mps [m/s]")
     pedestrian_speed_sd_mps = property(lambda self: self.crowd.speed_sd_mps, doc="pedestrians.speed_sd_mps")
+    drone_reaction = property(lambda self: self.crowd.drone_reaction, doc="pedestrians.drone_reaction")
     drone_start = property(lambda self: self.drone.start, doc="drone.start [m] or None")
 
     # -- derived ---------------------------------------------------------------------------
@@ -247,6 +255,14 @@ class Scenario(_Table, frozen=True, kw_only=True):
             raise ScenarioError(f"density: must be a finite number ≥ 0 [1/m²], got {density!r}")
         count = int(round(density * self.area_m2))
         return self.replace(crowd=msgspec.structs.replace(self.crowd, count=count))
+
+    def with_drone_reaction(self, reaction: str) -> Scenario:
+        """The same scene with the pedestrians' drone reaction replaced (a name of
+        :data:`asfm.sim.crowd.DRONE_REACTIONS`)."""
+        if reaction not in DRONE_REACTIONS:
+            raise ScenarioError(f"pedestrians.drone_reaction: expected one of "
+                                f"{', '.join(map(repr, DRONE_REACTIONS))}, got {reaction!r}")
+        return self.replace(crowd=msgspec.structs.replace(self.crowd, drone_reaction=reaction))
 
     def replace(self, **changes: Any) -> Scenario:
         """A copy with some tables (attribute names: ``crowd``, ``geofence``, …) replaced."""

@@ -10,6 +10,9 @@ each experiment depends only on its seed, so results are identical for any numbe
 The ASFM methods fly the daemon's controller parameters (its defaults, or whatever ``controller``
 is given: a daemon config's [model], a named weight set, a fitted parameter file).
 
+The pedestrians react to the drone as the scenario's ``pedestrians.drone_reaction`` says, or as
+``plan(reaction=…)`` overrides it; every result row records the reaction it flew.
+
 Seeds: experiment i of density index d has seed ``seed · 10⁹ + d · 10⁶ + i``; the metric fit
 (:mod:`asfm.sim.fit`) uses seeds from ``TUNING_SEED_BASE`` on, which the sweep never uses.
 """
@@ -47,6 +50,8 @@ RESULT_FIELDS = (
     "personal_space_time_s",
     "floor_breaches",
     "geofence_exits",
+    "overflights",
+    "drone_reaction",
 )
 
 # The APF baseline's gains (bench/RESULTS.md, "## Sweep": a random search, the same budget and
@@ -133,6 +138,8 @@ def run_batch(spec: BatchSpec, predictor=None) -> list[dict]:
             "personal_space_time_s": float(res["personal_space_time_s"][i]),
             "floor_breaches": int(res["floor_breaches"][i]),
             "geofence_exits": int(res["geofence_exits"][i]),
+            "overflights": int(res["overflights"][i]),
+            "drone_reaction": scn.drone_reaction,
         }
         for i, s in enumerate(spec.seeds)
     ]
@@ -150,10 +157,13 @@ def plan(
     batch_size: int = 128,
     controller: ControllerParams | None = None,
     apf: ApfParams | None = None,
+    reaction: str | None = None,
 ) -> list[BatchSpec]:
     """The batches of a sweep of about ``experiments`` experiments: ⌈experiments / (methods ·
     densities)⌉ seeds per density, shared by every method. ``controller``: the ASFM's parameters
-    (default: the daemon's, ``ControllerParams()``); ``apf``: the baseline's (default TUNED_APF)."""
+    (default: the daemon's, ``ControllerParams()``); ``apf``: the baseline's (default TUNED_APF);
+    ``reaction``: the pedestrians' drone reaction (:data:`asfm.sim.crowd.DRONE_REACTIONS`) in
+    place of the scenario's (ScenarioError for an unknown name)."""
     if experiments < 1:
         raise ValueError("experiments must be >= 1")
     if batch_size < 1:
@@ -162,6 +172,8 @@ def plan(
         if m not in METHODS:
             raise ValueError(f"unknown method {m!r}: expected one of {', '.join(METHODS)}")
     scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    if reaction is not None:
+        scn = scn.with_drone_reaction(reaction)
     dur = scn.duration_s if duration_s is None else duration_s
     per = math.ceil(experiments / (len(methods) * len(densities)))
     ctrl = controller or ControllerParams()
@@ -290,6 +302,8 @@ def summarize(rows: Iterable[dict]) -> list[dict]:
                 "personal_space_time_s_mean": float(np.mean([r["personal_space_time_s"] for r in rs])),
                 "floor_breaches_total": int(sum(r["floor_breaches"] for r in rs)),
                 "geofence_exits_total": int(sum(r["geofence_exits"] for r in rs)),
+                "overflights_total": int(sum(r["overflights"] for r in rs)),
+                "drone_reaction": rs[0]["drone_reaction"],
             }
         )
     return out
@@ -337,7 +351,7 @@ def plot(summary: list[dict], path: Path, title: str = "") -> None:
 def format_summary(summary: list[dict]) -> str:
     head = (
         f"{'method':<10} {'density':>7} {'peds':>4} {'n':>5} {'perf':>6} {'95% interval':>15} "
-        f"{'minsep':>6} {'PS s':>5} {'breach':>6} {'exits':>5}"
+        f"{'minsep':>6} {'PS s':>5} {'breach':>6} {'exits':>5} {'over':>5}"
     )
     lines = [head, "-" * len(head)]
     for r in summary:
@@ -345,7 +359,8 @@ def format_summary(summary: list[dict]) -> str:
             f"{r['method']:<10} {r['density']:>7.2f} {r['pedestrians']:>4d} {r['n']:>5d} "
             f"{r['performance_mean']:>6.3f} [{r['ci95_low']:.3f}, {r['ci95_high']:.3f}] "
             f"{r['min_separation_m_min']:>6.2f} {r['personal_space_time_s_mean']:>5.2f} "
-            f"{r['floor_breaches_total']:>6d} {r['geofence_exits_total']:>5d}"
+            f"{r['floor_breaches_total']:>6d} {r['geofence_exits_total']:>5d} "
+            f"{r['overflights_total']:>5d}"
         )
     return "\n".join(lines)
 
@@ -374,7 +389,7 @@ def run_sweep(
         summary,
         out / "performance_vs_density.png",
         f"{len(rows)} experiments, {specs[0].duration_s:g} s each, scenario '{scn.name}' "
-        f"({scn.area_m2:g} m²)",
+        f"({scn.area_m2:g} m²), pedestrians' drone reaction '{scn.drone_reaction}'",
     )
     return summary
 

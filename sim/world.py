@@ -2,7 +2,8 @@
 
 Each experiment holds the accompanied human (walking its route), N pedestrians (walking to
 random destinations, a new one on arrival), static obstacles and one drone. People react to
-each other, to the obstacles and to the drone (:mod:`asfm.sim.crowd`, the daemon's force laws).
+each other, to the obstacles and to the drone (:mod:`asfm.sim.crowd`, the daemon's force laws;
+the drone's force as the scenario's ``pedestrians.drone_reaction`` names).
 
 The drone is either
 
@@ -238,9 +239,10 @@ class World:
     (the controller runs at it in internal mode); ``method`` ``asfm_pred`` | ``asfm`` | ``apf``;
     ``controller_params`` (default :class:`ControllerParams`; its ``dt_s`` and geofence are set
     from this world); ``apf_params`` (:class:`asfm.sim.apf.ApfParams`); ``predictor`` (default
-    :func:`default_predictor`); ``crowd_params``; ``vehicle`` the internal vehicle's velocity
-    response (default the ArduCopter preset the simulated vehicle flies); ``destinations``
-    pre-drawn destinations per pedestrian (cycled).
+    :func:`default_predictor`); ``crowd_params`` (default: the scenario's
+    ``pedestrians.drone_reaction``, :meth:`CrowdParams.for_reaction`; given, it wins);
+    ``vehicle`` the internal vehicle's velocity response (default the ArduCopter preset the
+    simulated vehicle flies); ``destinations`` pre-drawn destinations per pedestrian (cycled).
     """
 
     def __init__(
@@ -277,7 +279,7 @@ class World:
         )
         if self.seeds.shape != (E,):
             raise ValueError(f"need one seed per experiment ({E}), got {self.seeds.shape[0]}")
-        self.crowd_params = crowd_params or CrowdParams()
+        self.crowd_params = crowd_params or CrowdParams.for_reaction(scenario.drone_reaction)
         self.arrive_radius_m = arrive_radius_m
         self.vehicle = vehicle
         self.method = method

@@ -222,3 +222,63 @@ def test_the_simulated_feed_puts_people_at_the_models_person_height():
     feed.tick(1 / 120)
     people = [b for b in frames[-1].bodies if b.kind in ("human", "pedestrian")]
     assert len(people) > 1 and {b.position[2] for b in people} == {h_p}
+
+
+def _walk_past(params: CrowdParams, drone: np.ndarray | None, steps: int = 80) -> np.ndarray:
+    """One walker from (−3, 0) to (6, 0) past a hovering drone; its track (steps, 3)."""
+    c = Crowd(np.array([[[-3.0, 0.0, 0.0]]]), np.array([[[1.2, 0.0, 0.0]]]), np.array([[[6.0, 0.0, 0.0]]]),
+              np.full((1, 1), 1.2), np.ones((1, 1), dtype=bool), params)
+    track = []
+    for _ in range(steps):
+        c.step(0.05, **({} if drone is None else {"drone_pos": drone}))
+        track.append(c.pos[0, 0].copy())
+    return np.array(track)
+
+
+def test_the_drone_reactions_are_one_mapping_the_scenario_names():
+    from typing import get_args
+
+    from asfm.sim.crowd import DRONE_REACTIONS, DroneReaction
+
+    assert tuple(DRONE_REACTIONS) == get_args(DroneReaction) == ("weak", "attentive", "oblivious")
+    assert CrowdParams.for_reaction("weak") == CrowdParams()  # today's default, field for field
+    p = CrowdParams.for_reaction("attentive", max_neighbours=5)
+    assert p.drone == p.person and p.max_neighbours == 5
+    assert CrowdParams.for_reaction("oblivious").drone is None
+    with pytest.raises(ValueError, match="unknown drone reaction 'shy'"):
+        CrowdParams.for_reaction("shy")
+
+
+def test_oblivious_pedestrians_walk_the_same_wherever_the_drone_is():
+    p = CrowdParams.for_reaction("oblivious")
+    alone = _walk_past(p, None)
+    for drone in ([0.0, 0.15, 1.5], [-1.0, 0.0, 0.5], [2.0, -0.3, 1.8]):
+        np.testing.assert_array_equal(_walk_past(p, np.array([drone])), alone)
+    # The weak reaction does notice the same drone (so the comparison above can fail).
+    assert not np.array_equal(_walk_past(CrowdParams(), np.array([[0.0, 0.15, 1.5]])), alone)
+
+
+def test_attentive_pedestrians_step_further_aside_than_weak_ones():
+    drone = np.array([[0.0, 0.15, 1.5]])
+    weak = np.abs(_walk_past(CrowdParams.for_reaction("weak"), drone)[:, 1]).max()
+    attentive = np.abs(_walk_past(CrowdParams.for_reaction("attentive"), drone)[:, 1]).max()
+    assert 0.2 < weak < 0.35  # the drone–person set's step aside
+    assert attentive > 1.5 * weak
+
+
+def test_the_world_reacts_as_its_scenario_says_and_explicit_params_win():
+    scn = load_scenario("plaza")
+    assert scn.drone_reaction == "weak"
+    kw = dict(experiments=2, predictor=ConstantVelocityPredictor())
+    default, explicit = World(scn, **kw), World(scn, crowd_params=CrowdParams(), **kw)
+    assert default.crowd_params == CrowdParams()
+    for _ in range(60):
+        default.step()
+        explicit.step()
+    np.testing.assert_array_equal(default.crowd.pos, explicit.crowd.pos)  # weak: bit for bit today's
+    np.testing.assert_array_equal(default.drone_pos, explicit.drone_pos)
+    assert World(scn.with_drone_reaction("oblivious"), **kw).crowd_params.drone is None
+    att = World(scn.with_drone_reaction("attentive"), **kw).crowd_params
+    assert att.drone == att.person
+    mine = CrowdParams(max_neighbours=4)
+    assert World(scn.with_drone_reaction("oblivious"), crowd_params=mine, **kw).crowd_params is mine

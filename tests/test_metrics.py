@@ -112,3 +112,45 @@ def test_accumulator_counts_episodes_time_and_separation():
     assert r["min_separation_m"][0] == pytest.approx(0.4)
     assert r["personal_space_time_s"][0] == pytest.approx(0.4)  # four samples closer than 0.6 m
     assert 0.0 < r["performance"][0] < 1.0
+
+
+SETTLED = MetricParams(settle_s=0.0)
+
+
+def _episodes(track, params=SETTLED):
+    """Feed drone positions (x, y, z) beside a human standing at the origin; the figures."""
+    acc = MetricAccumulator(1, ((-5.0, -5.0, 0.3), (5.0, 5.0, 4.0)), LEFT, params)
+    none, none_mask = np.zeros((1, 0, 3)), np.zeros((1, 0), dtype=bool)
+    for i, d in enumerate(track):
+        acc.update(0.1 * (i + 1), 0.1, np.array([d], dtype=float), np.zeros((1, 3)), np.array([0.0]),
+                   none, none_mask)
+    return acc.results()
+
+
+def test_a_drone_over_a_head_is_a_breach_and_an_overflight():
+    # 0.3 m beside the human's axis, 0.6 m above the top of the 1.8 m segment: body distance
+    # √(0.3² + 0.6²) = 0.67 m is above the 0.5 m floor, but the drone is over the head.
+    r = _episodes([(0.3, 0.0, 2.4)] * 5 + [(1.5, 0.0, 2.4)] * 3)
+    assert r["min_separation_m"][0] > MetricParams().separation_floor_m
+    assert r["overflights"][0] == 1 and r["floor_breaches"][0] == 1
+    # Without the overflight rule (radius 0) the same flight had no breach at all.
+    r0 = _episodes([(0.3, 0.0, 2.4)] * 5, MetricParams(settle_s=0.0, overflight_radius_m=0.0))
+    assert r0["overflights"][0] == 0 and r0["floor_breaches"][0] == 0
+
+
+def test_a_drone_beside_a_person_at_the_same_distance_is_a_breach_not_an_overflight():
+    r = _episodes([(0.3, 0.0, 1.5)] * 5 + [(1.5, 0.0, 1.5)] * 3)  # beside the segment, 0.3 m away
+    assert r["floor_breaches"][0] == 1 and r["overflights"][0] == 0
+
+
+def test_overflight_jitter_at_the_radius_or_the_head_counts_one_episode():
+    # Horizontal jitter across 0.5 m at 2.4 m (body distance > floor + hysteresis throughout) and
+    # height jitter across the 1.8 m top at 0.45 m: one episode each, then a second one.
+    wobble = [(0.45, 0.0, 2.4), (0.55, 0.0, 2.4), (0.48, 0.0, 2.4), (0.58, 0.0, 2.4), (0.45, 0.0, 2.4)]
+    r = _episodes(wobble + [(1.5, 0.0, 2.4)] + wobble)
+    assert r["min_separation_m"][0] > 0.6
+    assert r["overflights"][0] == 2 and r["floor_breaches"][0] == 2
+    bob = [(0.2, 0.0, 1.85), (0.2, 0.0, 1.75), (0.2, 0.0, 1.82), (0.2, 0.0, 1.76)]
+    r = _episodes(bob + [(0.2, 0.0, 1.5)] + bob)
+    assert r["overflights"][0] == 2  # back to 1.5 m (below the top − 0.1 m) ends the first
+    assert r["floor_breaches"][0] == 1  # the body distance stays below the floor: one breach

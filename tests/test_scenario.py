@@ -46,7 +46,7 @@ def test_the_reference_lists_every_key_with_unit_default_and_range():
     ({"obstacles": {"boxes": [{"min": [1, 1, -1], "max": [2, 2, 1]}]}},
      "obstacles.boxes[0].min[2]: must be in [0, 10000] m, got -1"),
     ({"pedestrians": {"cout": 3}},
-     "pedestrians.cout: unknown key (expected one of: count, speed_mps, speed_sd_mps)"),
+     "pedestrians.cout: unknown key (expected one of: count, drone_reaction, speed_mps, speed_sd_mps)"),
     ({"pedestrians": {"count": -3}}, "pedestrians.count: must be in [0, 100000], got -3"),
     ({"pedestrians": {"count": 2.5}}, "pedestrians.count: expected an integer, got 2.5"),
     ({"colour": "red"}, "colour: unknown key"),
@@ -62,7 +62,7 @@ def test_the_reference_lists_every_key_with_unit_default_and_range():
     ({"area": 5}, "area: expected a table, got 5"),
     ({"fence": {"min": [0, 0, 5], "max": [1, 1, 4]}}, "fence.max: must be above min on every axis"),
     ({"drone": {"start": [0, 0]}}, "drone.start: expected a list of 3 numbers, got [0, 0]"),
-    ({"name": ""}, "name: must have at least 1 characters, got ''"),
+    ({"name": ""}, "name: must not be empty, got ''"),
     ({"seed": -1}, "seed: must be in [0, 4294967295], got -1"),
     ({"duration_s": math.inf}, "duration_s: must be in (0, 86400] s, got inf"),
 ])
@@ -159,3 +159,27 @@ def test_cli_prints_the_reference_and_checks_a_file(tmp_path, capsys):
     assert main(["sim", "scenario", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
     assert "human.spedd: unknown key" in err and "\n" not in err
+
+
+def test_the_pedestrians_drone_reaction_is_a_named_choice(tmp_path):
+    assert scenario_from_dict(BASE).drone_reaction == "weak"  # the default: today's crowd
+    for name in ("weak", "attentive", "oblivious"):
+        s = scenario_from_dict({**BASE, "pedestrians": {"count": 3, "drone_reaction": name}})
+        assert s.drone_reaction == s.crowd.drone_reaction == name and s.pedestrians == 3
+    bad = tmp_path / "shy.toml"
+    bad.write_text('[area]\nx = [0.0, 1.0]\ny = [0.0, 1.0]\n[human]\nwaypoints = [[0.5, 0.5]]\n'
+                   '[pedestrians]\ndrone_reaction = "shy"\n')
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(bad)
+    msg = str(exc.value)
+    assert msg.startswith("pedestrians.drone_reaction: ") and "'shy'" in msg and "\n" not in msg
+    with pytest.raises(ScenarioError, match="^pedestrians.drone_reaction: expected a string"):
+        scenario_from_dict({**BASE, "pedestrians": {"drone_reaction": 1}})
+    # The sweep's override checks the name the same way and leaves the rest of the scene alone.
+    s = load_scenario("plaza")
+    o = s.with_drone_reaction("oblivious")
+    assert o.drone_reaction == "oblivious" and o.replace(crowd=s.crowd) == s and s.drone_reaction == "weak"
+    with pytest.raises(ScenarioError) as exc:
+        s.with_drone_reaction("shy")
+    assert str(exc.value) == ("pedestrians.drone_reaction: expected one of 'weak', 'attentive', "
+                              "'oblivious', got 'shy'")

@@ -32,6 +32,7 @@ def test_sweep_writes_every_output_file(one_worker):
     assert {r["density"] for r in rows} == {"0.0", "0.1"}
     for r in rows:
         assert 0.0 <= float(r["performance"]) <= 1.0
+        assert int(r["overflights"]) >= 0 and r["drone_reaction"] == "weak"  # the scenario's default
     # Paired: every method flies the same seeds at a density.
     seeds = {m: sorted(r["seed"] for r in rows if r["method"] == m) for m in ("asfm_pred", "asfm", "apf")}
     assert seeds["asfm_pred"] == seeds["asfm"] == seeds["apf"]
@@ -148,5 +149,38 @@ def test_the_sweep_flies_the_daemons_parameters_unless_told(tmp_path):
     with pytest.raises(CliError, match="^--weights: unknown set 'x'"):
         _controller(ns(config=None, weights="x"))
     cfg.write_text("[model]\ngamma = -1\n")
-    with pytest.raises(CliError, match=r"^--config: model\.gamma: must be ≥ 0"):
+    with pytest.raises(CliError, match=r"^--config: model\.gamma: must be .*got -1$"):
         _controller(ns(config=str(cfg), weights=None))
+
+
+def test_results_keep_their_columns_and_add_overflights_and_the_reaction_at_the_end():
+    assert RESULT_FIELDS == ("method", "pedestrians", "density", "seed", "performance", "min_separation_m",
+                             "personal_space_time_s", "floor_breaches", "geofence_exits", "overflights",
+                             "drone_reaction")
+
+
+def test_the_sweep_chooses_the_pedestrians_reaction(tmp_path, capsys):
+    """plan(reaction=…) / `asfm sweep --reaction` override the scenario's; rows record it; the
+    same seeds fly differently when the pedestrians ignore the drone."""
+    assert {s.scenario.drone_reaction for s in plan(18, reaction="oblivious")} == {"oblivious"}
+    assert {s.scenario.drone_reaction for s in plan(18)} == {"weak"}
+    args = ["sweep", "--experiments", "2", "--duration", "8", "--densities", "0.3", "--methods", "asfm_pred",
+            "--workers", "1", "--quiet"]
+    for reaction in ("weak", "oblivious"):
+        assert main([*args, "--out", str(tmp_path / reaction), "--reaction", reaction]) == 0
+    out = capsys.readouterr().out
+    assert "over" in out.splitlines()[0]  # the summary's overflight column
+    weak, obl = _read(tmp_path / "weak" / "results.csv"), _read(tmp_path / "oblivious" / "results.csv")
+    assert {r["drone_reaction"] for r in weak} == {"weak"}
+    assert {r["drone_reaction"] for r in obl} == {"oblivious"}
+    assert [r["seed"] for r in weak] == [r["seed"] for r in obl]
+
+    def figures(rows):
+        return [(r["performance"], r["min_separation_m"], r["personal_space_time_s"]) for r in rows]
+
+    assert figures(weak) != figures(obl)
+    summary = _read(tmp_path / "oblivious" / "summary.csv")
+    assert {s["drone_reaction"] for s in summary} == {"oblivious"} and "overflights_total" in summary[0]
+    assert main([*args, "--out", str(tmp_path / "bad"), "--reaction", "shy"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--reaction: pedestrians.drone_reaction: expected one of" in err
