@@ -29,7 +29,15 @@ import numpy as np
 
 from .model import forces as fm
 from .model.companion import companion_point, update_heading
-from .model.guards import approach_limit, escape_direction, geofence_clamp, nearest_of, separation_floor
+from .model.guards import (
+    approach_limit,
+    collision_avoidance,
+    escape_direction,
+    geofence_clamp,
+    nearest_of,
+    no_way_over_heads,
+    separation_floor,
+)
 from .model.params import ControllerParams
 from .model.response import ResponseModel, model_step
 from .model.scene import Scene  # noqa: F401  (re-exported: the step's input)
@@ -241,16 +249,22 @@ def shape_and_guard(
 ) -> Guarded:
     """The one path from a method's velocity target (..., 3) [m/s] to the command sent.
 
-    approach envelope → speed/accel/jerk limits → separation floor → geofence clamp
-    (``asfm.daemon.model.guards``, ``asfm.daemon.model.shaping``). People are the accompanied
-    human first, then the others (:func:`people_with_human`), with their body geometry
-    n̂ (..., P, 3) and distance r (..., P) from the drone. ``guards=False`` shapes only (the
-    APF baseline measured as a method on its own). ``lead`` (..., 3) [m]: how far ahead the
-    vehicle is going to be (:class:`ControllerState`'s model, times ``lead_gain``); the geofence
-    brakes from there, and allows for the rest of the vehicle's lag as a reaction time.
+    [walkers' predicted paths (``guards.ttc_gain_m`` > 0)] → approach envelope →
+    speed/accel/jerk limits → separation floor → geofence clamp (``asfm.daemon.model.guards``,
+    ``asfm.daemon.model.shaping``). People are the accompanied human first, then the others
+    (:func:`people_with_human`), with their body geometry n̂ (..., P, 3) and distance r (..., P)
+    from the drone; the guards see no way over a head (``guards.no_way_over_heads``).
+    ``guards=False`` shapes only (the APF baseline measured as a method on its own). ``lead``
+    (..., 3) [m]: how far ahead the vehicle is going to be (:class:`ControllerState`'s model,
+    times ``lead_gain``); the geofence brakes from there, and allows for the rest of the
+    vehicle's lag as a reaction time.
     """
     sp, gp, r = params.shaping, params.guards, scene.drone_pos
     no = np.zeros(r.shape[:-1], dtype=bool)
+    away_xy = r[..., :2] - scene.human_pos[..., :2]
+    if guards:  # over a head is as close as beside it (an overflight is a breach)
+        n_people, d_people = no_way_over_heads(n_people, d_people, r, people_with_human(scene)[0],
+                                               params.person_height_m, away_xy)
     dist, away = nearest_of(n_people, d_people, people_mask)
     if not guards:
         v_shaped, a_shaped = limit_velocity(shaping, target, params.dt_s, sp)
@@ -261,9 +275,13 @@ def shape_and_guard(
     people_vel = None
     if scene.people_vel is not None:
         people_vel = np.concatenate([scene.human_vel[..., None, :], scene.people_vel], axis=-2)
+    if gp.ttc_gain_m > 0.0:  # off the walkers' predicted paths (not the human's: the goal places it)
+        dodge, _ = collision_avoidance(r, scene.drone_vel, scene.people_pos, scene.people_vel,
+                                       scene.people_mask, away_xy, gp)
+        target = target + dodge
     # No stepping round the accompanied human (person 0): the companion goal places the drone.
     target, braking = approach_limit(target, n_people, d_people, people_mask, gp, people_vel,
-                                     r[..., :2] - scene.human_pos[..., :2], _others(people_mask))
+                                     away_xy, _others(people_mask))
     v_shaped, a_shaped = limit_velocity(shaping, target, params.dt_s, sp)
     # Guards: safety beats smoothness.
     away = escape_direction(n_people, d_people, people_mask, dist, away, gp)

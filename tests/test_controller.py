@@ -429,3 +429,14 @@ def test_without_giving_way_the_same_walker_herds_the_drone_back():
     errs, seps, passed_x = _head_on(0.0)
     assert errs.max() > 3.0 and (errs > 1.0).sum() * 0.02 > 3.0
     assert seps.min() >= 0.5  # the envelope and the floor still keep it safe, only far behind
+
+
+def test_a_drone_over_a_head_escapes_sideways_not_up():
+    # 0.6 m above a standing pedestrian's head, 0.3 m to the side: clear by body distance
+    # (0.67 m), but an overflight: the floor acts and moves it off the space over their head.
+    p = BASE
+    at, vel = _walker(0.0, start=(-3.0, 0.0))
+    scene = _scene([0.3, 0.0, 2.4], [0.0, 0.0, 0.0], at, vel(0.0), 0.0, people=[[0.0, 0.0, 0.0]])
+    out, _ = step(scene, ControllerState.initial(scene, p), p, ConstantVelocity())
+    assert out.floor_active and abs(out.nearest_person_m - 0.3) < 1e-9
+    np.testing.assert_allclose(out.velocity, [p.guards.escape_speed_mps, 0.0, 0.0], atol=1e-9)

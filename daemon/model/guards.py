@@ -40,6 +40,29 @@ def nearest_of(n_hat: np.ndarray, dist: np.ndarray, mask: np.ndarray) -> tuple[n
     return d, n
 
 
+def no_way_over_heads(
+    n_hat: np.ndarray, dist: np.ndarray, drone_pos: np.ndarray, people_pos: np.ndarray,
+    person_height: float, away_xy: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The guards' geometry of the people: each a vertical column with no top. A drone above
+    a person's head (z > p_z + h_p) is as close to them as it is horizontally, r_j = |r − p_j|_xy,
+    with n̂_j horizontal, so the floor, the approach envelope and the escape keep it off the space
+    over their head as off their body (if it falls, it falls on them); below the top the body
+    geometry (n̂ (..., P, 3), r (..., P)) is unchanged. Straight above someone, n̂_j is the
+    direction away from the accompanied human, ``away_xy`` = r − p_h (..., 2)."""
+    above = drone_pos[..., None, 2] > people_pos[..., 2] + person_height
+    if not above.any():
+        return n_hat, dist
+    dxy = drone_pos[..., None, :2] - people_pos[..., :2]
+    h = np.hypot(dxy[..., 0], dxy[..., 1])
+    a = np.broadcast_to(away_xy[..., None, :], dxy.shape)
+    a_size = np.hypot(a[..., 0], a[..., 1])
+    fallback = np.where((a_size > 1e-9)[..., None], a / np.maximum(a_size, 1e-9)[..., None], [1.0, 0.0])
+    n_xy = np.where((h > 1e-9)[..., None], dxy / np.maximum(h, 1e-9)[..., None], fallback)
+    n_col = np.concatenate([n_xy, np.zeros(n_xy.shape[:-1] + (1,))], axis=-1)
+    return np.where(above[..., None], n_col, n_hat), np.where(above, h, dist)
+
+
 def give_way_sides(
     n_hat: np.ndarray, rel_vel: np.ndarray, away_xy: np.ndarray, min_tangential_mps: float
 ) -> np.ndarray:
@@ -105,6 +128,60 @@ def approach_limit(
         out = out + push.sum(axis=0)
     else:
         np.add.at(out, idx[:-1], push)
+    return out, active
+
+
+def collision_avoidance(
+    drone_pos: np.ndarray, drone_vel: np.ndarray, people_pos: np.ndarray, people_vel: np.ndarray | None,
+    mask: np.ndarray, away_xy: np.ndarray, params: GuardParams,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Anticipation: a velocity [m/s] that steers the drone off each walker's predicted path, in
+    the manner of the time-to-collision power law of Karamouzas, Skinner & Guy (PRL 113, 238701,
+    2014), in the floor plane.
+
+    With x = r − p_j and w = v − v_j the drone's horizontal position and velocity relative to
+    person j (both moving straight on), the time to collision τ_j is the first τ ≥ 0 with
+    |x + w τ| = R, R = ``ttc_radius_m`` (0 when already inside R; none when they do not meet).
+    The drone is pushed along m̂_j, the unit offset of their closest approach, x − (x·ŵ)ŵ — the
+    direction that widens the miss distance fastest — with the power law's speed
+
+        Δv = Σ_j min(c, k · e^(−τ_j/τ0) / τ_j²) · m̂_j,
+
+    k = ``ttc_gain_m`` [m·s] (0: off), τ0 = ``ttc_time_s`` [s], c = ``ttc_max_mps`` [m/s]. Met
+    head-on (the miss offset below 1 cm) m̂_j is the side away from the accompanied human, as in
+    :func:`give_way_sides`. drone (..., 3), people (..., P, 3), velocities alike (people's None:
+    standing), mask (..., P), away_xy = r − p_h (..., 2) → (Δv (..., 3), active (...))."""
+    shape = np.broadcast_shapes(drone_pos.shape[:-1], mask.shape[:-1])
+    k, tau0, cap, R = params.ttc_gain_m, params.ttc_time_s, params.ttc_max_mps, params.ttc_radius_m
+    if k <= 0.0 or mask.shape[-1] == 0:
+        return np.zeros(shape + (3,)), np.zeros(shape, dtype=bool)
+    x = drone_pos[..., None, :2] - people_pos[..., :2]
+    w = drone_vel[..., None, :2] - (0.0 if people_vel is None else people_vel[..., :2])
+    a = (w * w).sum(axis=-1)
+    b = (x * w).sum(axis=-1)
+    c = (x * x).sum(axis=-1) - R * R
+    disc = b * b - a * c
+    meet = mask & (((b < 0.0) & (disc > 0.0)) | (c < 0.0))
+    # First root of a τ² + 2 b τ + c = 0 in its cancellation-free form c / (−b + √disc).
+    tau = np.where(c < 0.0, 0.0, c / np.maximum(-b + np.sqrt(np.maximum(disc, 0.0)), 1e-12))
+    speed = np.where(meet, np.minimum(cap, k * np.exp(-tau / tau0) / np.maximum(tau * tau, 1e-12)), 0.0)
+    speed = np.where(speed > 1e-3 * cap, speed, 0.0)  # far-off meetings: nothing to do
+    active = (speed > 0.0).any(axis=-1)
+    if not active.any():
+        return np.zeros(shape + (3,)), active
+    w_hat = w / np.maximum(np.sqrt(a), 1e-9)[..., None]
+    miss = x - (x * w_hat).sum(axis=-1, keepdims=True) * w_hat
+    size = np.hypot(miss[..., 0], miss[..., 1])
+    # Head-on: the side away from the accompanied human (⟂ to w), whichever of ±.
+    side = np.stack([-w_hat[..., 1], w_hat[..., 0]], axis=-1)
+    side *= np.where((side * away_xy[..., None, :]).sum(axis=-1) >= 0.0, 1.0, -1.0)[..., None]
+    m_hat = np.where((size > 0.01)[..., None], miss / np.maximum(size, 1e-9)[..., None], side)
+    # Inside R with no relative motion: straight away.
+    still = (a < 1e-12)[..., None]
+    x_hat = x / np.maximum(np.hypot(x[..., 0], x[..., 1]), 1e-9)[..., None]
+    m_hat = np.where(still, x_hat, m_hat)
+    out = np.zeros(shape + (3,))
+    out[..., :2] = (speed[..., None, :] @ m_hat)[..., 0, :]
     return out, active
 
 
