@@ -85,3 +85,15 @@ def test_sweep_diff_pairs_by_seed(tmp_path):
     out = run([str(BENCH / "sweep_diff.py"), str(tmp_path / "a.csv"), str(tmp_path / "b.csv")]).stdout
     row = out.strip().splitlines()[-1]
     assert row.startswith("| asfm_pred | 0.07 | 2 | 0.600 | 0.650 | +0.050 ± 0.294 | 3 → 4 | 0 → 1 |"), out
+
+
+def test_variants_bench_flies_each_config_on_the_same_seeds(tmp_path):
+    cfg = tmp_path / "ttc.toml"
+    cfg.write_text("[model.guards]\nttc_gain_m = 1.0\n")
+    out = tmp_path / "variants.json"
+    run([str(BENCH / "bench_variants.py"), "--variant", f"ttc={cfg}", "--scenarios", "promenade",
+         "--autopilots", "px4", "--experiments", "2", "--seconds", "12", "--settle", "6", "--json", str(out)])
+    r = json.loads(out.read_text())
+    assert r["seeds"] == [0, 1] and set(r["results"]) == {"promenade/px4/shipped", "promenade/px4/ttc"}
+    for v in r["results"].values():
+        assert 0 < v["median_m"] <= v["p90_m"] <= v["max_m"] and v["min_separation_m"] > 0

@@ -212,6 +212,16 @@ def test_approach_speed_is_cut_to_the_braking_curve_and_only_along_the_line():
     assert not active and np.allclose(v, [0.5, 0.5, 0.0])
 
 
+def test_with_a_reaction_time_the_approach_stops_within_the_room_after_it():
+    import dataclasses
+
+    T, a_b, room = 0.65, A.approach_brake_mps2, 1.5 - 0.5 - 0.2
+    v, active = _approach([2.0, 0.0, 0.0], (1.5, 0.0), params=dataclasses.replace(A, approach_reaction_s=T))
+    u = v[0]
+    assert active and 0 < u < math.sqrt(2 * a_b * room)
+    assert u * T + u * u / (2 * a_b) == pytest.approx(room)  # full speed for T, then braking at a_b
+
+
 def test_a_walker_closing_in_makes_the_drone_give_way():
     # the drone hovers, a walker 1.2 m east walks at it at 1.3 m/s: the closing speed counts
     # the walker's own, and the drone backs away by the excess over the braking curve

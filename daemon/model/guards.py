@@ -91,10 +91,12 @@ def approach_limit(
     people_vel: np.ndarray | None = None, away_xy: np.ndarray | None = None,
     give_way_mask: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Limit the closing speed towards each person j to the braking curve
-    u_j ≤ √(2·a_b·max(0, r_j − r_floor − buffer)) [m/s], u_j = −(v − v_j)·n̂_j, a_b
-    ``approach_brake_mps2``, v_j the person's velocity (0 when unknown): near someone walking at
-    the drone, the drone gives way before the hard floor has to act.
+    """Limit the closing speed towards each person j to the stopping speed
+    u_j ≤ −a_b T + √((a_b T)² + 2·a_b·max(0, r_j − r_floor − buffer)) [m/s] (:func:`_stopping_speed`;
+    T = ``approach_reaction_s``, 0: u_j ≤ √(2·a_b·(r_j − r_floor − buffer))), u_j = −(v − v_j)·n̂_j,
+    a_b ``approach_brake_mps2``, v_j the person's velocity (0 when unknown): near someone walking
+    at the drone, the drone gives way before the hard floor has to act; T is the time a lagging
+    vehicle keeps its speed before it brakes.
 
     Only the excess closing speed is removed (Σ_j max(0, u_j − u_max,j)·n̂_j is added back), so
     motion round a person is untouched.
@@ -107,7 +109,7 @@ def approach_limit(
     vel (..., 3), n̂ (..., P, 3), r (..., P), mask (..., P), people_vel (..., P, 3) or None
     → (command (..., 3), active (...))."""
     room = np.maximum(0.0, dist - params.separation_floor_m - params.approach_buffer_m)
-    u_max = np.sqrt(2.0 * params.approach_brake_mps2 * room)
+    u_max = _stopping_speed(room, params.approach_brake_mps2, params.approach_reaction_s)
     rel = vel_cmd[..., None, :] if people_vel is None else vel_cmd[..., None, :] - people_vel
     u = -(n_hat * rel).sum(axis=-1)
     excess = np.where(mask, np.maximum(0.0, u - u_max), 0.0)

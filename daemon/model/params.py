@@ -166,6 +166,8 @@ class GuardParams:
                                  "[m/s²]", ge=0, le=100) = 1.5
     approach_buffer_m: tunable(float, "distance the approach braking keeps for the vehicle's lag [m]",
                                ge=0, le=10) = 0.2
+    approach_reaction_s: tunable(float, "the approach braking allows for this long at full speed "
+                                 "before the vehicle brakes (0: none) [s]", ge=0, le=5) = 0.0
     escape_from_all: tunable(bool, "the escape leaves everyone inside the floor's reach (false: the "
                              "nearest only)") = True
     give_way_gain: tunable(float, "the cut closing speed, added back sideways (0: brake only)",
