@@ -31,7 +31,6 @@ from .model import forces as fm
 from .model.companion import companion_point, update_heading
 from .model.guards import (
     approach_limit,
-    collision_avoidance,
     escape_direction,
     geofence_clamp,
     nearest_of,
@@ -249,15 +248,15 @@ def shape_and_guard(
 ) -> Guarded:
     """The one path from a method's velocity target (..., 3) [m/s] to the command sent.
 
-    [walkers' predicted paths (``guards.ttc_gain_m`` > 0)] → approach envelope →
-    speed/accel/jerk limits → separation floor → geofence clamp (``asfm.daemon.model.guards``,
-    ``asfm.daemon.model.shaping``). People are the accompanied human first, then the others
-    (:func:`people_with_human`), with their body geometry n̂ (..., P, 3) and distance r (..., P)
-    from the drone; the guards see no way over a head (``guards.no_way_over_heads``).
+    approach envelope → speed/accel/jerk limits → separation floor → geofence clamp
+    (``asfm.daemon.model.guards``, ``asfm.daemon.model.shaping``). People are the accompanied
+    human first, then the others (:func:`people_with_human`), with their body geometry
+    n̂ (..., P, 3) and distance r (..., P) from the drone; the guards see no way over a head
+    (``guards.no_way_over_heads``).
     ``guards=False`` shapes only (the APF baseline measured as a method on its own). ``lead``
     (..., 3) [m]: how far ahead the vehicle is going to be (:class:`ControllerState`'s model,
     times ``lead_gain``); the geofence brakes from there, and allows for the rest of the
-    vehicle's lag as a reaction time.
+    vehicle's lag and its jerk-limited braking as a reaction time (:func:`fence_reaction_s`).
     """
     sp, gp, r = params.shaping, params.guards, scene.drone_pos
     no = np.zeros(r.shape[:-1], dtype=bool)
@@ -275,10 +274,6 @@ def shape_and_guard(
     people_vel = None
     if scene.people_vel is not None:
         people_vel = np.concatenate([scene.human_vel[..., None, :], scene.people_vel], axis=-2)
-    if gp.ttc_gain_m > 0.0:  # off the walkers' predicted paths (not the human's: the goal places it)
-        dodge, _ = collision_avoidance(r, scene.drone_vel, scene.people_pos, scene.people_vel,
-                                       scene.people_mask, away_xy, gp)
-        target = target + dodge
     # No stepping round the accompanied human (person 0): the companion goal places the drone.
     target, braking = approach_limit(target, n_people, d_people, people_mask, gp, people_vel,
                                      away_xy, _others(people_mask))
@@ -286,10 +281,8 @@ def shape_and_guard(
     # Guards: safety beats smoothness.
     away = escape_direction(n_people, d_people, people_mask, dist, away, gp)
     v_cmd, floor_on = separation_floor(v_shaped, dist, away, gp)
-    # The fence brakes for the vehicle's lag: the part the lead does not already cover.
-    an = params.anticipation
-    reaction_s = (1.0 - an.lead_gain) * (an.response.delay_s + an.response.tau_s)
-    v_cmd, fenced, outside = geofence_clamp(r, v_cmd, gp, None if lead is None else r + lead, reaction_s)
+    v_cmd, fenced, outside = geofence_clamp(r, v_cmd, gp, None if lead is None else r + lead,
+                                            fence_reaction_s(params))
     overridden = floor_on | fenced | outside
     # An override breaks the shaper's continuity: restart it from the command actually sent,
     # at rest acceleration (which keeps its invariant).
@@ -297,6 +290,22 @@ def shape_and_guard(
                        v_shaped)
     new_acc = np.where(overridden[..., None], 0.0, a_shaped)
     return Guarded(v_cmd, new_vel, new_acc, dist, braking, floor_on, fenced, outside)
+
+
+def fence_reaction_s(params: ControllerParams) -> np.ndarray:
+    """How long [s] the vehicle keeps going towards a wall before it brakes at a_b
+    (``guards.fence_brake_mps2``), per axis (3,): the part of its lag the lead does not cover,
+    (1 − lead_gain)·(delay_s + tau), plus turning its acceleration round at its jerk limit j from
+    the most it may be accelerating outwards, (a_max + a_b)/j — the command only ramps down
+    along the braking curve, so the vehicle may still be speeding up towards the wall when it
+    starts. Horizontal and vertical from the response's own limits
+    (:class:`~asfm.daemon.model.response.VehicleResponse`)."""
+    an, a_b = params.anticipation, params.guards.fence_brake_mps2
+    r = an.response
+    lag = (1.0 - an.lead_gain) * (r.delay_s + np.array([r.tau_s, r.tau_s, r.tau_z_s]))
+    a_max = np.array([r.max_accel_h_mps2, r.max_accel_h_mps2, r.max_accel_z_mps2])
+    jerk = np.array([r.max_jerk_h_mps3, r.max_jerk_h_mps3, r.max_jerk_z_mps3])
+    return lag + (a_max + a_b) / jerk
 
 
 def hold_step(

@@ -133,6 +133,32 @@ def test_geofence_brakes_from_where_the_vehicle_is_going_to_be():
     assert ahead[0] < now[0] and clamped and not outside  # 0.5 m of room ahead: braking
 
 
+def test_the_fence_never_brakes_from_behind_the_vehicle():
+    # Braking, the lead points back along the path while the vehicle itself goes on: the
+    # distance to the wall is taken from the vehicle then, not from the point behind it.
+    g = GuardParams(fence_min=(-5.0, -5.0, 0.3), fence_max=(5.0, 5.0, 4.0))
+    pos, cmd = np.array([4.5, 0.0, 1.8]), np.array([1.5, 0.0, 0.0])
+    now, _, _ = geofence_clamp(pos, cmd, g)
+    behind, _, _ = geofence_clamp(pos, cmd, g, pos - np.array([1.0, 0.0, 0.0]))
+    assert now[0] == pytest.approx(behind[0]) and now[0] < 1.0
+
+
+def test_a_drone_given_way_towards_a_wall_stays_inside_the_fence():
+    """Seed 3000014 at 0.21 pedestrians/m² in the sweep's scene, slower guards and the lead on:
+    giving way sent the drone at 2 m/s towards the wall, and the jerk-limited ArduCopter response
+    (5 m/s³) carried it out at t = 13.2 s while the fence braked for a first-order lag only, from
+    a point behind the vehicle."""
+    from asfm.sim.scenario import load_scenario
+    from asfm.sim.sweep import BatchSpec, run_batch
+
+    base = ControllerParams(dt_s=0.05)
+    p = dataclasses.replace(base, guards=dataclasses.replace(base.guards, escape_speed_mps=0.8,
+                                                             approach_brake_mps2=0.8),
+                            anticipation=dataclasses.replace(base.anticipation, lead_gain=1.0))
+    rows = run_batch(BatchSpec("asfm_pred", 0.21, (3000014,), load_scenario("sweep"), 16.0, 0.05, p))
+    assert rows[0]["geofence_exits"] == 0
+
+
 def test_anticipation_follows_a_lagging_vehicle_closer():
     """The promenade on the ArduCopter response, 4 seeds, 40 s: companion error with and without
     the lead (8 seeds, 60 s, in bench/RESULTS.md: the median and the p90 fall; on these 4 seeds

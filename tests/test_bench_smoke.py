@@ -88,12 +88,12 @@ def test_sweep_diff_pairs_by_seed(tmp_path):
 
 
 def test_variants_bench_flies_each_config_on_the_same_seeds(tmp_path):
-    cfg = tmp_path / "ttc.toml"
-    cfg.write_text("[model.guards]\nttc_gain_m = 1.0\n")
+    cfg = tmp_path / "react.toml"
+    cfg.write_text("[model.guards]\napproach_reaction_s = 0.65\n")
     out = tmp_path / "variants.json"
-    run([str(BENCH / "bench_variants.py"), "--variant", f"ttc={cfg}", "--scenarios", "promenade",
+    run([str(BENCH / "bench_variants.py"), "--variant", f"react={cfg}", "--scenarios", "promenade",
          "--autopilots", "px4", "--experiments", "2", "--seconds", "12", "--settle", "6", "--json", str(out)])
     r = json.loads(out.read_text())
-    assert r["seeds"] == [0, 1] and set(r["results"]) == {"promenade/px4/shipped", "promenade/px4/ttc"}
+    assert r["seeds"] == [0, 1] and set(r["results"]) == {"promenade/px4/shipped", "promenade/px4/react"}
     for v in r["results"].values():
         assert 0 < v["median_m"] <= v["p90_m"] <= v["max_m"] and v["min_separation_m"] > 0

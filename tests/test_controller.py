@@ -311,7 +311,9 @@ def test_coincident_drone_and_human_is_finite_and_escapes_upwards():
     for f in dataclasses.fields(out):
         assert np.all(np.isfinite(getattr(out, f.name))), f.name
     assert out.floor_active
-    np.testing.assert_allclose(out.velocity, [0.0, 0.0, p.guards.escape_speed_mps], atol=1e-12)
+    # Straight up, at the escape speed or at what the fence's braking allows 2 m below its top.
+    np.testing.assert_allclose(out.velocity[:2], 0.0, atol=1e-12)
+    assert 0.5 < out.velocity[2] <= p.guards.escape_speed_mps
 
 
 # --------------------------------------------------------------------------- batching

@@ -12,7 +12,6 @@ from hypothesis.extra.numpy import arrays
 
 from asfm.daemon.model.guards import (
     approach_limit,
-    collision_avoidance,
     escape_direction,
     geofence_clamp,
     give_way_sides,
@@ -315,62 +314,6 @@ def test_escape_between_two_equally_close_people_falls_back_to_the_nearest():
     n, r = _geometry((0.0, 0.0), [(0.6, 0.0), (-0.6, 0.0)])
     e = escape_direction(n, r, np.ones(2, bool), r.min(), n[0], g)
     np.testing.assert_allclose(e, n[0])
-
-
-# --------------------------------------------------------------------------- anticipation (TTC)
-
-TTC = GuardParams(ttc_gain_m=1.0, ttc_time_s=3.0, ttc_max_mps=1.0, ttc_radius_m=0.8)
-_HOVER = (np.array([0.0, 0.0, 1.8]), np.zeros(3))
-
-
-def _dodge(person, vel, away=(0.0, 1.2), params=TTC, drone=_HOVER):
-    dv, active = collision_avoidance(drone[0], drone[1], np.array([person], float), np.array([vel], float),
-                                     np.array([True]), np.array(away, float), params)
-    return dv, bool(active)
-
-
-def test_a_walker_about_to_pass_close_pushes_the_drone_off_their_path():
-    # Walking west along y = -0.3 towards a hovering drone: it moves north, out of their way.
-    dv, active = _dodge([3.0, -0.3, 0.0], [-1.2, 0.0, 0.0])
-    assert active and dv[1] > 0.05 and abs(dv[0]) < 1e-12 and dv[2] == 0.0
-    dv, _ = _dodge([3.0, 0.3, 0.0], [-1.2, 0.0, 0.0])
-    assert dv[1] < -0.05  # passing on the north side: the drone goes south
-
-
-def test_no_dodge_for_a_walker_going_away_passing_wide_or_with_the_gain_off():
-    assert not _dodge([3.0, 0.0, 0.0], [1.2, 0.0, 0.0])[1]  # walking away
-    assert not _dodge([3.0, -1.5, 0.0], [-1.2, 0.0, 0.0])[1]  # misses by 1.5 m > R
-    off = GuardParams(ttc_gain_m=0.0)
-    dv, active = _dodge([1.0, 0.0, 0.0], [-1.2, 0.0, 0.0], params=off)
-    assert not active and not dv.any()
-
-
-def test_head_on_the_drone_steps_away_from_the_accompanied_human():
-    assert _dodge([3.0, 0.0, 0.0], [-1.2, 0.0, 0.0], away=(0.0, 1.2))[0][1] > 0
-    assert _dodge([3.0, 0.0, 0.0], [-1.2, 0.0, 0.0], away=(0.0, -1.2))[0][1] < 0
-
-
-def test_the_push_grows_as_the_collision_nears_and_is_capped():
-    speeds = [np.linalg.norm(_dodge([d, -0.3, 0.0], [-1.2, 0.0, 0.0])[0]) for d in (6.0, 4.0, 2.5, 1.5, 1.0)]
-    assert all(a < b or a == b == TTC.ttc_max_mps for a, b in zip(speeds, speeds[1:], strict=False)), speeds
-    assert speeds[-1] == TTC.ttc_max_mps and speeds[0] < 0.05
-    inside, _ = _dodge([0.5, 0.0, 0.0], [0.0, 0.0, 0.0], drone=(np.array([0.0, 0.0, 1.8]), np.zeros(3)))
-    assert inside[0] == pytest.approx(-TTC.ttc_max_mps)  # inside R, nobody moving: straight away
-
-
-def test_collision_avoidance_batched_equals_one_by_one():
-    rng = np.random.default_rng(3)
-    E, P = 6, 5
-    r, v = rng.normal(size=(E, 3)), rng.normal(size=(E, 3))
-    pp, pv = rng.normal(size=(E, P, 3)) * 2.0, rng.normal(size=(E, P, 3))
-    mask = rng.random((E, P)) < 0.7
-    away = rng.normal(size=(E, 2))
-    dv, active = collision_avoidance(r, v, pp, pv, mask, away, TTC)
-    for e in range(E):
-        one, act = collision_avoidance(r[e], v[e], pp[e], pv[e], mask[e], away[e], TTC)
-        np.testing.assert_allclose(dv[e], one, atol=1e-12)
-        assert act == active[e]
-    assert active.any()
 
 
 def test_over_a_head_is_as_close_as_beside_it():

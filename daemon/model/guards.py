@@ -133,60 +133,6 @@ def approach_limit(
     return out, active
 
 
-def collision_avoidance(
-    drone_pos: np.ndarray, drone_vel: np.ndarray, people_pos: np.ndarray, people_vel: np.ndarray | None,
-    mask: np.ndarray, away_xy: np.ndarray, params: GuardParams,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Anticipation: a velocity [m/s] that steers the drone off each walker's predicted path, in
-    the manner of the time-to-collision power law of Karamouzas, Skinner & Guy (PRL 113, 238701,
-    2014), in the floor plane.
-
-    With x = r − p_j and w = v − v_j the drone's horizontal position and velocity relative to
-    person j (both moving straight on), the time to collision τ_j is the first τ ≥ 0 with
-    |x + w τ| = R, R = ``ttc_radius_m`` (0 when already inside R; none when they do not meet).
-    The drone is pushed along m̂_j, the unit offset of their closest approach, x − (x·ŵ)ŵ — the
-    direction that widens the miss distance fastest — with the power law's speed
-
-        Δv = Σ_j min(c, k · e^(−τ_j/τ0) / τ_j²) · m̂_j,
-
-    k = ``ttc_gain_m`` [m·s] (0: off), τ0 = ``ttc_time_s`` [s], c = ``ttc_max_mps`` [m/s]. Met
-    head-on (the miss offset below 1 cm) m̂_j is the side away from the accompanied human, as in
-    :func:`give_way_sides`. drone (..., 3), people (..., P, 3), velocities alike (people's None:
-    standing), mask (..., P), away_xy = r − p_h (..., 2) → (Δv (..., 3), active (...))."""
-    shape = np.broadcast_shapes(drone_pos.shape[:-1], mask.shape[:-1])
-    k, tau0, cap, R = params.ttc_gain_m, params.ttc_time_s, params.ttc_max_mps, params.ttc_radius_m
-    if k <= 0.0 or mask.shape[-1] == 0:
-        return np.zeros(shape + (3,)), np.zeros(shape, dtype=bool)
-    x = drone_pos[..., None, :2] - people_pos[..., :2]
-    w = drone_vel[..., None, :2] - (0.0 if people_vel is None else people_vel[..., :2])
-    a = (w * w).sum(axis=-1)
-    b = (x * w).sum(axis=-1)
-    c = (x * x).sum(axis=-1) - R * R
-    disc = b * b - a * c
-    meet = mask & (((b < 0.0) & (disc > 0.0)) | (c < 0.0))
-    # First root of a τ² + 2 b τ + c = 0 in its cancellation-free form c / (−b + √disc).
-    tau = np.where(c < 0.0, 0.0, c / np.maximum(-b + np.sqrt(np.maximum(disc, 0.0)), 1e-12))
-    speed = np.where(meet, np.minimum(cap, k * np.exp(-tau / tau0) / np.maximum(tau * tau, 1e-12)), 0.0)
-    speed = np.where(speed > 1e-3 * cap, speed, 0.0)  # far-off meetings: nothing to do
-    active = (speed > 0.0).any(axis=-1)
-    if not active.any():
-        return np.zeros(shape + (3,)), active
-    w_hat = w / np.maximum(np.sqrt(a), 1e-9)[..., None]
-    miss = x - (x * w_hat).sum(axis=-1, keepdims=True) * w_hat
-    size = np.hypot(miss[..., 0], miss[..., 1])
-    # Head-on: the side away from the accompanied human (⟂ to w), whichever of ±.
-    side = np.stack([-w_hat[..., 1], w_hat[..., 0]], axis=-1)
-    side *= np.where((side * away_xy[..., None, :]).sum(axis=-1) >= 0.0, 1.0, -1.0)[..., None]
-    m_hat = np.where((size > 0.01)[..., None], miss / np.maximum(size, 1e-9)[..., None], side)
-    # Inside R with no relative motion: straight away.
-    still = (a < 1e-12)[..., None]
-    x_hat = x / np.maximum(np.hypot(x[..., 0], x[..., 1]), 1e-9)[..., None]
-    m_hat = np.where(still, x_hat, m_hat)
-    out = np.zeros(shape + (3,))
-    out[..., :2] = (speed[..., None, :] @ m_hat)[..., 0, :]
-    return out, active
-
-
 def escape_direction(
     n_hat: np.ndarray, dist: np.ndarray, mask: np.ndarray, nearest: np.ndarray, away: np.ndarray,
     params: GuardParams,
@@ -223,37 +169,38 @@ def separation_floor(
     return np.where(active[..., None], escape, vel_cmd), active
 
 
-def _stopping_speed(room: np.ndarray, a_b: float, reaction_s: float) -> np.ndarray:
+def _stopping_speed(room: np.ndarray, a_b: float, reaction_s: float | np.ndarray) -> np.ndarray:
     """The highest speed [m/s] that stops within ``room`` [m] at ``a_b`` [m/s²] after
     ``reaction_s`` [s] at full speed: v·T + v²/(2 a_b) = room, v = −a_b T + √((a_b T)² + 2 a_b room)."""
     room = np.maximum(0.0, room)
-    if reaction_s <= 0:
-        return np.sqrt(2 * a_b * room)
-    aT = a_b * reaction_s
+    aT = a_b * np.asarray(reaction_s, dtype=float)
     return np.sqrt(aT * aT + 2 * a_b * room) - aT
 
 
 def geofence_clamp(
     pos: np.ndarray, vel_cmd: np.ndarray, params: GuardParams, pos_ahead: np.ndarray | None = None,
-    reaction_s: float = 0.0,
+    reaction_s: float | np.ndarray = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Keep the drone in the box [fence_min, fence_max].
 
     Per axis, the component of the command towards a wall is limited to the stopping speed
     v_out ≤ −a_b T + √((a_b T)² + 2 · a_b · max(0, s − m)) (v·T + v²/(2 a_b) = s − m), s [m] the
-    distance to that wall, m the margin, a_b ``fence_brake_mps2``, T ``reaction_s`` [s] the
-    vehicle's lag before it brakes (its dead time and velocity time constant; 0: an ideal
-    vehicle, v_out ≤ √(2 a_b (s − m))): it fades to zero at the margin, so the component that
-    would leave the box is removed before the wall. s is measured from ``pos_ahead`` where given:
-    where a lagging vehicle is going to be (the controller's lead). Outside the box (``pos``)
-    the command on that axis is ``return_speed_mps`` inward. Returns (command, clamped (...),
-    outside (...)).
+    distance to that wall, m the margin, a_b ``fence_brake_mps2``, T ``reaction_s`` [s] the time
+    the vehicle keeps going before it brakes (its lag; 0: an ideal vehicle,
+    v_out ≤ √(2 a_b (s − m))), a number or per axis (3,): it fades to zero at the margin, so the
+    component that would leave the box is removed before the wall. s is measured from
+    ``pos_ahead`` where given (where a lagging vehicle is going to be: the controller's lead)
+    when that is nearer the wall than ``pos``. Outside the box (``pos``) the command on that axis
+    is ``return_speed_mps`` inward. Returns (command, clamped (...), outside (...)).
     """
     lo, hi = params.fence_min_array, params.fence_max_array
     a_b, m = params.fence_brake_mps2, params.fence_margin_m
-    ahead = pos if pos_ahead is None else pos_ahead
-    v_hi = _stopping_speed(hi - ahead - m, a_b, reaction_s)
-    v_lo = -_stopping_speed(ahead - lo - m, a_b, reaction_s)
+    # Never measured from behind the vehicle: braking, the lead points back along its path while
+    # the vehicle itself still goes on (its jerk limit is not in the lead).
+    ahead_hi = pos if pos_ahead is None else np.maximum(pos, pos_ahead)
+    ahead_lo = pos if pos_ahead is None else np.minimum(pos, pos_ahead)
+    v_hi = _stopping_speed(hi - ahead_hi - m, a_b, reaction_s)
+    v_lo = -_stopping_speed(ahead_lo - lo - m, a_b, reaction_s)
     v = np.minimum(np.maximum(vel_cmd, v_lo), v_hi)
     below, above = pos < lo, pos > hi
     out_any = below | above

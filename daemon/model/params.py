@@ -174,15 +174,6 @@ class GuardParams:
                            ge=0, le=10) = 1.0
     give_way_min_tangential_mps: tunable(float, "pass on the side already passing at this tangential "
                                          "speed, else away from the human [m/s]", ge=0, le=10) = 0.1
-    ttc_gain_m: tunable(float, "anticipation: gain k of the time-to-collision avoidance "
-                        "min(c, k·e^(−τ/τ0)/τ²) off each walker's predicted path (0: off) [m·s]",
-                        ge=0, le=100) = 0.0
-    ttc_time_s: tunable(float, "anticipation: time scale τ0 of the time-to-collision avoidance [s]",
-                        gt=0, le=30) = 3.0
-    ttc_max_mps: tunable(float, "anticipation: cap c of the avoidance speed per walker [m/s]",
-                         ge=0, le=10) = 1.0
-    ttc_radius_m: tunable(float, "anticipation: a collision is a predicted pass closer than this [m]",
-                          ge=0, le=10) = 0.8
     fence_min: tunable(_XYZ, "geofence box, lower corner (ENU): set it to the capture volume [m]") = \
         (-50.0, -50.0, 0.3)
     fence_max: tunable(_XYZ, "geofence box, upper corner (ENU) [m]") = (50.0, 50.0, 4.0)
