@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_shipped_example_config_loads_and_sets_the_tick():
     cfg = load_config(ROOT / "deploy" / "asfm.toml")
     assert cfg.control.rate_hz == 50.0 and cfg.model.dt_s == pytest.approx(0.02)
-    assert cfg.model.guards.escape_speed_mps == 1.5
+    assert cfg.model.guards.escape_speed_mps == 0.8 and cfg.model.anticipation.lead_gain == 1.0
 
 
 @pytest.mark.parametrize(

@@ -274,7 +274,8 @@ def test_giving_way_turns_the_cut_closing_speed_sideways_and_keeps_the_braking_c
     assert active
     np.testing.assert_allclose(v, [-excess, excess, 0.0], atol=1e-12)
     assert -((v - walker[0]) @ n[0]) <= u_max + 1e-12  # still no faster at them than the curve
-    for kwargs in ({"params": GuardParams(give_way_gain=0.0)},
+    for kwargs in ({"params": GuardParams(separation_floor_m=0.5, approach_buffer_m=0.2,
+                                          approach_brake_mps2=1.5, give_way_gain=0.0)},
                    {"params": g, "give_way_mask": np.zeros(1, bool)}):
         kwargs.setdefault("give_way_mask", None)
         off = approach_limit(np.zeros(3), n, np.array([1.2]), np.ones(1, bool), kwargs["params"],

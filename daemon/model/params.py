@@ -141,10 +141,11 @@ class GuardParams:
     separation_floor_m: hard floor on the drone–person body distance. Within
     separation_floor_m + floor_reaction_m the command is straight away from the nearest person at
     escape_speed_mps: the guard acts a reaction distance early, because a vehicle with ~0.25 s of
-    lag meeting a walker at 1.3 m/s closes ~0.3 m before its escape takes hold. Before the floor, the speed of
-    approach towards each person is limited to the braking curve
-    √(2·approach_brake_mps2·max(0, r − floor − approach_buffer_m)), so the drone can stop (the
-    buffer covers the vehicle's lag) and goes round people instead of through them.
+    lag meeting a walker at 1.3 m/s closes ~0.3 m before its escape takes hold. Before the floor,
+    the speed of approach towards each person is limited to the braking curve
+    √(2·approach_brake_mps2·max(0, r − floor − approach_buffer_m)) (with approach_reaction_s, the
+    stopping speed after that reaction time), so the drone can stop (the buffer covers the
+    vehicle's lag) and goes round people instead of through them.
     With escape_from_all the escape leaves everyone inside the floor's reach, each weighted by
     how deep they are in (straight away from the nearest when they are alone there); without it,
     straight away from the nearest whoever else is close.
@@ -155,15 +156,16 @@ class GuardParams:
     herds it back along their line (the promenade demo, seed 11: 6 s more than 2 m from the
     companion point; 0 s with it).
     Geofence: an axis-aligned box [fence_min, fence_max] (ENU m); the outward velocity
-    component is limited to the braking curve sqrt(2·fence_brake_mps2·(distance to wall −
-    fence_margin_m)); outside the box the command returns inward at return_speed_mps.
+    component is limited to the stopping speed of fence_brake_mps2 over (distance to wall −
+    fence_margin_m) after the vehicle's reaction time (asfm.daemon.controller.fence_reaction_s);
+    outside the box the command returns inward at return_speed_mps.
     """
 
     separation_floor_m: tunable(float, "hard floor on the drone–person body distance [m]", ge=0, le=10) = 0.5
     floor_reaction_m: tunable(float, "the floor's escape starts this far before it [m]", ge=0, le=10) = 0.3
-    escape_speed_mps: tunable(float, "speed of the floor's escape [m/s]", ge=0, le=20) = 1.5
+    escape_speed_mps: tunable(float, "speed of the floor's escape [m/s]", ge=0, le=20) = 0.8
     approach_brake_mps2: tunable(float, "approach speed towards a person ≤ √(2·a·(r − floor − buffer)) "
-                                 "[m/s²]", ge=0, le=100) = 1.5
+                                 "[m/s²]", ge=0, le=100) = 0.8
     approach_buffer_m: tunable(float, "distance the approach braking keeps for the vehicle's lag [m]",
                                ge=0, le=10) = 0.2
     approach_reaction_s: tunable(float, "the approach braking allows for this long at full speed "
@@ -203,13 +205,14 @@ class AnticipationParams:
     ℓ = ∫ (v_cmd − v̂) dt [m] — how far an ideal vehicle that flew every command at once would be
     ahead of the lagging one — and computes the goal and height forces at r + lead_gain·ℓ, where
     the drone is going to be, towards the companion points forecast ``lead_s`` = lead_gain ·
-    (delay_s + tau_s) ahead, where they will be then. lead_gain [-] in [0, 1]: 0 (the default)
-    turns it off; bench/RESULTS.md has what it does in the batched world and in the demo.
+    (delay_s + tau_s) ahead, where they will be then. lead_gain [-] in [0, 1]: 1 (the default)
+    anticipates the whole lag, 0 turns it off; bench/RESULTS.md has what it does in the batched
+    world and in the demo.
     """
 
     response: tunable(VehicleResponse, "how the vehicle's velocity follows the command: a table, or "
                       "a preset name (ardupilot, px4)") = ARDUCOPTER_RESPONSE
-    lead_gain: tunable(float, "share of the vehicle's lag the goals anticipate (0: off)", ge=0, le=1) = 0.0
+    lead_gain: tunable(float, "share of the vehicle's lag the goals anticipate (0: off)", ge=0, le=1) = 1.0
 
     @property
     def lead_s(self) -> float:
