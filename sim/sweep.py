@@ -318,7 +318,8 @@ def _write_csv(path: Path, rows: list[dict], fields: Sequence[str]) -> None:
 
 
 def plot(summary: list[dict], path: Path, title: str = "") -> None:
-    """Fig 6.4 style: mean performance against density, one line per method with its 95 % band."""
+    """Fig 6.4 style: mean performance against density, one line per method with its 95 % band;
+    beside it the floor breaches (overflights included) per experiment."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -326,7 +327,7 @@ def plot(summary: list[dict], path: Path, title: str = "") -> None:
 
     labels = {"asfm_pred": "ASFM + prediction", "asfm": "ASFM (no prediction)", "apf": "APF"}
     colors = {"asfm_pred": "tab:blue", "asfm": "tab:green", "apf": "tab:red"}
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10.4, 4.2), dpi=120)
     for m in METHODS:
         s = [r for r in summary if r["method"] == m]
         if not s:
@@ -336,13 +337,19 @@ def plot(summary: list[dict], path: Path, title: str = "") -> None:
         ax.fill_between(
             x, [r["ci95_low"] for r in s], [r["ci95_high"] for r in s], color=colors[m], alpha=0.2
         )
+        bx.plot(x, [r["floor_breaches_total"] / r["n"] for r in s], marker="o", color=colors[m],
+                label=labels[m])
     ax.set_xlabel("pedestrian density [pedestrians/m²]")
     ax.set_ylabel("companion performance ρ (mean, 95 % interval)")
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)
     ax.legend()
+    bx.set_xlabel("pedestrian density [pedestrians/m²]")
+    bx.set_ylabel("separation-floor breaches per experiment")
+    bx.set_ylim(bottom=0)
+    bx.grid(alpha=0.3)
     if title:
-        ax.set_title(title, fontsize=9)
+        fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
