@@ -97,3 +97,9 @@ def test_variants_bench_flies_each_config_on_the_same_seeds(tmp_path):
     assert r["seeds"] == [0, 1] and set(r["results"]) == {"promenade/px4/shipped", "promenade/px4/react"}
     for v in r["results"].values():
         assert 0 < v["median_m"] <= v["p90_m"] <= v["max_m"] and v["min_separation_m"] > 0
+
+
+def test_vehicle_lag_bench_flies_every_case():
+    p = run([str(BENCH / "bench_vehicle_lag.py"), "--experiments", "1", "--seconds", "10", "--settle", "4"])
+    lines = [ln for ln in p.stdout.splitlines() if "median" in ln]
+    assert len(lines) == 5 and all(" m  p90 " in ln for ln in lines)
