@@ -9,8 +9,9 @@ the daemon's controller step at 50 Hz through the simulated vehicle's response
 preset). Companion error against the true companion point after ``--settle`` s, pooled over
 the seeds: median, p90, max; and the smallest drone-to-person distance.
 
-Variants: the shipped defaults; the candidate guards (escape 0.8 m/s, approach braking
-0.8 m/s²); the candidate guards with the lead (lead_gain 1); the shipped guards with the lead.
+Variants: the former defaults (escape 1.5 m/s, approach braking 1.5 m/s², no lead); the shipped
+guards (escape 0.8 m/s, braking 0.8 m/s²) without the lead; the shipped defaults (with the lead,
+lead_gain 1); the former guards with the lead.
 
 ``--sweep N``: instead, the sweep's scenario at 0.07, 0.21 and 0.35 pedestrians/m², ``asfm_pred``
 with the daemon's weights, N seeds per density (from 5000), 60 s, on the ArduCopter response:
@@ -49,13 +50,14 @@ def fly(params: ControllerParams, vehicle, seeds: list[int], seconds: float, set
 
 def variants(response) -> dict[str, ControllerParams]:
     base = ControllerParams(anticipation=AnticipationParams(response=response))
-    guards = dataclasses.replace(base.guards, escape_speed_mps=0.8, approach_brake_mps2=0.8)
-    lead = dataclasses.replace(base.anticipation, lead_gain=1.0)
+    old_guards = dataclasses.replace(base.guards, escape_speed_mps=1.5, approach_brake_mps2=1.5)
+    no_lead = dataclasses.replace(base.anticipation, lead_gain=0.0)
     return {
-        "shipped (no lead; escape 1.5, braking 1.5)": base,
-        "candidate guards (escape 0.8, braking 0.8)": dataclasses.replace(base, guards=guards),
-        "candidate guards + lead": dataclasses.replace(base, guards=guards, anticipation=lead),
-        "shipped guards + lead": dataclasses.replace(base, anticipation=lead),
+        "former (no lead; escape 1.5, braking 1.5)": dataclasses.replace(base, guards=old_guards,
+                                                                         anticipation=no_lead),
+        "shipped guards (escape 0.8, braking 0.8), no lead": dataclasses.replace(base, anticipation=no_lead),
+        "shipped (+ lead)": base,
+        "former guards + lead": dataclasses.replace(base, guards=old_guards),
     }
 
 

@@ -533,12 +533,15 @@ def test_px4_enters_offboard_on_the_drivers_stream_count_not_a_fixed_wait():
 
 
 @pytest.mark.parametrize(("override", "message"), [
-    ({"control": {"in_air_height_m": 0.0}}, "control.in_air_height_m: must be > 0"),
+    ({"control": {"in_air_height_m": 0.0}}, r"control.in_air_height_m: must be in \(0, 100\] m, got 0.0"),
     ({"control": {"in_air_height_m": 2.0}}, "below takeoff_height_m"),
-    ({"control": {"takeoff_reached_fraction": 1.5}}, "control.takeoff_reached_fraction: must be within"),
-    ({"mavlink": {"stream_rate_hz": 0.0}}, "mavlink.stream_rate_hz: must be within"),
-    ({"mavlink": {"offboard_stream_margin_s": -0.1}}, "mavlink.offboard_stream_margin_s: must be ≥ 0"),
-    ({"mavlink": {"offboard_stream_margin_s": 9.0}}, "mavlink.offboard_stream_margin_s: must be within"),
+    ({"control": {"takeoff_reached_fraction": 1.5}},
+     r"control.takeoff_reached_fraction: must be in \(0, 1\], got 1.5"),
+    ({"mavlink": {"stream_rate_hz": 0.0}}, r"mavlink.stream_rate_hz: must be in \[0.5, 500\] Hz"),
+    ({"mavlink": {"offboard_stream_margin_s": -0.1}},
+     r"mavlink.offboard_stream_margin_s: must be in \[0, 5\] s, got -0.1"),
+    ({"mavlink": {"offboard_stream_margin_s": 9.0}},
+     r"mavlink.offboard_stream_margin_s: must be in \[0, 5\] s, got 9.0"),
 ])
 def test_the_runtimes_named_parameters_are_range_checked(override, message):
     with pytest.raises(ConfigError, match=message):

@@ -116,7 +116,10 @@ def test_escaping_from_everyone_close_cuts_the_floor_breaches_in_a_crowd():
 
     def fly(escape_from_all: bool) -> tuple[int, float]:
         c = with_weights(ControllerParams(), WEIGHT_SETS["random_search_30s"])  # the set it was made with
-        c = dataclasses.replace(c, guards=dataclasses.replace(c.guards, escape_from_all=escape_from_all))
+        c = dataclasses.replace(  # … and the guards and (no) lead of then
+            c, guards=dataclasses.replace(c.guards, escape_from_all=escape_from_all, escape_speed_mps=1.5,
+                                          approach_brake_mps2=1.5),
+            anticipation=dataclasses.replace(c.anticipation, lead_gain=0.0))
         spec = BatchSpec("asfm_pred", 0.28, tuple(range(32)), load_scenario("sweep"), 20.0, 0.05, c,
                          vehicle=first_order(0.1, math.inf))
         rows = run_batch(spec)
