@@ -232,6 +232,8 @@ def build_report(rec: _Recorder, started: float, ended: float) -> dict:
         "duration_s": round(ended - started, 3),
         "followed_s": round(followed_s, 1),
         "median_companion_error_m": statistics.median(errs) if errs else None,
+        "p90_companion_error_m": _percentile(errs, 90),
+        "max_companion_error_m": max(errs) if errs else None,
         "min_separation_m": min(seps) if seps else None,
         "setpoint_rate_hz_min": min(rates) if rates else None,
         "state_transitions": [

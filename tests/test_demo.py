@@ -153,6 +153,8 @@ def test_demo_takes_off_accompanies_and_lands(autopilot, tmp_path):
     assert report["took_off"] and report["landed"]
     assert report["median_companion_error_m"] <= FOLLOW_ERROR_BOUND_M
     assert report["min_separation_m"] >= FLOOR_M
+    errors = [report[f"{k}_companion_error_m"] for k in ("median", "p90", "max")]
+    assert errors == sorted(errors)  # after settling, in FOLLOW: median ≤ p90 ≤ max
     assert abs(report["median_companion_error_m"] - float(m["error_m"])) < 0.006
     assert report["dropped_frames"] == 0
     assert [s["to"] for s in report["state_transitions"]][:2] == ["TAKEOFF", "FOLLOW"]
