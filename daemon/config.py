@@ -51,7 +51,6 @@ _ALT = tunable(float, "altitude AMSL [m]", ge=-1000, le=1.0e5)
 _LOCAL = tunable(float, "[m]", ge=-1.0e6, le=1.0e6)
 DronePose = Literal["mocap", "vehicle"]
 _MAVLINK_SCHEMES = ("udpin:", "udpout:", "udp:", "udpbcast:", "tcp:", "tcpin:")
-DRONE_POSES: tuple[str, ...] = DronePose.__args__
 
 
 class ZenohSection(_Section, frozen=True):

@@ -21,6 +21,7 @@ feed the vehicle's own dynamics back into the damping terms.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Protocol
@@ -38,7 +39,7 @@ from .model.guards import (
     separation_floor,
 )
 from .model.params import ControllerParams
-from .model.response import ResponseModel, model_step
+from .model.response import ResponseModel, VehicleResponse, model_step
 from .model.scene import Scene  # noqa: F401  (re-exported: the step's input)
 from .model.shaping import ShapingState, limit_velocity, lowpass
 
@@ -210,7 +211,7 @@ def step(
     f_lp = lowpass(state.shaping.force_lp, f_total, dt, sp.force_tau_s)
     raw = fm.clip_speed(v_model + f_lp * dt, sp.max_speed_h_mps, sp.max_speed_v_mps)
     n_people, d_people = geometry[0][..., 0, :, :], geometry[1][..., 0, :]
-    g = shape_and_guard(raw, scene, state.shaping, params, n_people, d_people, people_mask,
+    g = shape_and_guard(raw, scene, state.shaping, params, people, n_people, d_people, people_mask,
                         lead=an.lead_gain * state.vehicle.lead)
 
     to_human = scene.human_pos[..., :2] - r[..., :2]
@@ -243,15 +244,16 @@ class Guarded:
 
 def shape_and_guard(
     target: np.ndarray, scene: Scene, shaping: ShapingState, params: ControllerParams,
-    n_people: np.ndarray, d_people: np.ndarray, people_mask: np.ndarray, *, guards: bool = True,
-    lead: np.ndarray | None = None,
+    people: np.ndarray, n_people: np.ndarray, d_people: np.ndarray, people_mask: np.ndarray, *,
+    guards: bool = True, lead: np.ndarray | None = None,
 ) -> Guarded:
     """The one path from a method's velocity target (..., 3) [m/s] to the command sent.
 
     approach envelope → speed/accel/jerk limits → separation floor → geofence clamp
     (``asfm.daemon.model.guards``, ``asfm.daemon.model.shaping``). People are the accompanied
-    human first, then the others (:func:`people_with_human`), with their body geometry
-    n̂ (..., P, 3) and distance r (..., P) from the drone; the guards see no way over a head
+    human first, then the others (:func:`people_with_human`: positions ``people`` (..., P, 3) and
+    ``people_mask``), with their body geometry n̂ (..., P, 3) and distance r (..., P) from the
+    drone; the guards see no way over a head
     (``guards.no_way_over_heads``).
     ``guards=False`` shapes only (the APF baseline measured as a method on its own). ``lead``
     (..., 3) [m]: how far ahead the vehicle is going to be (:class:`ControllerState`'s model,
@@ -262,8 +264,8 @@ def shape_and_guard(
     no = np.zeros(r.shape[:-1], dtype=bool)
     away_xy = r[..., :2] - scene.human_pos[..., :2]
     if guards:  # over a head is as close as beside it (an overflight is a breach)
-        n_people, d_people = no_way_over_heads(n_people, d_people, r, people_with_human(scene)[0],
-                                               params.person_height_m, away_xy)
+        n_people, d_people = no_way_over_heads(n_people, d_people, r, people, params.person_height_m,
+                                               away_xy)
     dist, away = nearest_of(n_people, d_people, people_mask)
     if not guards:
         v_shaped, a_shaped = limit_velocity(shaping, target, params.dt_s, sp)
@@ -281,8 +283,9 @@ def shape_and_guard(
     # Guards: safety beats smoothness.
     away = escape_direction(n_people, d_people, people_mask, dist, away, gp)
     v_cmd, floor_on = separation_floor(v_shaped, dist, away, gp)
+    an = params.anticipation
     v_cmd, fenced, outside = geofence_clamp(r, v_cmd, gp, None if lead is None else r + lead,
-                                            fence_reaction_s(params))
+                                            fence_reaction_s(an.response, an.lead_gain, gp.fence_brake_mps2))
     overridden = floor_on | fenced | outside
     # An override breaks the shaper's continuity: restart it from the command actually sent,
     # at rest acceleration (which keeps its invariant).
@@ -292,20 +295,22 @@ def shape_and_guard(
     return Guarded(v_cmd, new_vel, new_acc, dist, braking, floor_on, fenced, outside)
 
 
-def fence_reaction_s(params: ControllerParams) -> np.ndarray:
-    """How long [s] the vehicle keeps going towards a wall before it brakes at a_b
-    (``guards.fence_brake_mps2``), per axis (3,): the part of its lag the lead does not cover,
+@functools.lru_cache(maxsize=16)
+def fence_reaction_s(r: VehicleResponse, lead_gain: float, a_b: float) -> np.ndarray:
+    """How long [s] the vehicle of response ``r`` keeps going towards a wall before it brakes at
+    a_b (``guards.fence_brake_mps2``), per axis (3,): the part of its lag the lead does not cover,
     (1 − lead_gain)·(delay_s + tau), plus turning its acceleration round at its jerk limit j from
     the most it may be accelerating outwards, (a_max + a_b)/j — the command only ramps down
     along the braking curve, so the vehicle may still be speeding up towards the wall when it
     starts. Horizontal and vertical from the response's own limits
-    (:class:`~asfm.daemon.model.response.VehicleResponse`)."""
-    an, a_b = params.anticipation, params.guards.fence_brake_mps2
-    r = an.response
-    lag = (1.0 - an.lead_gain) * (r.delay_s + np.array([r.tau_s, r.tau_s, r.tau_z_s]))
+    (:class:`~asfm.daemon.model.response.VehicleResponse`). A constant of the parameters: cached,
+    read-only, so the tick does not rebuild it."""
+    lag = (1.0 - lead_gain) * (r.delay_s + np.array([r.tau_s, r.tau_s, r.tau_z_s]))
     a_max = np.array([r.max_accel_h_mps2, r.max_accel_h_mps2, r.max_accel_z_mps2])
     jerk = np.array([r.max_jerk_h_mps3, r.max_jerk_h_mps3, r.max_jerk_z_mps3])
-    return lag + (a_max + a_b) / jerk
+    t = lag + (a_max + a_b) / jerk
+    t.flags.writeable = False
+    return t
 
 
 def hold_step(
@@ -319,8 +324,8 @@ def hold_step(
     n_people, d_people = fm.pair_geometry(r[..., None, :], 0.0, people, params.person_height_m,
                                           state.shaping.vel[..., None, :])
     n_people, d_people = n_people[..., 0, :, :], d_people[..., 0, :]
-    g = shape_and_guard(np.zeros_like(r), scene, state.shaping, params, n_people, d_people, people_mask,
-                        lead=params.anticipation.lead_gain * state.vehicle.lead)
+    g = shape_and_guard(np.zeros_like(r), scene, state.shaping, params, people, n_people, d_people,
+                        people_mask, lead=params.anticipation.lead_gain * state.vehicle.lead)
     return g, state.after(g, params)
 
 

@@ -105,7 +105,7 @@ def step(
     f_lp = lowpass(state.shaping.force_lp, total, dt, sp.force_tau_s)
     raw = fm.clip_speed(f_lp, sp.max_speed_h_mps, sp.max_speed_v_mps)
     # The daemon's one safety path (the same envelope, give-way, floor and fence as the ASFM's).
-    g = shape_and_guard(raw, scene, state.shaping, params, n_p, rho_p, people_mask, guards=apf.guards,
+    g = shape_and_guard(raw, scene, state.shaping, params, people, n_p, rho_p, people_mask, guards=apf.guards,
                         lead=params.anticipation.lead_gain * state.vehicle.lead)
     to_human = scene.human_pos[..., :2] - r[..., :2]
     out = StepOutput(

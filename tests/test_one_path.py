@@ -96,7 +96,7 @@ def test_random_scenes_give_the_same_guard_flags_to_hold_and_to_a_zero_target(se
     h, _ = hold_step(sc, st, PARAMS)
     ppl, mask = people_with_human(sc)
     n, d = fm.pair_geometry(drone[None, :], 0.0, ppl, PARAMS.person_height_m, st.shaping.vel[None, :])
-    ref = shape_and_guard(np.zeros(3), sc, st.shaping, PARAMS, n[0], d[0], mask)
+    ref = shape_and_guard(np.zeros(3), sc, st.shaping, PARAMS, ppl, n[0], d[0], mask)
     np.testing.assert_array_equal(h.velocity, ref.velocity)
     assert (h.floor_active, h.approach_limited, h.fence_clamped) == (
         ref.floor_active, ref.approach_limited, ref.fence_clamped)
