@@ -32,6 +32,7 @@ from .model import forces as fm
 from .model.companion import companion_point, update_heading
 from .model.guards import (
     approach_limit,
+    escape_chase,
     escape_direction,
     geofence_clamp,
     nearest_of,
@@ -282,7 +283,9 @@ def shape_and_guard(
     v_shaped, a_shaped = limit_velocity(shaping, target, params.dt_s, sp)
     # Guards: safety beats smoothness.
     away = escape_direction(n_people, d_people, people_mask, dist, away, gp)
-    v_cmd, floor_on = separation_floor(v_shaped, dist, away, gp)
+    v_cmd, floor_on = separation_floor(v_shaped, dist, away, gp,
+                                       escape_chase(people_vel, d_people, people_mask, away, gp,
+                                                    sp.max_speed_h_mps))
     an = params.anticipation
     v_cmd, fenced, outside = geofence_clamp(r, v_cmd, gp, None if lead is None else r + lead,
                                             fence_reaction_s(an.response, an.lead_gain, gp.fence_brake_mps2))

@@ -79,7 +79,8 @@ def _fly(params, drone, human_at, human_vel, seconds, predictor=None, people_at=
          vehicle_tau_s=0.0):
     """Closed loop with an ideal vehicle (or, with ``vehicle_tau_s``, a first-order one
     v ← v + (1 − e^(−dt/τ))(v_cmd − v)); ``people_vel`` (P, 3) the people's velocities as the
-    scene gives them. Returns the list of step outputs and drone positions."""
+    scene gives them. Returns the list of step outputs and the drone's position each step saw
+    (outs[i] was computed with the drone at track[i])."""
     predictor = predictor or ConstantVelocity()
     dt = params.dt_s
     lag = 1.0 - math.exp(-dt / vehicle_tau_s) if vehicle_tau_s > 0 else 1.0
@@ -94,10 +95,10 @@ def _fly(params, drone, human_at, human_vel, seconds, predictor=None, people_at=
     outs, track = [], []
     for _ in range(int(round(seconds / dt))):
         out, state = step(scene, state, params, predictor)
-        dv = out.velocity if lag == 1.0 else dv + lag * (out.velocity - dv)
-        drone, t = drone + dv * dt, t + dt
         outs.append(out)
         track.append(drone)
+        dv = out.velocity if lag == 1.0 else dv + lag * (out.velocity - dv)
+        drone, t = drone + dv * dt, t + dt
         scene = scene_at(drone, dv, t)
     return outs, np.array(track)
 
@@ -405,7 +406,8 @@ def _head_on(give_way_gain: float, seconds: float = 10.0):
     """The human walks north at 1.1 m/s with the drone 1.2 m to their left (west); a pedestrian
     who does not swerve walks south at 1.2 m/s straight down the drone's line. Closed loop with
     a first-order vehicle (τ 0.1 s). Returns companion errors, the drone's distance to the
-    pedestrian and where the drone was (x) when it passed them."""
+    pedestrian, its body distance to anyone (the human too), and where the drone was when it
+    passed the pedestrian: its x and how far behind the human (None if it never passed)."""
     base = BASE
     p = dataclasses.replace(base, guards=dataclasses.replace(base.guards, give_way_gain=give_way_gain))
     at, vel = _walker(1.1, heading=math.pi / 2)
@@ -413,22 +415,31 @@ def _head_on(give_way_gain: float, seconds: float = 10.0):
     outs, track = _fly(p, [-1.2, 0.0, 1.8], at, vel, seconds, people_at=lambda t: [ped0 + ped_v * t],
                        people_vel=ped_v[None, :], vehicle_tau_s=0.1)
     errs = np.linalg.norm(track - np.array([o.companion for o in outs]), axis=1)
-    peds = ped0 + p.dt_s * np.arange(1, len(track) + 1)[:, None] * ped_v
+    ts = p.dt_s * np.arange(len(track))
+    peds = ped0 + ts[:, None] * ped_v
     seps = np.hypot(*(track[:, :2] - peds[:, :2]).T)
+    nearest = np.array([float(o.nearest_person_m) for o in outs])
     passed = np.flatnonzero(track[:, 1] > peds[:, 1])
-    return errs, seps, (float(track[passed[0], 0]) if passed.size else None)
+    if not passed.size:
+        return errs, seps, nearest, None
+    k = passed[0]
+    return errs, seps, nearest, (float(track[k, 0]), float(at(ts[k])[1] - track[k, 1]))
 
 
 def test_a_walker_heading_straight_at_the_drone_is_passed_not_followed_backwards():
-    errs, seps, passed_x = _head_on(1.0)
-    assert passed_x is not None and passed_x < -1.2 - 0.3  # round them, on the side away from the human
+    errs, seps, nearest, passed = _head_on(1.0)
+    assert passed is not None
+    x, behind = passed
+    # round them on the side away from the human, or dropped in behind the human (single file,
+    # as a person walking beside a friend does): never alongside, between the two
+    assert x < -1.2 - 0.3 or behind > 0.5, passed
     assert errs.max() < 1.5 and (errs > 1.0).sum() * 0.02 < 1.5
-    assert seps.min() >= 0.5 + 0.2  # clear of the floor
+    assert seps.min() >= 0.5 + 0.2 and nearest.min() >= 0.5 + 0.2  # clear of the floor, the human's too
     assert errs[-50:].max() < 0.3  # and back beside the human
 
 
 def test_without_giving_way_the_same_walker_herds_the_drone_back():
-    errs, seps, passed_x = _head_on(0.0)
+    errs, seps, nearest, passed = _head_on(0.0)
     assert errs.max() > 3.0 and (errs > 1.0).sum() * 0.02 > 3.0
     assert seps.min() >= 0.5  # the envelope and the floor still keep it safe, only far behind
 

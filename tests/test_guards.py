@@ -12,6 +12,7 @@ from hypothesis.extra.numpy import arrays
 
 from asfm.daemon.model.guards import (
     approach_limit,
+    escape_chase,
     escape_direction,
     geofence_clamp,
     give_way_sides,
@@ -339,3 +340,27 @@ def test_over_a_head_is_as_close_as_beside_it():
     # Beside the body (below the top): the body geometry, untouched.
     (n_b, d_b), (n_c, d_c) = both(np.array([0.3, 0.0, 1.5]))
     assert (d_c == d_b).all() and (n_c == n_b).all()
+
+
+# ------------------------------------------------------------------------------ escape chase
+def test_the_escape_outruns_a_walker_who_keeps_coming():
+    g = GuardParams(separation_floor_m=0.5, floor_reaction_m=0.3, escape_speed_mps=0.8)
+    away = np.array([-1.0, 0.0, 0.0])  # escaping west from a walker 0.6 m east
+    dist, mask = np.array([0.6, 0.7, 3.0]), np.ones(3, bool)
+    vel = np.array([[-1.2, 0.0, 0.0],  # walking on at the drone, along the escape
+                    [0.0, 1.0, 0.0],  # crossing: no part of it follows the escape
+                    [-2.0, 0.0, 0.0]])  # faster, but outside the floor's reach
+    chase = escape_chase(vel, dist, mask, away, g)
+    np.testing.assert_allclose(chase, 1.2)
+    v, active = separation_floor(np.zeros(3), np.array(0.6), away, g, chase)
+    assert active
+    np.testing.assert_allclose(v, [-(0.8 + 1.2), 0.0, 0.0])  # the gap opens at 0.8 m/s relative to them
+    # walking away from the drone, or velocities unknown: the plain escape
+    np.testing.assert_allclose(escape_chase(-vel, dist, mask, away, g), 0.0)
+    assert escape_chase(None, dist, mask, away, g) is None
+    np.testing.assert_allclose(separation_floor(np.zeros(3), np.array(0.6), away, g)[0], [-0.8, 0.0, 0.0])
+    # nobody inside the reach: nothing to outrun
+    assert escape_chase(vel, dist + 1.0, mask, away, g) is None
+    # never faster than the command's speed limit allows
+    np.testing.assert_allclose(escape_chase(vel, dist, mask, away, g, max_speed_mps=1.5), 0.7)
+    np.testing.assert_allclose(escape_chase(vel, dist, mask, away, g, max_speed_mps=0.5), 0.0)

@@ -6,6 +6,8 @@ Batched over leading dimensions like the rest of the model.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .forces import segment_offset, unit
@@ -157,15 +159,38 @@ def escape_direction(
     return np.where(use[..., None], s / np.maximum(size, 1e-9)[..., None], away)
 
 
+def escape_chase(
+    people_vel: np.ndarray | None, dist: np.ndarray, mask: np.ndarray, away: np.ndarray, params: GuardParams,
+    max_speed_mps: float = math.inf,
+) -> np.ndarray | None:
+    """How fast [m/s] the people inside the floor's reach follow the escape ê: the most any of
+    them walks along it, c = max_j max(0, v_j·ê) over r_j < floor + ``floor_reaction_m``, at most
+    what ``max_speed_mps`` (the command's speed limit) leaves above ``escape_speed_mps``. A
+    walker who keeps coming would otherwise catch a drone escaping more slowly than they walk.
+    v_j (..., P, 3) or None (unknown: no chase), r (..., P), mask (..., P), ê (..., 3) → (...)."""
+    if people_vel is None:
+        return None
+    inside = mask & (dist < params.separation_floor_m + params.floor_reaction_m)
+    if not inside.any():
+        return None
+    along = (people_vel * away[..., None, :]).sum(axis=-1)
+    chase = np.where(inside, np.maximum(0.0, along), 0.0).max(axis=-1, initial=0.0)
+    return np.minimum(chase, max(0.0, max_speed_mps - params.escape_speed_mps))
+
+
 def separation_floor(
-    vel_cmd: np.ndarray, distance: np.ndarray, away: np.ndarray, params: GuardParams
+    vel_cmd: np.ndarray, distance: np.ndarray, away: np.ndarray, params: GuardParams,
+    chase_mps: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Hard floor: where the nearest person is closer than ``separation_floor_m`` +
-    ``floor_reaction_m`` the command is ``escape_speed_mps`` along ``away`` (straight away from
-    that person, or :func:`escape_direction` when others are inside the reach too), whatever
-    the forces say. Returns (command (..., 3), active (...))."""
+    ``floor_reaction_m`` the command is (``escape_speed_mps`` + c) along ``away`` (straight away
+    from that person, or :func:`escape_direction` when others are inside the reach too),
+    whatever the forces say; c ``chase_mps`` (...) [m/s] the speed those people follow it at
+    (:func:`escape_chase`, 0 when not given), so the escape opens the gap at escape_speed_mps
+    relative to them. Returns (command (..., 3), active (...))."""
     active = distance < params.separation_floor_m + params.floor_reaction_m
-    escape = away * params.escape_speed_mps
+    speed = params.escape_speed_mps if chase_mps is None else params.escape_speed_mps + chase_mps[..., None]
+    escape = away * speed
     return np.where(active[..., None], escape, vel_cmd), active
 
 

@@ -125,9 +125,14 @@ class HeightParams:
 
 @dataclass(frozen=True)
 class ShapingParams:
-    """Command shaping: force low-pass and velocity-command limits (inf disables a limit)."""
+    """Command shaping: force low-pass and velocity-command limits (inf disables a limit).
 
-    force_tau_s: tunable(float, "low-pass time constant of the force (0: none) [s]", ge=0, le=10) = 0.08
+    The low-pass f_lp ← f_lp + (1 − e^(−dt/τ))(f − f_lp) delays the goal loop by about τ, a
+    phase lag of τ·ω_n at its natural frequency (:class:`ControllerParams`): it has to stay well
+    below 1/ω_n or the drone rings round the companion point when the human stops. The jerk
+    limit, not the filter, is what keeps the command smooth."""
+
+    force_tau_s: tunable(float, "low-pass time constant of the force (0: none) [s]", ge=0, le=10) = 0.04
     max_speed_h_mps: tunable(float, "horizontal speed limit of the command (inf: none) [m/s]", gt=0) = 2.5
     max_speed_v_mps: tunable(float, "vertical speed limit of the command (inf: none) [m/s]", gt=0) = 1.0
     max_accel_mps2: tunable(float, "acceleration limit of the command (inf: none) [m/s²]", gt=0) = 3.0
@@ -140,7 +145,8 @@ class GuardParams:
 
     separation_floor_m: hard floor on the drone–person body distance. Within
     separation_floor_m + floor_reaction_m the command is straight away from the nearest person at
-    escape_speed_mps: the guard acts a reaction distance early, because a vehicle with ~0.25 s of
+    escape_speed_mps, relative to anyone there walking the same way (a walker who keeps coming
+    would catch a slower escape): the guard acts a reaction distance early, because a vehicle with ~0.25 s of
     lag meeting a walker at 1.3 m/s closes ~0.3 m before its escape takes hold. Before the floor,
     the speed of approach towards each person is limited to the braking curve
     √(2·approach_brake_mps2·max(0, r − floor − approach_buffer_m)) (with approach_reaction_s, the
@@ -163,7 +169,8 @@ class GuardParams:
 
     separation_floor_m: tunable(float, "hard floor on the drone–person body distance [m]", ge=0, le=10) = 0.5
     floor_reaction_m: tunable(float, "the floor's escape starts this far before it [m]", ge=0, le=10) = 0.3
-    escape_speed_mps: tunable(float, "speed of the floor's escape [m/s]", ge=0, le=20) = 0.8
+    escape_speed_mps: tunable(float, "speed of the floor's escape, relative to people following it [m/s]",
+                              ge=0, le=20) = 0.8
     approach_brake_mps2: tunable(float, "approach speed towards a person ≤ √(2·a·(r − floor − buffer)) "
                                  "[m/s²]", ge=0, le=100) = 0.8
     approach_buffer_m: tunable(float, "distance the approach braking keeps for the vehicle's lag [m]",
@@ -226,6 +233,13 @@ class ControllerParams:
 
     ASFM weights (thesis eq. for the drone's total force): α on the predicted companion
     point, β on the current one, γ on people, δ on obstacles.
+
+    The goal force k (v0·min(1, |g − r|/r_slow)·ê − v) is, inside r_slow, a position loop of
+    gain v0/r_slow [1/s] under a velocity loop of rate k [1/s]: following a walker at u it
+    trails by u·r_slow/v0 less what the predicted goal makes up, and with an ideal vehicle its
+    damping ratio is ζ = ½·√(k·r_slow/v0) (0.39 at k 5, r_slow 0.3 m, v0 2.5 m/s), so the
+    force low-pass (``shaping.force_tau_s``) has to stay short against 1/ω_n = √(r_slow/(k·v0))
+    (0.15 s). bench/RESULTS.md has the promenade and the sweep for r_slow.
     """
 
     dt_s: tunable(float, "the step's period; the daemon sets it to 1/control.rate_hz [s]", gt=0, le=1) = 0.02
@@ -239,7 +253,7 @@ class ControllerParams:
     obstacle: tunable(ObstacleParams, "the obstacles' repulsion") = field(default_factory=ObstacleParams)
     desired_speed_mps: tunable(float, "desired speed v0 of the drone's goal force [m/s]", ge=0, le=20) = 2.5
     slow_radius_m: tunable(float, "inside r_slow of a goal the desired speed falls linearly to 0 [m]",
-                           ge=0, le=100) = 1.2
+                           ge=0, le=100) = 0.3
     person_height_m: tunable(float, "height of a person's body segment h_p [m]", ge=0, le=5) = 1.8
     prediction_horizon_s: tunable(float, "how far ahead the human's path is predicted [s]",
                                   ge=0, le=10) = 1.2
