@@ -354,7 +354,7 @@ def test_the_escape_outruns_a_walker_who_keeps_coming():
     np.testing.assert_allclose(chase, 1.2)
     v, active = separation_floor(np.zeros(3), np.array(0.6), away, g, chase)
     assert active
-    np.testing.assert_allclose(v, [-(0.8 + 1.2), 0.0, 0.0])  # the gap opens at 0.8 m/s relative to them
+    np.testing.assert_allclose(v, [-1.2, 0.0, 0.0])  # as fast as they come: they close in no further
     # walking away from the drone, or velocities unknown: the plain escape
     np.testing.assert_allclose(escape_chase(-vel, dist, mask, away, g), 0.0)
     assert escape_chase(None, dist, mask, away, g) is None
@@ -362,5 +362,8 @@ def test_the_escape_outruns_a_walker_who_keeps_coming():
     # nobody inside the reach: nothing to outrun
     assert escape_chase(vel, dist + 1.0, mask, away, g) is None
     # never faster than the command's speed limit allows
-    np.testing.assert_allclose(escape_chase(vel, dist, mask, away, g, max_speed_mps=1.5), 0.7)
-    np.testing.assert_allclose(escape_chase(vel, dist, mask, away, g, max_speed_mps=0.5), 0.0)
+    np.testing.assert_allclose(escape_chase(vel, dist, mask, away, g, max_speed_mps=1.0), 1.0)
+    # a walker slower than the escape changes nothing
+    slow = escape_chase(0.5 * vel, dist, mask, away, g)
+    v, _ = separation_floor(np.zeros(3), np.array(0.6), away, g, slow)
+    np.testing.assert_allclose(v, [-0.8, 0.0, 0.0])

@@ -54,11 +54,11 @@ def test_inside_the_floor_all_three_escape_the_same_way(seed):
     assert a.floor_active and p.floor_active and h.floor_active
     np.testing.assert_allclose(p.velocity, a.velocity, atol=1e-12)
     np.testing.assert_allclose(h.velocity, a.velocity, atol=1e-12)
-    # at escape_speed_mps relative to the fastest of them walking its way (all are inside the
-    # reach), within the command's speed limit
+    # at escape_speed_mps, or as fast as the fastest of them walking its way (all are inside the
+    # reach) within the command's speed limit
     g, speed = PARAMS.guards, np.linalg.norm(a.velocity)
     chase = max(0.0, float((sc.people_vel @ (a.velocity / speed)).max()))
-    assert speed == pytest.approx(min(g.escape_speed_mps + chase, PARAMS.shaping.max_speed_h_mps))
+    assert speed == pytest.approx(max(g.escape_speed_mps, min(chase, PARAMS.shaping.max_speed_h_mps)))
 
 
 def test_hold_escapes_from_everyone_close_not_only_the_nearest():

@@ -165,8 +165,8 @@ def escape_chase(
 ) -> np.ndarray | None:
     """How fast [m/s] the people inside the floor's reach follow the escape ê: the most any of
     them walks along it, c = max_j max(0, v_j·ê) over r_j < floor + ``floor_reaction_m``, at most
-    what ``max_speed_mps`` (the command's speed limit) leaves above ``escape_speed_mps``. A
-    walker who keeps coming would otherwise catch a drone escaping more slowly than they walk.
+    ``max_speed_mps`` (the command's speed limit). A walker who keeps coming would otherwise
+    catch a drone escaping more slowly than they walk.
     v_j (..., P, 3) or None (unknown: no chase), r (..., P), mask (..., P), ê (..., 3) → (...)."""
     if people_vel is None:
         return None
@@ -175,7 +175,7 @@ def escape_chase(
         return None
     along = (people_vel * away[..., None, :]).sum(axis=-1)
     chase = np.where(inside, np.maximum(0.0, along), 0.0).max(axis=-1, initial=0.0)
-    return np.minimum(chase, max(0.0, max_speed_mps - params.escape_speed_mps))
+    return np.minimum(chase, max_speed_mps)
 
 
 def separation_floor(
@@ -183,13 +183,14 @@ def separation_floor(
     chase_mps: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Hard floor: where the nearest person is closer than ``separation_floor_m`` +
-    ``floor_reaction_m`` the command is (``escape_speed_mps`` + c) along ``away`` (straight away
-    from that person, or :func:`escape_direction` when others are inside the reach too),
-    whatever the forces say; c ``chase_mps`` (...) [m/s] the speed those people follow it at
-    (:func:`escape_chase`, 0 when not given), so the escape opens the gap at escape_speed_mps
-    relative to them. Returns (command (..., 3), active (...))."""
+    ``floor_reaction_m`` the command is along ``away`` (straight away from that person, or
+    :func:`escape_direction` when others are inside the reach too), whatever the forces say, at
+    max(``escape_speed_mps``, c) [m/s], c ``chase_mps`` (...) the speed those people follow it at
+    (:func:`escape_chase`, 0 when not given): a walker who keeps coming closes in no further.
+    Returns (command (..., 3), active (...))."""
     active = distance < params.separation_floor_m + params.floor_reaction_m
-    speed = params.escape_speed_mps if chase_mps is None else params.escape_speed_mps + chase_mps[..., None]
+    speed = params.escape_speed_mps if chase_mps is None else np.maximum(params.escape_speed_mps,
+                                                                         chase_mps[..., None])
     escape = away * speed
     return np.where(active[..., None], escape, vel_cmd), active
 

@@ -145,7 +145,7 @@ class GuardParams:
 
     separation_floor_m: hard floor on the drone–person body distance. Within
     separation_floor_m + floor_reaction_m the command is straight away from the nearest person at
-    escape_speed_mps, relative to anyone there walking the same way (a walker who keeps coming
+    escape_speed_mps, or as fast as anyone there walks the same way (a walker who keeps coming
     would catch a slower escape): the guard acts a reaction distance early, because a vehicle with ~0.25 s of
     lag meeting a walker at 1.3 m/s closes ~0.3 m before its escape takes hold. Before the floor,
     the speed of approach towards each person is limited to the braking curve
@@ -169,8 +169,8 @@ class GuardParams:
 
     separation_floor_m: tunable(float, "hard floor on the drone–person body distance [m]", ge=0, le=10) = 0.5
     floor_reaction_m: tunable(float, "the floor's escape starts this far before it [m]", ge=0, le=10) = 0.3
-    escape_speed_mps: tunable(float, "speed of the floor's escape, relative to people following it [m/s]",
-                              ge=0, le=20) = 0.8
+    escape_speed_mps: tunable(float, "speed of the floor's escape (at least that of people following "
+                              "it) [m/s]", ge=0, le=20) = 0.8
     approach_brake_mps2: tunable(float, "approach speed towards a person ≤ √(2·a·(r − floor − buffer)) "
                                  "[m/s²]", ge=0, le=100) = 0.8
     approach_buffer_m: tunable(float, "distance the approach braking keeps for the vehicle's lag [m]",
