@@ -34,7 +34,10 @@ from asfm.sim.world import World
 
 
 def fly(params: ControllerParams, vehicle, seeds: list[int], seconds: float, settle_s: float,
-        scenario: str = "promenade") -> dict:
+        scenario="promenade") -> dict:
+    """Companion error after ``settle_s`` pooled over the seeds (median, p90, max), the time per
+    seed above 0.8 m (the p90 target) and the smallest drone-to-person distance; ``scenario`` a
+    name or a :class:`~asfm.sim.scenario.Scenario`."""
     w = World(scenario, len(seeds), seeds=seeds, dt_s=params.dt_s, controller_params=params, vehicle=vehicle)
     n, k = int(round(seconds / params.dt_s)), int(round(settle_s / params.dt_s))
     errs, near = [], []
@@ -45,6 +48,7 @@ def fly(params: ControllerParams, vehicle, seeds: list[int], seconds: float, set
             near.append(out.nearest_person_m)
     e = np.asarray(errs)
     return {"median_m": float(np.median(e)), "p90_m": float(np.percentile(e, 90)), "max_m": float(e.max()),
+            "above_0p8_s": float((e > 0.8).sum() * params.dt_s / len(seeds)),
             "min_separation_m": float(np.min(near))}
 
 
