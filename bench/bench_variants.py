@@ -55,6 +55,9 @@ def main() -> None:
           f"{'>0.8 m':>7s} {'min sep':>8s} {'wall':>5s}")
     results = {}
     for scenario in a.scenarios.split(","):
+        scn = load_scenario(scenario)
+        if a.reaction:
+            scn = scn.with_drone_reaction(a.reaction)
         for autopilot in a.autopilots.split(","):
             resp = RESPONSES[autopilot]
             for name, path in configs.items():
@@ -62,9 +65,6 @@ def main() -> None:
                 params = dataclasses.replace(model, anticipation=dataclasses.replace(model.anticipation,
                                                                                      response=resp))
                 t0 = time.perf_counter()
-                scn = load_scenario(scenario)
-                if a.reaction:
-                    scn = scn.with_drone_reaction(a.reaction)
                 r = fly(params, resp, seeds, a.seconds, a.settle, scn)
                 results[f"{scenario}/{autopilot}/{name}"] = r
                 print(f"{scenario:10s} {autopilot:10s} {name:24s} {r['median_m']:6.3f}m {r['p90_m']:5.2f}m "

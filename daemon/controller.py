@@ -254,8 +254,7 @@ def shape_and_guard(
     (``asfm.daemon.model.guards``, ``asfm.daemon.model.shaping``). People are the accompanied
     human first, then the others (:func:`people_with_human`: positions ``people`` (..., P, 3) and
     ``people_mask``), with their body geometry n̂ (..., P, 3) and distance r (..., P) from the
-    drone; the guards see no way over a head
-    (``guards.no_way_over_heads``).
+    drone; the guards see no way over a head (``guards.no_way_over_heads``).
     ``guards=False`` shapes only (the APF baseline measured as a method on its own). ``lead``
     (..., 3) [m]: how far ahead the vehicle is going to be (:class:`ControllerState`'s model,
     times ``lead_gain``); the geofence brakes from there, and allows for the rest of the

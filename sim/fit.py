@@ -571,7 +571,7 @@ def make_tracks(rec: Recording, base: ControllerParams, *, lag_s: float, delay_s
             at_limit = (np.hypot(u[:, 0], u[:, 1]) > 0.97 * sp.max_speed_h_mps) | \
                 (np.abs(u[:, 2]) > 0.97 * sp.max_speed_v_mps)
             bad = at_limit | (pos[:, 2] < g.fence_min[2] + 0.2) | \
-                (nearest < g.separation_floor_m + g.floor_reaction_m)
+                (nearest < g.floor_reach_m)
         # An override disturbs the filters' state for their memory afterwards, and the smoother
         # spreads it half a window either way.
         if bad.any():

@@ -148,7 +148,7 @@ def escape_direction(
     paired experiments) this cut the floor breaches by 52–77 % at 0.07–0.35 pedestrians/m²,
     performance unchanged (``escape_from_all`` False restores the old rule).
     n̂ (..., P, 3), r (..., P), mask (..., P), nearest distance (...), its n̂ (..., 3) → (..., 3)."""
-    reach = params.separation_floor_m + params.floor_reaction_m
+    reach = params.floor_reach_m
     if not params.escape_from_all or not (nearest < reach).any():  # the floor is off: most ticks
         return away
     w = np.where(mask, np.maximum(0.0, reach - dist), 0.0)
@@ -170,7 +170,7 @@ def escape_chase(
     v_j (..., P, 3) or None (unknown: no chase), r (..., P), mask (..., P), ê (..., 3) → (...)."""
     if people_vel is None:
         return None
-    inside = mask & (dist < params.separation_floor_m + params.floor_reaction_m)
+    inside = mask & (dist < params.floor_reach_m)
     if not inside.any():
         return None
     along = (people_vel * away[..., None, :]).sum(axis=-1)
@@ -188,7 +188,7 @@ def separation_floor(
     max(``escape_speed_mps``, c) [m/s], c ``chase_mps`` (...) the speed those people follow it at
     (:func:`escape_chase`, 0 when not given): a walker who keeps coming closes in no further.
     Returns (command (..., 3), active (...))."""
-    active = distance < params.separation_floor_m + params.floor_reaction_m
+    active = distance < params.floor_reach_m
     speed = params.escape_speed_mps if chase_mps is None else np.maximum(params.escape_speed_mps,
                                                                          chase_mps[..., None])
     escape = away * speed

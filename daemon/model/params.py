@@ -146,8 +146,9 @@ class GuardParams:
     separation_floor_m: hard floor on the drone–person body distance. Within
     separation_floor_m + floor_reaction_m the command is straight away from the nearest person at
     escape_speed_mps, or as fast as anyone there walks the same way (a walker who keeps coming
-    would catch a slower escape): the guard acts a reaction distance early, because a vehicle with ~0.25 s of
-    lag meeting a walker at 1.3 m/s closes ~0.3 m before its escape takes hold. Before the floor,
+    would catch a slower escape): the guard acts a reaction distance early, because a vehicle
+    with ~0.25 s of lag meeting a walker at 1.3 m/s closes ~0.3 m before its escape takes hold.
+    Before the floor,
     the speed of approach towards each person is limited to the braking curve
     √(2·approach_brake_mps2·max(0, r − floor − approach_buffer_m)) (with approach_reaction_s, the
     stopping speed after that reaction time), so the drone can stop (the buffer covers the
@@ -190,6 +191,11 @@ class GuardParams:
                             ge=0, le=10) = 0.3
     fence_brake_mps2: tunable(float, "deceleration of the fence's braking curve [m/s²]", ge=0, le=100) = 2.0
     return_speed_mps: tunable(float, "speed back inside when outside the fence [m/s]", ge=0, le=10) = 0.5
+
+    @property
+    def floor_reach_m(self) -> float:
+        """Where the floor acts [m]: separation_floor_m + floor_reaction_m."""
+        return self.separation_floor_m + self.floor_reaction_m
 
     @cached_property
     def fence_min_array(self) -> np.ndarray:
