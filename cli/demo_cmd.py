@@ -43,6 +43,7 @@ from asfm.sim.verdict import (  # noqa: F401  (VERDICT_RE: what tests parse the 
     CONTACT_M,
     FLYING_STATES,
     VERDICT_RE,
+    gap_closer,
     nearest_in_frame,
     separation_episodes,
     separation_floor_m,
@@ -175,27 +176,36 @@ class _Recorder:
         self.lock = threading.Lock()
         self.telemetry: list[tuple[float, Telemetry]] = []
         self.transitions: list[tuple[float, Transition]] = []
-        self.who: dict[int, tuple[str, str]] = {}  # telemetry index → (name, kind) of the nearest person
+        # telemetry index → (name, kind, who closed the gap) of the person nearest the drone in a breach
+        self.who: dict[int, tuple[str, str, str | None]] = {}
         self.frame: bytes | None = None  # the newest mocap frame, undecoded (decoded only on a breach)
+        self.prev_frame: bytes | None = None  # the one before it (the velocities of a breach's start)
         self.floor_m = separation_floor_m()
+        self.in_breach = False  # the last telemetry was inside the floor (Zenoh calls on_tel in order)
         self.bad = 0
 
     def on_mocap(self, s) -> None:
-        self.frame = s.payload.to_bytes()  # 120 Hz: keep the bytes, decode only when needed
+        # 120 Hz: keep the bytes, decode only when needed (one tuple assignment: a consistent pair)
+        self.prev_frame, self.frame = self.frame, s.payload.to_bytes()
 
-    def _nearest(self, t: Telemetry) -> tuple[str, str] | None:
+    def _nearest(self, t: Telemetry, first: bool) -> tuple[str, str, str | None] | None:
         """The person the newest mocap frame puts nearest the drone, when its distance agrees
-        with the telemetry's (so the name is that of the breach), else None."""
-        data = self.frame
+        with the telemetry's (so the name is that of the breach), else None; with who closed the
+        gap (:func:`gap_closer`) from the two newest frames when ``first`` (a breach's start)."""
+        prev, data = self.prev_frame, self.frame
         if data is None:
             return None
         try:
-            near = nearest_in_frame(decode(MocapFrame, data).bodies)
+            frame = decode(MocapFrame, data)
+            near = nearest_in_frame(frame.bodies)
+            closer = None
+            if first and near is not None and prev is not None:
+                closer = gap_closer(decode(MocapFrame, prev), frame, near[0])
         except SchemaError:
             return None
         if near is None or abs(near[2] - t.nearest_person_m) > NAME_MATCH_M:
             return None
-        return near[0], near[1]
+        return near[0], near[1], closer
 
     def on_tel(self, s) -> None:
         try:
@@ -206,7 +216,9 @@ class _Recorder:
         now = time.monotonic()
         breach = (t.state in FLYING_STATES and t.nearest_person_m is not None
                   and t.nearest_person_m < self.floor_m)
-        who = self._nearest(t) if breach else None
+        first = breach and not self.in_breach
+        self.in_breach = breach
+        who = self._nearest(t, first) if breach else None
         with self.lock:
             if who is not None:
                 self.who[len(self.telemetry)] = who
@@ -277,7 +289,7 @@ def build_report(rec: _Recorder, started: float, ended: float, *, t0: float | No
     last = tel[-1][1] if tel else None
     c = last.counters if last else {}
     floor_m = separation_floor_m()
-    samples = ((now - t0, t.state, t.nearest_person_m, *who.get(i, (None, None)))
+    samples = ((now - t0, t.state, t.nearest_person_m, *who.get(i, (None, None, None)))
                for i, (now, t) in enumerate(tel))
     breaches = separation_episodes(samples, floor_m, CONTACT_M)
     return {
@@ -293,6 +305,7 @@ def build_report(rec: _Recorder, started: float, ended: float, *, t0: float | No
         "contact_m": CONTACT_M,
         "floor_breaches": breaches,
         "contacts": sum(1 for e in breaches if e["contact"]),
+        "breaches_drone_closed": sum(1 for e in breaches if e["closed_by"] == "drone"),
         "setpoint_rate_hz_min": min(rates) if rates else None,
         "follow_window_s": follow_window_s,
         "land_requested_s": None if land_requested is None else round(land_requested - t0, 2),

@@ -34,7 +34,14 @@ though its body distance may exceed the floor). Both are counted as episodes wit
 ``breach_hysteresis_m`` = η (0.1 m), so jitter at a threshold counts once: an overflight lasts
 while some person is within overflight_radius + η horizontally with the drone above their top −
 η; a breach lasts while the body distance is below the floor + η or an overflight lasts.
-``geofence_exits`` the number of times the drone leaves the geofence box (episodes).
+``contacts`` the number of contact episodes: the body distance below ``contact_m``
+(:data:`asfm.sim.verdict.CONTACT_M`, 0.3 m: a rotor against a body), with the same hysteresis;
+``breaches_drone_closed`` the breaches the drone closed: at the tick a breach starts, with n̂ the
+unit vector from the nearest person's body to the drone and the velocities the positions' change
+over the step, the drone's share of the closing speed −v_d·n̂ exceeds the person's v_p·n̂ (the
+closing speed −d|r|/dt = −v_d·n̂ + v_p·n̂ split between the two movers; an overflight breach is
+split the same way); ``geofence_exits`` the number of times the drone leaves the geofence box
+(episodes).
 """
 
 from __future__ import annotations
@@ -44,8 +51,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from asfm.daemon.model.guards import nearest_person
+from asfm.daemon.model.forces import segment_offset
 from asfm.daemon.model.params import ControllerParams, GuardParams
+
+from .verdict import CONTACT_M
 
 _GOLDEN = math.pi * (3.0 - math.sqrt(5.0))
 
@@ -68,6 +77,7 @@ class MetricParams:
     separation_floor_m: float = GuardParams.separation_floor_m
     breach_hysteresis_m: float = 0.1
     overflight_radius_m: float = 0.5
+    contact_m: float = CONTACT_M
 
 
 def footprint_samples(n: int, radius: float) -> np.ndarray:
@@ -153,6 +163,10 @@ class MetricAccumulator:
         self.breaches = np.zeros(E, dtype=np.int64)
         self.exits = np.zeros(E, dtype=np.int64)
         self.overflights = np.zeros(E, dtype=np.int64)
+        self.contacts = np.zeros(E, dtype=np.int64)
+        self.drone_closed = np.zeros(E, dtype=np.int64)
+        self._in_contact = np.zeros(E, dtype=bool)
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None  # (drone, everyone) of the last update
         self._in_breach = np.zeros(E, dtype=bool)
         self._in_overflight = np.zeros(E, dtype=bool)
         self._outside = np.zeros(E, dtype=bool)
@@ -175,7 +189,11 @@ class MetricAccumulator:
             self.rho_n += 1
         everyone = np.concatenate([human_pos[:, None, :], people_pos], axis=1)
         mask = np.concatenate([np.ones((human_pos.shape[0], 1), dtype=bool), people_mask], axis=1)
-        dist, _ = nearest_person(drone_pos, everyone, mask, p.person_height_m)
+        off = segment_offset(drone_pos[:, None, :], 0.0, everyone, p.person_height_m)[:, 0]
+        r_all = np.where(mask, np.sqrt((off * off).sum(axis=-1)), np.inf)
+        j = r_all.argmin(axis=-1)
+        rows = np.arange(r_all.shape[0])
+        dist = r_all[rows, j]
         self.min_sep = np.minimum(self.min_sep, dist)
         dxy = everyone[..., :2] - drone_pos[:, None, :2]
         d2 = np.where(mask, dxy[..., 0] ** 2 + dxy[..., 1] ** 2, np.inf)
@@ -191,21 +209,35 @@ class MetricAccumulator:
         self._in_overflight = (self._in_overflight | start) & over_held
         start = ((dist < p.separation_floor_m) | over) & ~self._in_breach
         self.breaches += start
+        if start.any() and self._prev is not None and dt > 0:
+            # Who closed the gap, at the breach's first tick (module docstring).
+            n_hat = off[rows, j] / np.maximum(dist, 1e-9)[:, None]
+            v_d = (drone_pos - self._prev[0]) / dt
+            v_p = (everyone[rows, j] - self._prev[1][rows, j]) / dt
+            by_drone = -(v_d * n_hat).sum(axis=-1) > (v_p * n_hat).sum(axis=-1)
+            self.drone_closed += start & by_drone
         held = (dist < p.separation_floor_m + eta) | self._in_overflight
         self._in_breach = (self._in_breach | start) & held
+        start = (dist < p.contact_m) & ~self._in_contact
+        self.contacts += start
+        self._in_contact = (self._in_contact | start) & (dist < p.contact_m + eta)
+        self._prev = (drone_pos.copy(), everyone.copy())
         outside = np.any((drone_pos < self.lo) | (drone_pos > self.hi), axis=-1)
         self.exits += outside & ~self._outside
         self._outside = outside
 
     def results(self) -> dict[str, np.ndarray]:
         """performance (mean ρ after settling; NaN if the run was shorter), min_separation_m,
-        personal_space_time_s, floor_breaches, geofence_exits, overflights — each (E,)."""
+        personal_space_time_s, floor_breaches, breaches_drone_closed, contacts, geofence_exits,
+        overflights — each (E,)."""
         perf = self.rho_sum / self.rho_n if self.rho_n else np.full_like(self.rho_sum, np.nan)
         return {
             "performance": perf,
             "min_separation_m": self.min_sep.copy(),
             "personal_space_time_s": self.ps_time.copy(),
             "floor_breaches": self.breaches.copy(),
+            "breaches_drone_closed": self.drone_closed.copy(),
+            "contacts": self.contacts.copy(),
             "geofence_exits": self.exits.copy(),
             "overflights": self.overflights.copy(),
         }

@@ -53,6 +53,9 @@ RESULT_FIELDS = (
     "geofence_exits",
     "overflights",
     "drone_reaction",
+    "contacts",
+    "breaches_drone_closed",
+    "duration_s",
 )
 
 # The APF baseline's gains (bench/RESULTS.md, "## Sweep": a random search, the same budget and
@@ -141,6 +144,9 @@ def run_batch(spec: BatchSpec, predictor=None) -> list[dict]:
             "geofence_exits": int(res["geofence_exits"][i]),
             "overflights": int(res["overflights"][i]),
             "drone_reaction": scn.drone_reaction,
+            "contacts": int(res["contacts"][i]),
+            "breaches_drone_closed": int(res["breaches_drone_closed"][i]),
+            "duration_s": spec.duration_s,
         }
         for i, s in enumerate(spec.seeds)
     ]
@@ -237,7 +243,9 @@ def execute_batches(
 
 def summarize(rows: Iterable[dict]) -> list[dict]:
     """Per (method, density): n, mean performance with its 95 % interval (normal approximation,
-    mean ± 1.96 s/√n), and the means of the safety figures."""
+    mean ± 1.96 s/√n), the safety figures (means, minima, totals), floor breaches per minute of
+    flight (total breaches over the experiments' total duration) and the share of them the drone
+    closed (:mod:`asfm.sim.metrics`)."""
     groups: dict[tuple[str, float], list[dict]] = {}
     for r in rows:
         groups.setdefault((r["method"], r["density"]), []).append(r)
@@ -260,7 +268,12 @@ def summarize(rows: Iterable[dict]) -> list[dict]:
                 "min_separation_m_mean": float(np.mean([r["min_separation_m"] for r in rs])),
                 "min_separation_m_min": float(np.min([r["min_separation_m"] for r in rs])),
                 "personal_space_time_s_mean": float(np.mean([r["personal_space_time_s"] for r in rs])),
-                "floor_breaches_total": int(sum(r["floor_breaches"] for r in rs)),
+                "floor_breaches_total": (breaches := int(sum(r["floor_breaches"] for r in rs))),
+                "breaches_per_min": breaches / (sum(float(r.get("duration_s", 60.0)) for r in rs) / 60.0),
+                "breaches_drone_closed_total": (closed := int(sum(r.get("breaches_drone_closed", 0)
+                                                                  for r in rs))),
+                "drone_closed_frac": closed / breaches if breaches else float("nan"),
+                "contacts_total": int(sum(r.get("contacts", 0) for r in rs)),
                 "geofence_exits_total": int(sum(r["geofence_exits"] for r in rs)),
                 "overflights_total": int(sum(r["overflights"] for r in rs)),
                 "drone_reaction": rs[0]["drone_reaction"],
@@ -277,9 +290,12 @@ def _write_csv(path: Path, rows: list[dict], fields: Sequence[str]) -> None:
             w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items() if k in fields})
 
 
-def plot(summary: list[dict], path: Path, title: str = "") -> None:
+def plot(summary: list[dict], path: Path, title: str = "", reference: dict[float, float] | None = None
+         ) -> None:
     """Fig 6.4 style: mean performance against density, one line per method with its 95 % band;
-    beside it the floor breaches (overflights included) per experiment."""
+    beside it the floor breaches (overflights included) per minute, with ``reference`` {density:
+    encounters per person-minute} (real pedestrians at the sweep's densities, bench/polite.py) as
+    the line not to cross."""
     from . import plotting
 
     labels = {"asfm_pred": "ASFM + prediction", "asfm": "ASFM (no prediction)", "apf": "APF"}
@@ -294,11 +310,14 @@ def plot(summary: list[dict], path: Path, title: str = "") -> None:
         ax.fill_between(
             x, [r["ci95_low"] for r in s], [r["ci95_high"] for r in s], color=colors[m], alpha=0.2
         )
-        bx.plot(x, [r["floor_breaches_total"] / r["n"] for r in s], marker="o", color=colors[m],
-                label=labels[m])
+        bx.plot(x, [r["breaches_per_min"] for r in s], marker="o", color=colors[m], label=labels[m])
+    if reference:
+        rx, ry = zip(*sorted(reference.items()), strict=True)
+        bx.plot(rx, ry, "k--", marker="s", mfc="none", label="real pedestrians' close encounters")
+        bx.legend(fontsize=7)
     plotting.label(ax, "pedestrian density [pedestrians/m²]", "companion performance ρ (mean, 95 % interval)")
     ax.set_ylim(0, 1)
-    plotting.label(bx, "pedestrian density [pedestrians/m²]", "separation-floor breaches per experiment",
+    plotting.label(bx, "pedestrian density [pedestrians/m²]", "separation-floor breaches per minute",
                    legend=False)
     bx.set_ylim(bottom=0)
     plotting.save(fig, path, title=title)
@@ -307,7 +326,8 @@ def plot(summary: list[dict], path: Path, title: str = "") -> None:
 def format_summary(summary: list[dict]) -> str:
     head = (
         f"{'method':<10} {'density':>7} {'peds':>4} {'n':>5} {'perf':>6} {'95% interval':>15} "
-        f"{'minsep':>6} {'PS s':>5} {'breach':>6} {'exits':>5} {'over':>5}"
+        f"{'minsep':>6} {'PS s':>5} {'breach':>6} {'/min':>5} {'drone%':>6} {'contact':>7} {'exits':>5} "
+        f"{'over':>5}"
     )
     lines = [head, "-" * len(head)]
     for r in summary:
@@ -315,7 +335,8 @@ def format_summary(summary: list[dict]) -> str:
             f"{r['method']:<10} {r['density']:>7.2f} {r['pedestrians']:>4d} {r['n']:>5d} "
             f"{r['performance_mean']:>6.3f} [{r['ci95_low']:.3f}, {r['ci95_high']:.3f}] "
             f"{r['min_separation_m_min']:>6.2f} {r['personal_space_time_s_mean']:>5.2f} "
-            f"{r['floor_breaches_total']:>6d} {r['geofence_exits_total']:>5d} "
+            f"{r['floor_breaches_total']:>6d} {r['breaches_per_min']:>5.2f} "
+            f"{100 * r['drone_closed_frac']:>6.1f} {r['contacts_total']:>7d} {r['geofence_exits_total']:>5d} "
             f"{r['overflights_total']:>5d}"
         )
     return "\n".join(lines)

@@ -80,22 +80,54 @@ def nearest_in_frame(bodies: Iterable, person_height_m: float = ControllerParams
     return people[j].name, people[j].kind, float(dist[j])
 
 
-def separation_episodes(samples: Iterable[tuple[float, str, float | None, str | None, str | None]],
-                        floor_m: float, contact_m: float = CONTACT_M) -> list[dict]:
+def gap_closer(before, after, name: str, person_height_m: float = ControllerParams().person_height_m
+               ) -> str | None:
+    """Who closed the gap between the drone and person ``name`` from one mocap frame to the next
+    (``before``, ``after``: frames with ``stamp_s`` and ``bodies``): ``"drone"`` when the drone's
+    share of the closing speed, −v_d·n̂, exceeds the person's, v_p·n̂ (n̂ the unit vector from the
+    person's body to the drone, velocities over the frames' stamps; the rule of
+    :mod:`asfm.sim.metrics`), else ``"person"``; None when either is missing from a frame or the
+    stamps do not advance."""
+    dt = after.stamp_s - before.stamp_s
+    if not dt > 0:
+        return None
+
+    def find(frame):
+        drone = next((b for b in frame.bodies if b.kind == "drone"), None)
+        person = next((b for b in frame.bodies if b.name == name and b.kind in ("human", "pedestrian")), None)
+        if drone is None or person is None:
+            return None
+        return np.asarray(drone.position, dtype=float), np.asarray(person.position, dtype=float)
+
+    a, b = find(before), find(after)
+    if a is None or b is None:
+        return None
+    off = segment_offset(b[0][None, :], 0.0, b[1][None, :], person_height_m)[0, 0]
+    r = float(np.sqrt(off @ off))
+    if not (math.isfinite(r) and r > 1e-9):
+        return None
+    n_hat = off / r
+    v_d, v_p = (b[0] - a[0]) / dt, (b[1] - a[1]) / dt
+    return "drone" if -(v_d @ n_hat) > v_p @ n_hat else "person"
+
+
+def separation_episodes(samples: Iterable[tuple], floor_m: float, contact_m: float = CONTACT_M) -> list[dict]:
     """Every episode inside the floor from time-ordered samples (t_s, state, distance_m, person,
-    kind): a run of flying samples (:data:`FLYING_STATES`) closer than ``floor_m``. Each episode:
-    start_s, end_s, the closest moment (t_s, distance_m, and the person there: name and kind, None
-    when unknown) and contact (closer than ``contact_m``)."""
+    kind[, closed_by]): a run of flying samples (:data:`FLYING_STATES`) closer than ``floor_m``.
+    Each episode: start_s, end_s, the closest moment (t_s, distance_m, and the person there: name
+    and kind, None when unknown), contact (closer than ``contact_m``) and closed_by (who closed
+    the gap at its first sample, :func:`gap_closer`: "drone", "person" or None when unknown)."""
     out: list[dict] = []
     cur: dict | None = None
-    for t_s, state, d, person, kind in samples:
+    for t_s, state, d, person, kind, *rest in samples:
         inside = state in FLYING_STATES and d is not None and math.isfinite(d) and d < floor_m
         if not inside:
             cur = None
             continue
         if cur is None:
             cur = {"start_s": round(t_s, 2), "end_s": round(t_s, 2), "t_s": round(t_s, 2),
-                   "distance_m": round(d, 3), "person": person, "kind": kind, "contact": d < contact_m}
+                   "distance_m": round(d, 3), "person": person, "kind": kind, "contact": d < contact_m,
+                   "closed_by": rest[0] if rest else None}
             out.append(cur)
             continue
         cur["end_s"] = round(t_s, 2)
@@ -116,6 +148,8 @@ def _who(e: dict) -> str:
 def _breach(e: dict, floor_m: float, contact_m: float) -> str:
     at = f" at t={e['t_s']:.1f} s" if e.get("t_s") is not None else ""
     what = f"{_who(e)} came {e['distance_m']:.2f} m from the drone{at} (floor {floor_m:g} m)"
+    if e.get("closed_by") == "drone":
+        what += ", the drone closing the gap"
     return f"{what}: a contact (closer than {contact_m:g} m)" if e.get("contact") else what
 
 

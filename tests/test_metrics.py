@@ -154,3 +154,38 @@ def test_overflight_jitter_at_the_radius_or_the_head_counts_one_episode():
     r = _episodes(bob + [(0.2, 0.0, 1.5)] + bob)
     assert r["overflights"][0] == 2  # back to 1.5 m (below the top − 0.1 m) ends the first
     assert r["floor_breaches"][0] == 1  # the body distance stays below the floor: one breach
+
+
+def _approach(drone_x, person_x, params=SETTLED):
+    """The drone at (drone_x[i], 0, 1.5) and one pedestrian at (person_x[i], 0, 0), the human far
+    away; 0.1 s apart. The figures."""
+    acc = MetricAccumulator(1, ((-50.0, -50.0, 0.3), (50.0, 50.0, 4.0)), LEFT, params)
+    human = np.array([[-20.0, 0.0, 0.0]])
+    for i, (xd, xp) in enumerate(zip(drone_x, person_x, strict=True)):
+        acc.update(0.1 * (i + 1), 0.1, np.array([[xd, 0.0, 1.5]]), human, np.array([0.0]),
+                   np.array([[[xp, 0.0, 0.0]]]), np.ones((1, 1), dtype=bool))
+    return acc.results()
+
+
+def test_contacts_are_episodes_below_0_3_m_with_the_hysteresis():
+    # 0.6 → 0.25 (a contact) → 0.35 (still within 0.3 + 0.1) → 0.2 → 0.45 (out) → 0.25 (a second)
+    r = _approach([0.6, 0.25, 0.35, 0.2, 0.45, 0.25, 1.0], [0.0] * 7)
+    assert r["contacts"][0] == 2
+    assert r["floor_breaches"][0] == 1  # all of it inside floor + hysteresis: one breach
+    r = _approach([1.0, 0.45, 0.4, 1.0], [0.0] * 4)
+    assert r["contacts"][0] == 0 and r["floor_breaches"][0] == 1
+
+
+def test_a_breach_is_the_drones_when_it_closed_the_gap_and_the_persons_when_they_did():
+    # The drone flies at the standing person at 1 m/s: the drone closed it.
+    r = _approach([1.0, 0.9, 0.8, 0.7, 0.6, 0.45, 0.45], [0.0] * 7)
+    assert r["floor_breaches"][0] == 1 and r["breaches_drone_closed"][0] == 1
+    # The person walks into the hovering drone: theirs.
+    r = _approach([1.0] * 7, [0.0, 0.1, 0.2, 0.3, 0.4, 0.55, 0.55])
+    assert r["floor_breaches"][0] == 1 and r["breaches_drone_closed"][0] == 0
+    # Both move: the drone retreats at 0.2 m/s while the person comes at 1.5 m/s: theirs; the
+    # drone at 1.5 m/s towards a person backing off at 0.2 m/s: the drone's.
+    r = _approach([1.0 + 0.02 * i for i in range(7)], [0.15 * i for i in range(7)])
+    assert r["floor_breaches"][0] == 1 and r["breaches_drone_closed"][0] == 0
+    r = _approach([1.5 - 0.2 * i for i in range(7)], [-0.02 * i for i in range(7)])
+    assert r["floor_breaches"][0] == 1 and r["breaches_drone_closed"][0] == 1

@@ -156,10 +156,10 @@ def test_the_sweep_flies_the_daemons_parameters_unless_told(tmp_path):
         _controller(ns(config=str(cfg), weights=None))
 
 
-def test_results_keep_their_columns_and_add_overflights_and_the_reaction_at_the_end():
+def test_results_keep_their_columns_and_add_new_ones_at_the_end():
     assert RESULT_FIELDS == ("method", "pedestrians", "density", "seed", "performance", "min_separation_m",
                              "personal_space_time_s", "floor_breaches", "geofence_exits", "overflights",
-                             "drone_reaction")
+                             "drone_reaction", "contacts", "breaches_drone_closed", "duration_s")
 
 
 def test_the_sweep_chooses_the_pedestrians_reaction(tmp_path, capsys):

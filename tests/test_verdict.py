@@ -20,6 +20,7 @@ from asfm.schemas import counters as cl
 from asfm.sim.verdict import (
     CONTACT_M,
     VERDICT_RE,
+    gap_closer,
     required_follow_s,
     separation_episodes,
     verdict,
@@ -188,6 +189,43 @@ def test_a_frame_that_disagrees_with_the_telemetry_names_nobody():
     assert report["floor_breaches"][0]["person"] is None
     assert verdict({**report, "daemon_exit": 0})[1][0].startswith("a person came 0.26 m")
 
+
+
+def _pair(drone_x: tuple[float, float], ped_x: tuple[float, float], dt: float = 0.01):
+    """Two mocap frames dt apart: the drone at (x, 0, 1.5), ped7 at (x, 0, 0)."""
+    return [MocapFrame(seq=i + 1, stamp_s=i * dt, source="sim", bodies=[
+        Body(name="ped7", kind="pedestrian", position=(ped_x[i], 0.0, 0.0)),
+        Body(name="drone1", kind="drone", position=(drone_x[i], 0.0, 1.5))]) for i in range(2)]
+
+
+def test_who_closed_the_gap_is_the_one_whose_motion_made_it():
+    assert gap_closer(*_pair((1.0, 0.99), (0.0, 0.0)), "ped7") == "drone"  # 1 m/s at a standing one
+    assert gap_closer(*_pair((1.0, 1.0), (0.0, 0.015)), "ped7") == "person"  # walked into a hover
+    assert gap_closer(*_pair((1.0, 1.002), (0.0, 0.015)), "ped7") == "person"  # drone backing off
+    assert gap_closer(*_pair((1.0, 0.98), (0.0, -0.002)), "ped7") == "drone"  # person backing off
+    # Unknown: the person absent from a frame, stamps that do not advance
+    assert gap_closer(*_pair((1.0, 0.99), (0.0, 0.0)), "ped8") is None
+    assert gap_closer(*_pair((1.0, 0.99), (0.0, 0.0), dt=0.0), "ped7") is None
+
+
+def test_the_demo_report_says_which_breaches_the_drone_closed():
+    rec = _Recorder()
+    before, after = _pair((0.8, 0.45), (0.0, 0.0), dt=0.5)  # the drone flew 0.35 m in 0.5 s at ped7
+    for f in (before, after):
+        rec.on_mocap(_sample(encode(f)))
+    for i, (state, d) in enumerate([("FOLLOW", 0.45), ("FOLLOW", 0.44), ("FOLLOW", 0.9)]):
+        rec.on_tel(_sample(encode(_tel(i, state, d))))
+    report = build_report(rec, rec.telemetry[0][0], rec.telemetry[0][0] + 1)
+    assert [e["closed_by"] for e in report["floor_breaches"]] == ["drone"]
+    assert report["breaches_drone_closed"] == 1
+    assert ", the drone closing the gap" in verdict({**report, "daemon_exit": 0})[1][0]
+    rec = _Recorder()
+    for f in _pair((0.45, 0.45), (-0.35, 0.0), dt=0.5):  # ped7 walked into the hovering drone
+        rec.on_mocap(_sample(encode(f)))
+    rec.on_tel(_sample(encode(_tel(0, "FOLLOW", 0.45))))
+    report = build_report(rec, rec.telemetry[0][0], rec.telemetry[0][0] + 1)
+    assert [e["closed_by"] for e in report["floor_breaches"]] == ["person"]
+    assert report["breaches_drone_closed"] == 0
 
 # ============================================================================ the counter list
 def test_the_list_holds_every_counter_of_the_runtime_and_the_tracker():
