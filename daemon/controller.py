@@ -29,7 +29,7 @@ from typing import Protocol
 import numpy as np
 
 from .model import forces as fm
-from .model.companion import companion_point, update_heading
+from .model.companion import around_person, companion_point, update_heading
 from .model.guards import (
     approach_limit,
     escape_chase,
@@ -195,8 +195,11 @@ def step(
     r, v_model = scene.drone_pos, state.shaping.vel
     r_lead = r + an.lead_gain * state.vehicle.lead
     v0, rs, kk = params.desired_speed_mps, params.slow_radius_m, params.drone_person.k
-    f_goal = fm.goal_force(r_lead, v_model, g_lead, kk, v0, rs)
-    f_goal_pred = fm.goal_force(r_lead, v_model, g_pred, kk, v0, rs)
+    # The ways to the goals go round the human where they are going to be, not through them.
+    r_ar = cp.around_radius_m
+    h_xy = scene.human_pos[..., :2] + cp.around_lookahead_s * scene.human_vel[..., :2]
+    f_goal = fm.goal_force(r_lead, v_model, around_person(r_lead, g_lead, h_xy, r_ar), kk, v0, rs)
+    f_goal_pred = fm.goal_force(r_lead, v_model, around_person(r_lead, g_pred, h_xy, r_ar), kk, v0, rs)
     people, people_mask = people_with_human(scene)
     geometry = fm.pair_geometry(r[..., None, :], 0.0, people, params.person_height_m, v_model[..., None, :])
     f_people = fm.person_force_sum(

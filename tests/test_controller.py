@@ -7,9 +7,10 @@ import dataclasses
 import math
 
 import numpy as np
+import pytest
 
 from asfm.daemon.controller import ControllerState, Scene, empty_scene_arrays, step
-from asfm.daemon.model.companion import companion_point, update_heading
+from asfm.daemon.model.companion import around_person, companion_point, update_heading
 from asfm.daemon.model.params import AnticipationParams, CompanionParams, ControllerParams, GuardParams
 
 # The closed loops here fly an ideal (or first-order) vehicle: nothing to anticipate
@@ -453,3 +454,31 @@ def test_a_drone_over_a_head_escapes_sideways_not_up():
     out, _ = step(scene, ControllerState.initial(scene, p), p, ConstantVelocity())
     assert out.floor_active and abs(out.nearest_person_m - 0.3) < 1e-9
     np.testing.assert_allclose(out.velocity, [p.guards.escape_speed_mps, 0.0, 0.0], atol=1e-9)
+
+
+# --------------------------------------------------------------------------- round the human
+
+
+def test_a_way_through_the_human_is_turned_round_them_and_a_clear_way_is_kept():
+    human = np.zeros((1, 2))
+    # From 1.2 m north to 1.2 m south (through the human): towards the tangent point of the 0.9 m
+    # circle on the side of the shorter turn (the goal is a little east: round the east side).
+    pos, goal = np.array([[0.0, 1.2, 1.8]]), np.array([[0.1, -1.2, 1.8]])
+    out = around_person(pos, goal, human, 0.9)
+    d = out[0, :2] - pos[0, :2]
+    assert np.linalg.norm(d) == pytest.approx(np.linalg.norm(goal[0, :2] - pos[0, :2]))  # same distance
+    t = 0.9 * np.array([math.sin(math.acos(0.9 / 1.2)), 0.9 / 1.2])  # the east tangent point
+    np.testing.assert_allclose(d / np.linalg.norm(d), (t - pos[0, :2]) / np.linalg.norm(t - pos[0, :2]))
+    assert out[0, 2] == 1.8
+    # The segment from the drone along the new way passes the human no closer than the circle
+    s = np.linspace(0.0, 1.0, 101)[:, None] * (t - pos[0, :2]) + pos[0, :2]
+    assert np.linalg.norm(s, axis=1).min() >= 0.9 - 1e-9
+    # West of the line: round the west side
+    assert around_person(pos, np.array([[-0.1, -1.2, 1.8]]), human, 0.9)[0, 0] < 0
+    # A way that passes 1.0 m from the human, a goal inside the circle, radius 0: unchanged
+    for g, r in (([1.0, -1.0, 1.8], 0.9), ([0.0, -0.5, 1.8], 0.9), ([0.1, -1.2, 1.8], 0.0)):
+        p2 = np.array([[1.0, 1.0, 1.8]]) if g[0] == 1.0 else pos
+        np.testing.assert_array_equal(around_person(p2, np.array([g]), human, r), [g])
+    # From inside the circle: out along a bearing 45° round towards the goal's side
+    inside = around_person(np.array([[0.0, 0.5, 1.8]]), goal, human, 0.9)
+    assert inside[0, 0] > 0 and np.isfinite(inside).all()

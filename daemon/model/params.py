@@ -102,7 +102,10 @@ class CompanionParams:
 
     distance_m d_c, angle_rad φ_c (positive = the human's left), height_m h_c above the floor,
     heading_deadband_mps: below this walking speed the human's heading is held;
-    heading_rate_max_radps: the companion point's heading turns at most this fast (inf: no limit).
+    heading_rate_max_radps: the companion point's heading turns at most this fast (inf: no limit);
+    around_radius_m: the way to the point goes round the human at this radius
+    (:func:`asfm.daemon.model.companion.around_person`; 0: straight), about the human's position
+    extrapolated around_lookahead_s at their velocity.
     """
 
     distance_m: tunable(float, "companion distance d_c from the human [m]", ge=0, le=100) = 1.2
@@ -113,6 +116,10 @@ class CompanionParams:
                                   ge=0, le=10) = 0.2
     heading_rate_max_radps: tunable(float, "the companion point swings round the human at most this fast "
                                     "(inf: no limit) [rad/s]", ge=0) = 1.0
+    around_radius_m: tunable(float, "the way to the companion point goes round a circle of this radius "
+                             "about the human, not through them (0: straight) [m]", ge=0, le=100) = 0.9
+    around_lookahead_s: tunable(float, "the way round the human goes round where they will be this far "
+                                "ahead at their velocity [s]", ge=0, le=10) = 0.8
 
 
 @dataclass(frozen=True)
