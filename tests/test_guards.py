@@ -263,7 +263,7 @@ def test_give_way_sides_are_horizontal_unit_vectors_across_the_line():
 
 def test_giving_way_turns_the_cut_closing_speed_sideways_and_keeps_the_braking_curve():
     g = GuardParams(separation_floor_m=0.5, approach_buffer_m=0.2, approach_brake_mps2=1.5,
-                    give_way_gain=1.0)
+                    give_way_gain=1.0, approach_reaction_human_s=0.0)
     u_max = math.sqrt(2 * 1.5 * (1.2 - 0.5 - 0.2))
     away = np.array([0.0, 1.2])  # the accompanied human is 1.2 m south: step north, away
     drone, person = np.array([0.0, 0.0, 1.8]), np.array([[1.2, 0.0, 0.0]])
@@ -276,13 +276,41 @@ def test_giving_way_turns_the_cut_closing_speed_sideways_and_keeps_the_braking_c
     np.testing.assert_allclose(v, [-excess, excess, 0.0], atol=1e-12)
     assert -((v - walker[0]) @ n[0]) <= u_max + 1e-12  # still no faster at them than the curve
     for kwargs in ({"params": GuardParams(separation_floor_m=0.5, approach_buffer_m=0.2,
-                                          approach_brake_mps2=1.5, give_way_gain=0.0)},
+                                          approach_brake_mps2=1.5, give_way_gain=0.0,
+                                          approach_reaction_human_s=0.0)},
                    {"params": g, "give_way_mask": np.zeros(1, bool)}):
         kwargs.setdefault("give_way_mask", None)
         off = approach_limit(np.zeros(3), n, np.array([1.2]), np.ones(1, bool), kwargs["params"],
                              walker, away, kwargs["give_way_mask"])[0]
         np.testing.assert_allclose(off, [-excess, 0.0, 0.0], atol=1e-12)
 
+
+
+def test_towards_the_accompanied_human_the_braking_allows_for_the_vehicles_reaction():
+    """The person outside the give-way mask (the accompanied human) gets the stopping speed after
+    approach_reaction_human_s at full speed, v·T + v²/(2a) = room; the others keep the curve."""
+    g = GuardParams(separation_floor_m=0.5, approach_buffer_m=0.2, approach_brake_mps2=0.8,
+                    approach_reaction_human_s=0.65)
+    drone = np.array([0.0, 0.0, 1.8])
+    people = np.array([[1.2, 0.0, 0.0], [-1.2, 0.0, 0.0]])  # the human east, a pedestrian west
+    n = np.c_[(drone[None, :2] - people[:, :2]) / 1.2, np.zeros(2)]
+    others = np.array([False, True])
+    room = 1.2 - 0.5 - 0.2
+    t = 0.65 * 0.8
+    v_human = math.sqrt(t * t + 2 * 0.8 * room) - t
+    v_ped = math.sqrt(2 * 0.8 * room)
+    assert v_human * 0.65 + v_human**2 / (2 * 0.8) == pytest.approx(room)
+    for target, bound in (([2.0, 0.0, 0.0], v_human), ([-2.0, 0.0, 0.0], v_ped)):
+        v, active = approach_limit(np.array(target), n, np.array([1.2, 1.2]), np.ones(2, bool), g,
+                                   None, None, others)
+        assert active and abs(v[0]) == pytest.approx(bound)
+    assert v_human < v_ped - 0.3
+    # 0 (or below approach_reaction_s) changes nothing
+    g0 = GuardParams(separation_floor_m=0.5, approach_buffer_m=0.2, approach_brake_mps2=0.8,
+                     approach_reaction_human_s=0.0)
+    v, _ = approach_limit(np.array([2.0, 0.0, 0.0]), n, np.array([1.2, 1.2]), np.ones(2, bool), g0,
+                          None, None, others)
+    assert v[0] == pytest.approx(v_ped)
 
 # ------------------------------------------------------------------------------ floor escape
 def _geometry(drone_xy, people_xy):

@@ -98,7 +98,8 @@ def approach_limit(
     T = ``approach_reaction_s``, 0: u_j ≤ √(2·a_b·(r_j − r_floor − buffer))), u_j = −(v − v_j)·n̂_j,
     a_b ``approach_brake_mps2``, v_j the person's velocity (0 when unknown): near someone walking
     at the drone, the drone gives way before the hard floor has to act; T is the time a lagging
-    vehicle keeps its speed before it brakes.
+    vehicle keeps its speed before it brakes: ``approach_reaction_s``, and for the person outside
+    ``give_way_mask`` (the accompanied human) the larger of it and ``approach_reaction_human_s``.
 
     Only the excess closing speed is removed (Σ_j max(0, u_j − u_max,j)·n̂_j is added back), so
     motion round a person is untouched.
@@ -111,7 +112,11 @@ def approach_limit(
     vel (..., 3), n̂ (..., P, 3), r (..., P), mask (..., P), people_vel (..., P, 3) or None
     → (command (..., 3), active (...))."""
     room = np.maximum(0.0, dist - params.separation_floor_m - params.approach_buffer_m)
-    u_max = _stopping_speed(room, params.approach_brake_mps2, params.approach_reaction_s)
+    reaction = params.approach_reaction_s
+    if give_way_mask is not None and params.approach_reaction_human_s > reaction:
+        # the accompanied human is the one person not given way to (the controller's mask)
+        reaction = np.where(give_way_mask, reaction, params.approach_reaction_human_s)
+    u_max = _stopping_speed(room, params.approach_brake_mps2, reaction)
     rel = vel_cmd[..., None, :] if people_vel is None else vel_cmd[..., None, :] - people_vel
     u = -(n_hat * rel).sum(axis=-1)
     excess = np.where(mask, np.maximum(0.0, u - u_max), 0.0)

@@ -158,8 +158,9 @@ class GuardParams:
     Before the floor,
     the speed of approach towards each person is limited to the braking curve
     √(2·approach_brake_mps2·max(0, r − floor − approach_buffer_m)) (with approach_reaction_s, the
-    stopping speed after that reaction time), so the drone can stop (the buffer covers the
-    vehicle's lag) and goes round people instead of through them.
+    stopping speed after that reaction time; towards the accompanied human after the larger of it
+    and approach_reaction_human_s), so the drone can stop (the buffer covers the vehicle's lag)
+    and goes round people instead of through them.
     With escape_from_all the escape leaves everyone inside the floor's reach, each weighted by
     how deep they are in (straight away from the nearest when they are alone there); without it,
     straight away from the nearest whoever else is close.
@@ -185,6 +186,8 @@ class GuardParams:
                                ge=0, le=10) = 0.2
     approach_reaction_s: tunable(float, "the approach braking allows for this long at full speed "
                                  "before the vehicle brakes (0: none) [s]", ge=0, le=5) = 0.0
+    approach_reaction_human_s: tunable(float, "the approach braking towards the accompanied human allows "
+                                       "for this long (the larger of the two) [s]", ge=0, le=5) = 0.65
     escape_from_all: tunable(bool, "the escape leaves everyone inside the floor's reach (false: the "
                              "nearest only)") = True
     give_way_gain: tunable(float, "the cut closing speed, added back sideways (0: brake only)",
