@@ -1,55 +1,70 @@
-"""Walker parameters that match real pedestrians: a search over the crowd's person–person set.
+"""Walker parameters that match real pedestrians: the person–person set and the speed–density relation.
 
-A proposal, not a default: nothing here changes ``sim/crowd.py`` or ``daemon/model/params.py``;
-the best set found is kept as ``asfm.sim.crowd_stats.PROPOSED_PERSON``.
+The result is the crowd's default (``asfm.sim.crowd``: ``PER_PER_ETHUCY``, the ``CrowdParams``
+speed-relation fields, ``PEDESTRIAN_FREE_SPEED_MPS`` = the scenarios' pedestrian speed);
+this script is how it was found.
 
-    .venv/bin/python bench/crowd_calibration.py                  # both stages, ≈ 10 min on one core
-    .venv/bin/python bench/crowd_calibration.py --stage2-only    # the grid from STAGE1_BEST, ≈ 1 min
-    .venv/bin/python bench/crowd_calibration.py --evaluate       # today's set and the proposal only
+    .venv/bin/python bench/crowd_calibration.py                  # all stages, ≈ 13 min on one core
+    .venv/bin/python bench/crowd_calibration.py --stage2-only    # the grids from STAGE1_BEST, ≈ 2 min
+    .venv/bin/python bench/crowd_calibration.py --stage3-only    # the exponent grid, ≈ 40 s
+    .venv/bin/python bench/crowd_calibration.py --evaluate       # thesis, previous proposal, default
 
 Target (the ETH/UCY test files through :mod:`asfm.sim.crowd_stats`, every scene pooled, per
-local-density bin from 0.03 to 0.60 /m²): the close-encounter rate per person-minute and the
-median speed of the moving person-frames (≥ 0.3 m/s: the real scenes' standing people have no
-counterpart among walkers that always have a destination).
+local-density bin from 0.03 to 0.60 /m²): the close-encounter rate per person-minute (goal:
+within ±30 % in every bin) and the median speed of the moving person-frames (≥ 0.3 m/s: the
+real scenes' standing people have no counterpart among walkers that always have a destination;
+goal: within ±15 % in every bin).
 
-Fitness, lower is better: mean over the bins of ln(rate_sim / rate_real)² + w_v · mean of
-ln(speed_sim / speed_real)² (w_v = 0.25: the speed barely moves with these parameters, see the
-report, and must not buy a worse encounter rate). The goals of the brief are reported as pass /
-fail: every bin's rate within ±30 %, every bin's median speed within ±15 %.
+Fitness, lower is better, each bin's log-ratio in units of its tolerance, so both goals weigh
+the same: mean over the bins of (ln(rate_sim / rate_real) / ln 1.3)² + mean of
+(ln(speed_sim / speed_real) / ln 1.15)².
 
-Searched (scipy differential evolution, common random numbers: every candidate walks the same
-seeds, so the fitness is a deterministic function and differences are not noise):
+Searched jointly (faster walkers at low density meet more often, slower ones at high density
+less; scipy differential evolution, common random numbers: every candidate walks the same seeds,
+so the fitness is a deterministic function and differences are not noise):
 
 - F₀.₅ = A·exp((d − 0.5)/B) [m/s²], the repulsion at the encounter distance 0.5 m, log-scaled in
-  [0.3, 10]. In this force law d is not a separate parameter: A·exp((d − r)/B) =
+  [0.5, 6]. In this force law d is not a separate parameter: A·exp((d − r)/B) =
   (A·e^(d/B))·e^(−r/B), and the cutoff d + B·ln(A/f_min) is unchanged by the same trade; so d
   stays the thesis's 0.16 m and A follows from F₀.₅ and B.
-- B [m] the range, in [0.15, 1.0];
-- λ the anisotropy, in [0.1, 1.0] (1: people behind count as much as those ahead);
-- k [1/s] the goal relaxation (the force balance is k·v0 against the repulsion), in [1.5, 6].
+- B [m] the range, in [0.25, 1.2]; k [1/s] the goal relaxation, in [2, 6]; λ held at 0.986
+  (the previous person-only search's value: people behind count almost as much as those ahead);
+- ρ0 [1/m²], the speed relation's density scale, in [0.1, 0.45], and g_min, its floor, in
+  [0.3, 0.75] (``CrowdParams.speed_factor``: g = g_min + (1 − g_min)·exp(−(ρ̄/ρ0)²), ρ̄ the perceived
+  density within 2 m low-passed over 2 s; ``max_neighbours`` raised above 12 where needed so the
+  list counts everyone within 2 m up to the density where g reaches its floor);
+- v0 [m/s], the pedestrians' mean desired (free) speed, in [1.25, 1.6] (sd 0.15 kept; the
+  accompanied human keeps the scenario's 1.1).
 
-The neighbour cutoff (``negligible_mps2``, 0.05 m/s²) is held; ``--cutoff-check`` re-evaluates the
-best set at 0.02 and 0.1 m/s².
+The person–person forces on a walker are scaled by its speed factor g^p (``CrowdParams.
+repulsion_speed_exponent`` p, 1 here: without it the slowed walkers of the dense levels are pushed into a
+lattice and their encounter rate falls to 3–13 % of the real one above 0.25 /m², whatever the
+set; a probe of this search). The neighbour cutoff (``negligible_mps2``, 0.05 m/s²) is held.
 
 Stage 2, a minimax grid: the objective is chaotic (one change in a force reshuffles every
-trajectory; the same set at another cutoff moves a bin's rate by ±10–15 %), and the goal is a
-bound on the worst bin, which the mean of squares does not aim at. So the stage-1 best's k and λ
-are kept and B × F₀.₅ is walked on a 3 × 3 grid (``STAGE2_B``, ``STAGE2_F05``: longer ranges
-than stage 1's, which a probe showed flatten the simulated curve the way the real one needs) at
-twice the person-time (480 agent-experiments per level), and the point with the smallest worst-bin
-|ln(rate ratio)| wins (the fitness breaks ties). The stage-1 best is scored the same way beside it.
-
-Result (this machine, one core): stage 1, 224 candidates (scipy rounds the Sobol population of
-20 up to 32), 535 s CPU, 2.4 s each: k 3.9, A 6.94, B 0.614, λ 0.986 (F₀.₅ 4.0), fitness 0.029 vs
-0.41 today; stage 2, 9 points, 41 s CPU: B 0.85, F₀.₅ 3.6 (A 5.37), worst bin +35 % vs +40 % for the
-stage-1 best at the doubled person-time. That is ``asfm.sim.crowd_stats.PROPOSED_PERSON``; its
-held-out figures are bench/crowd_realism.py's.
+trajectory), and the goals bound the worst bin, which the mean of squares does not aim at. So
+the stage-1 best's k, λ, ρ0, g_min, v0 are kept and B × F₀.₅ is walked on a 3 × 3 grid around
+it at twice the person-time (480 agent-experiments per level); the point with the smallest
+worst-bin score max(|ln rate ratio| / ln 1.3, |ln speed ratio| / ln 1.15) (≤ 1: both goals met
+in every bin) wins, the fitness breaking ties. The stage-1 best is scored the same way beside it.
 
 Runs: the ``sweep`` arena (12 m × 12 m, two pillars), no drone (the ``oblivious`` reaction), at
 the sweep's densities 0.07 … 0.35, 60 s each with the first 5 s dropped, experiments per level
 ⌈240 / (pedestrians + 1)⌉ (about 250 person-minutes per level), calibration seeds from
-``7.9·10⁹`` (the sweep uses 0 … and the metric fit 7·10⁹ + small offsets). The proposal is
-then checked on the sweep's own seeds (held out) by ``bench/crowd_realism.py --proposal``.
+``7.9·10⁹`` (the sweep uses 0 … and the metric fit 7·10⁹ + small offsets). The result is then
+checked on the sweep's own seeds (held out) by ``bench/crowd_realism.py``.
+
+Stage 3, the repulsion's speed exponent: person–person forces × g^p (p = 1 in stages 1–2; see
+:func:`stage3`), a grid of p × F₀.₅ at twice the person-time, the same minimax choice.
+
+Result (this machine, one core, 2026-12-24): stage 1, 160 candidates in 690 s CPU (4.3 s each):
+k 5.11, F₀.₅ 5.39 (A 8.36), B 0.776, ρ0 0.358, g_min 0.515, v0 1.45, fitness 1.47 (thesis set:
+8.4), worst bin 1.69 tolerances (speed within ±15 % everywhere, encounters 0.68–1.56×); stage 2,
+9 points, 54 s: the stage-1 best kept; stage 3 (p 2, F₀.₅ × 1.1 … 1.25), 4 points, 36 s: p 2,
+F₀.₅ 6.47 (A 10.03), the only point with both goals met in every bin (encounters 0.72–1.11×,
+speed 0.94–1.13×). That is the default (``asfm.sim.crowd.PER_PER_ETHUCY``, ``CrowdParams``
+speed_rho0_per_m2 0.358, speed_floor 0.515, repulsion_speed_exponent 2, the scenarios'
+pedestrian speed_mps 1.45); its held-out figures are bench/crowd_realism.py's.
 """
 
 from __future__ import annotations
@@ -61,70 +76,101 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from asfm.daemon.model.params import PER_PER_ZANLUNGO, SocialParams
 from asfm.sim import crowd_stats as cs
-from asfm.sim.crowd import CrowdParams
+from asfm.sim.crowd import PEDESTRIAN_FREE_SPEED_MPS, CrowdParams
+from asfm.sim.scenario import load_scenario
 from asfm.sim.sweep import DEFAULT_DENSITIES
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ethucy"
 CALIBRATION_SEED_BASE = 7_900_000_000
 FIT_LO, FIT_HI = 0.03, 0.60  # the bins the fitness covers [1/m²]
-W_SPEED = 0.25
+RATE_TOL, SPEED_TOL = 0.30, 0.15  # the goals: ±30 % encounters, ±15 % moving speed
 D_FIXED = PER_PER_ZANLUNGO.d
-BOUNDS = [(math.log10(0.3), math.log10(10.0)), (0.15, 1.0), (0.1, 1.0), (1.5, 6.0)]
-STAGE1_BEST = SocialParams(k=3.9, A=6.941, B=0.614, d=D_FIXED, lam=0.986)  # the run reported above
-STAGE2_B = (0.7, 0.85, 1.0)
-STAGE2_F05 = (3.3, 3.6, 3.9)
+LAM_FIXED = 0.986
+# log10 F0.5 [m/s²], B [m], k [1/s], ρ0 [1/m²], g_min [-], v0 [m/s]
+BOUNDS = [(math.log10(0.5), math.log10(6.0)), (0.25, 1.2), (2.0, 6.0), (0.1, 0.45), (0.3, 0.75), (1.25, 1.6)]
+# One member of the initial population: the previous person set (F0.5 3.6, B 0.85, k 3.9) with
+# the speed relation fitted by eye to the real moving speeds (ρ0 0.25, g_min 0.45, v0 1.45)
+X0 = [math.log10(3.6), 0.85, 3.9, 0.25, 0.45, 1.45]
+THESIS_SPEED_MPS = 1.2  # the scenarios' pedestrian speed before the speed relation
+# The previous person-only search's result (no speed relation; k 3.9, F0.5 3.6, B 0.85)
+PREVIOUS_PERSON = SocialParams(k=3.9, A=5.37, B=0.85, d=0.16, lam=0.986)
+# The stage-1 result of the run reported above, as printed (3 digits; the grids were walked from
+# these): (person set, ρ0, g_min, v0), for --stage2-only / --stage3-only. The objective is chaotic:
+# from A 8.356 (the unrounded F0.5 5.385) the stage-3 grid moves single bins by up to ±15 %, and
+# F0.5 × 1.15 passes there too.
+STAGE1_BEST = (SocialParams(k=5.11, A=8.36, B=0.776, d=D_FIXED, lam=LAM_FIXED), 0.358, 0.515, 1.45)
+STAGE3_P = (2.0,)  # the repulsion's speed exponent (CrowdParams.repulsion_speed_exponent)
+STAGE3_F05_STEPS = (1.1, 1.15, 1.2, 1.25)  # × the stage-2 F0.5
+STAGE2_B_STEPS = (0.85, 1.0, 1.15)  # × the stage-1 B
+STAGE2_F05_STEPS = (0.9, 1.0, 1.1)  # × the stage-1 F0.5
 
 
-def person_from_x(x) -> SocialParams:
-    """The person–person set of a search point (log10 F₀.₅, B, λ, k)."""
-    f05, B, lam, k = 10.0 ** x[0], float(x[1]), float(x[2]), float(x[3])
-    return SocialParams(k=k, A=f05 * math.exp((0.5 - D_FIXED) / B), B=B, d=D_FIXED, lam=lam)
+class Walkers(msgspec.Struct, frozen=True):
+    """One search point: the person–person set, the speed relation, the pedestrians' mean v0."""
+
+    person: SocialParams
+    rho0: float = 0.25
+    g_min: float = 0.45
+    v0: float = PEDESTRIAN_FREE_SPEED_MPS
+    speed_density: bool = True
+    exponent: float = 1.0  # CrowdParams.repulsion_speed_exponent
+
+    def crowd_params(self) -> CrowdParams:
+        # room in the neighbour list for every other within 2 m up to where g reaches its floor
+        sat = self.rho0 * math.sqrt(math.log(100.0)) * math.pi * 2.0**2
+        return CrowdParams.for_reaction("oblivious", person=self.person, speed_density=self.speed_density,
+                                        speed_rho0_per_m2=self.rho0, speed_floor=self.g_min,
+                                        repulsion_speed_exponent=self.exponent,
+                                        max_neighbours=max(12, math.ceil(sat)))
+
+    def scenario(self):
+        scn = load_scenario("sweep")
+        return scn.replace(crowd=msgspec.structs.replace(scn.crowd, speed_mps=self.v0))
+
+
+def walkers_from_x(x) -> Walkers:
+    f05, B, k = 10.0 ** x[0], float(x[1]), float(x[2])
+    person = SocialParams(k=k, A=f05 * math.exp((0.5 - D_FIXED) / B), B=B, d=D_FIXED, lam=LAM_FIXED)
+    return Walkers(person, rho0=float(x[3]), g_min=float(x[4]), v0=float(x[5]))
 
 
 def force_at_half_metre(p: SocialParams) -> float:
     return p.A * math.exp((p.d - 0.5) / p.B)
 
 
-def crowd_params(person: SocialParams, negligible_mps2: float | None = None) -> CrowdParams:
-    kw = {} if negligible_mps2 is None else {"negligible_mps2": negligible_mps2}
-    return CrowdParams.for_reaction("oblivious", person=person, **kw)
-
-
-def sim_rows(cp: CrowdParams, seed_base: int = CALIBRATION_SEED_BASE, agent_experiments: int = 240):
+def sim_rows(w: Walkers, seed_base: int = CALIBRATION_SEED_BASE, agent_experiments: int = 240):
+    scn = w.scenario()
     levels, _ = cs.simulated_levels(
-        DEFAULT_DENSITIES[1:], lambda d: cs.balanced_experiments(d, agent_experiments),
-        seed_base=seed_base, crowd_params=cp,
+        DEFAULT_DENSITIES[1:], lambda d: cs.balanced_experiments(d, agent_experiments, scenario=scn),
+        seed_base=seed_base, crowd_params=w.crowd_params(), scenario=scn,
     )
     return cs.summarize(cs.pool(levels.values(), "sim"))
 
 
 def compare(sim: list[dict], real: list[dict]) -> dict:
-    """Per fitted bin: the rate and moving-speed ratios sim / real, the fitness and pass flags."""
+    """Per fitted bin: the rate and moving-speed ratios sim / real, the fitness, the worst bin in
+    tolerance units (≤ 1: both goals met everywhere) and the pass flags."""
     sel = [i for i, r in enumerate(real)
            if r["density_lo"] >= FIT_LO - 1e-9 and r["density_hi"] <= FIT_HI + 1e-9]
     rate = np.array([sim[i]["rate_per_person_min"] / real[i]["rate_per_person_min"] for i in sel])
     v = np.array([sim[i]["speed_moving_median_mps"] / real[i]["speed_moving_median_mps"] for i in sel])
     # no encounter at all in a bin: ln 0 → a large finite penalty, so the search can climb out
-    lr = np.log(np.maximum(np.nan_to_num(rate, nan=1e-3), 1e-3))
-    lv = np.log(np.nan_to_num(v, nan=1e-3))
+    lr = np.log(np.maximum(np.nan_to_num(rate, nan=1e-3), 1e-3)) / math.log(1.0 + RATE_TOL)
+    lv = np.log(np.maximum(np.nan_to_num(v, nan=1e-3), 1e-3)) / math.log(1.0 + SPEED_TOL)
     return {
         "bins": [(real[i]["density_lo"], real[i]["density_hi"]) for i in sel],
         "rate_ratio": rate,
         "speed_ratio": v,
-        "fitness": float(np.mean(lr**2) + W_SPEED * np.mean(lv**2)),
-        "rate_ok": bool(np.all(np.abs(rate - 1.0) <= 0.30)),
-        "speed_ok": bool(np.all(np.abs(v - 1.0) <= 0.15)),
+        "fitness": float(np.mean(lr**2) + np.mean(lv**2)),
+        "worst": float(max(np.max(np.abs(lr)), np.max(np.abs(lv)))),
+        "rate_ok": bool(np.all(np.abs(rate - 1.0) <= RATE_TOL)),
+        "speed_ok": bool(np.all(np.abs(v - 1.0) <= SPEED_TOL)),
     }
-
-
-def worst_bin(c: dict) -> float:
-    """The worst bin's rate ratio as a factor ≥ 1 (1.3: some bin is 30 % off, up or down)."""
-    r = np.maximum(np.nan_to_num(c["rate_ratio"], nan=1e-3), 1e-3)
-    return float(np.exp(np.max(np.abs(np.log(r)))))
 
 
 def with_f05(p: SocialParams, B: float, f05: float) -> SocialParams:
@@ -132,105 +178,138 @@ def with_f05(p: SocialParams, B: float, f05: float) -> SocialParams:
     return replace(p, B=B, A=f05 * math.exp((0.5 - p.d) / B))
 
 
-def describe(p: SocialParams) -> str:
+def describe(w: Walkers) -> str:
+    p = w.person
+    rel = f"ρ0={w.rho0:.3g} g_min={w.g_min:.3g}" if w.speed_density else "no speed relation"
     return (f"k={p.k:.3g} A={p.A:.4g} B={p.B:.3g} d={p.d:.3g} lam={p.lam:.3g} "
-            f"(F0.5={force_at_half_metre(p):.3g} m/s²)")
+            f"(F0.5={force_at_half_metre(p):.3g} m/s²), {rel}, v0={w.v0:.3g}")
 
 
 def report(name: str, c: dict, cpu_s: float | None = None) -> None:
     tail = f"  [{cpu_s:.1f} s CPU]" if cpu_s is not None else ""
-    print(f"{name}: fitness {c['fitness']:.4f}  rate ±30 % {'PASS' if c['rate_ok'] else 'fail'}  "
-          f"speed ±15 % {'PASS' if c['speed_ok'] else 'fail'}{tail}")
+    print(f"{name}: fitness {c['fitness']:.3f}  worst {c['worst']:.2f}  rate ±30 % "
+          f"{'PASS' if c['rate_ok'] else 'fail'}  speed ±15 % {'PASS' if c['speed_ok'] else 'fail'}{tail}")
     print("   bin          " + " ".join(f"{lo:.2f}-{hi:.2f}" for lo, hi in c["bins"]))
     print("   rate ratio   " + " ".join(f"{x:9.2f}" for x in c["rate_ratio"]))
-    print("   speed ratio  " + " ".join(f"{x:9.2f}" for x in c["speed_ratio"]))
+    print("   speed ratio  " + " ".join(f"{x:9.2f}" for x in c["speed_ratio"]), flush=True)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=DATA)
-    ap.add_argument("--maxiter", type=int, default=6)
-    ap.add_argument("--popsize", type=int, default=5, help="DE population per dimension (4 dimensions)")
+    ap.add_argument("--maxiter", type=int, default=4)
+    ap.add_argument("--popsize", type=int, default=5, help="DE population per dimension (6 dimensions)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--agent-experiments", type=int, default=240)
-    ap.add_argument("--evaluate", action="store_true", help="only today's set and the proposal")
-    ap.add_argument("--stage2-only", action="store_true", help="only the grid, from STAGE1_BEST")
-    ap.add_argument("--cutoff-check", action="store_true", help="the best set at negligible 0.02 / 0.1 m/s²")
+    ap.add_argument("--evaluate", action="store_true",
+                    help="only the thesis set, the previous proposal and the default")
+    ap.add_argument("--stage2-only", action="store_true", help="only the grids, from STAGE1_BEST")
+    ap.add_argument("--stage3-only", action="store_true", help="only the exponent grid, from STAGE1_BEST")
     args = ap.parse_args(argv)
     if not args.data.is_dir():
         print(f"ETH/UCY data not found at {args.data}", file=sys.stderr)
         return 2
     real = cs.summarize(cs.pool(cs.ethucy_samples(args.data).values(), "real"))
 
-    def run(person, negligible=None):
+    def run(w: Walkers, n=args.agent_experiments):
         t0 = time.process_time()
-        rows = sim_rows(crowd_params(person, negligible), agent_experiments=args.agent_experiments)
-        c = compare(rows, real)
+        c = compare(sim_rows(w, agent_experiments=n), real)
         return c, time.process_time() - t0
 
-    c0, t0 = run(PER_PER_ZANLUNGO)
-    report("today  " + describe(PER_PER_ZANLUNGO), c0, t0)
     if args.evaluate:
-        if cs.PROPOSED_PERSON is not None:
-            c1, t1 = run(cs.PROPOSED_PERSON)
-            report("propos " + describe(cs.PROPOSED_PERSON), c1, t1)
+        d = CrowdParams()
+        for name, w in (
+            ("thesis  ", Walkers(PER_PER_ZANLUNGO, v0=THESIS_SPEED_MPS, speed_density=False)),
+            ("previous", Walkers(PREVIOUS_PERSON, v0=THESIS_SPEED_MPS, speed_density=False)),
+            ("default ", Walkers(d.person, d.speed_rho0_per_m2, d.speed_floor, PEDESTRIAN_FREE_SPEED_MPS,
+                                 exponent=d.repulsion_speed_exponent)),
+        ):
+            c, t = run(w)
+            report(f"{name} {describe(w)}", c, t)
         return 0
-
-    p1 = STAGE1_BEST if args.stage2_only else stage1(args, real)
-    stage2(args, real, p1)
+    if args.stage3_only:
+        stage3(args, real, Walkers(*STAGE1_BEST))
+        return 0
+    w1 = Walkers(*STAGE1_BEST) if args.stage2_only else stage1(args, real)
+    stage3(args, real, stage2(args, real, w1))
     return 0
 
 
-def stage1(args, real) -> SocialParams:
-    """Differential evolution over (log10 F₀.₅, B, λ, k); returns the best set."""
+def stage1(args, real) -> Walkers:
+    """Differential evolution over (log10 F₀.₅, B, k, ρ0, g_min, v0); returns the best point."""
     from scipy.optimize import differential_evolution
 
     cpu0 = time.process_time()
     n_eval = [0]
-    best = [math.inf, None]
+    best = [math.inf]
 
     def fitness(x):
         n_eval[0] += 1
-        c = compare(sim_rows(crowd_params(person_from_x(x)), agent_experiments=args.agent_experiments), real)
+        w = walkers_from_x(x)
+        c = compare(sim_rows(w, agent_experiments=args.agent_experiments), real)
         if c["fitness"] < best[0]:
-            best[:] = [c["fitness"], x.copy()]
-            print(f"  eval {n_eval[0]:4d}  {time.process_time() - cpu0:7.1f} s  fitness {c['fitness']:.4f}  "
-                  f"{describe(person_from_x(x))}", flush=True)
+            best[0] = c["fitness"]
+            print(f"  eval {n_eval[0]:4d}  {time.process_time() - cpu0:7.1f} s  fitness {c['fitness']:.3f}  "
+                  f"worst {c['worst']:.2f}  {describe(w)}", flush=True)
         return c["fitness"]
 
     res = differential_evolution(fitness, BOUNDS, maxiter=args.maxiter, popsize=args.popsize, seed=args.seed,
-                                 polish=False, tol=1e-3, init="sobol", updating="immediate")
+                                 polish=False, tol=1e-3, init="sobol", updating="immediate", x0=X0)
     cpu = time.process_time() - cpu0
-    p = person_from_x(res.x)
+    w = walkers_from_x(res.x)
     print(f"\nDE: {n_eval[0]} evaluations, {cpu:.0f} s CPU ({cpu / max(n_eval[0], 1):.1f} s each), "
           f"{res.message}")
-    c = compare(sim_rows(crowd_params(p), agent_experiments=args.agent_experiments), real)
-    report("stage 1 best " + describe(p), c)
-    if args.cutoff_check:
-        for neg in (0.02, 0.1):
-            cc = compare(sim_rows(crowd_params(p, neg), agent_experiments=args.agent_experiments), real)
-            report(f"stage 1 best at negligible_mps2={neg:g}", cc)
-    return p
+    c = compare(sim_rows(w, agent_experiments=args.agent_experiments), real)
+    report("stage 1 best " + describe(w), c)
+    print(f"STAGE1_BEST = ({w.person!r}, {w.rho0:.4g}, {w.g_min:.4g}, {w.v0:.4g})")
+    return w
 
 
-def stage2(args, real, p1: SocialParams) -> SocialParams:
-    """The B × F₀.₅ grid at twice the person-time, k and λ of ``p1``; the smallest worst bin wins."""
+def stage2(args, real, w1: Walkers) -> Walkers:
+    """The B × F₀.₅ grid around ``w1`` at twice the person-time; the smallest worst bin wins."""
     n = 2 * args.agent_experiments
     cpu0 = time.process_time()
-    cands = [("stage 1 best", p1)] + [(f"B {B:g} F0.5 {f:g}", with_f05(p1, B, f))
-                                      for B in STAGE2_B for f in STAGE2_F05]
+    p1 = w1.person
+    B1, f1 = p1.B, force_at_half_metre(p1)
+    cands = [("stage 1 best", w1)] + [
+        (f"B {B1 * b:.3g} F0.5 {f1 * f:.3g}", replace_person(w1, with_f05(p1, B1 * b, f1 * f)))
+        for b in STAGE2_B_STEPS for f in STAGE2_F05_STEPS if (b, f) != (1.0, 1.0)]
     scored = []
-    for name, p in cands:
-        c = compare(sim_rows(crowd_params(p), agent_experiments=n), real)
-        scored.append((worst_bin(c), c["fitness"], name, p, c))
-        print(f"  {name:<16} worst bin ×{worst_bin(c):.2f}  fitness {c['fitness']:.4f}  {describe(p)}",
-              flush=True)
-    w, f, name, p, c = min(scored, key=lambda s: (round(s[0], 2), s[1]))
+    for name, w in cands:
+        c = compare(sim_rows(w, agent_experiments=n), real)
+        scored.append((c["worst"], c["fitness"], name, w, c))
+        print(f"  {name:<18} worst {c['worst']:.2f}  fitness {c['fitness']:.3f}  {describe(w)}", flush=True)
+    _, _, name, w, c = min(scored, key=lambda s: (round(s[0], 2), s[1]))
     print(f"\nstage 2: {len(cands)} points, {time.process_time() - cpu0:.0f} s CPU")
-    report(f"best ({name}) " + describe(p), c)
-    print(f"\nPROPOSED_PERSON = SocialParams(k={p.k:.3g}, A={p.A:.3g}, B={p.B:.3g}, d={p.d:.3g}, "
-          f"lam={p.lam:.3g})")
-    return p
+    report(f"best ({name}) " + describe(w), c)
+    p = w.person
+    print(f"\nPER_PER_ETHUCY = SocialParams(k={p.k:.3g}, A={p.A:.3g}, B={p.B:.3g}, d={p.d:.3g}, "
+          f"lam={p.lam:.3g})\nspeed_rho0_per_m2={w.rho0:.3g}, speed_floor={w.g_min:.3g}, "
+          f"pedestrians' speed_mps={w.v0:.3g}")
+    return w
+
+
+def stage3(args, real, w2: Walkers) -> Walkers:
+    """The repulsion's speed exponent p (STAGE3_P) × F₀.₅ (STAGE3_F05_STEPS × w2's) at twice the
+    person-time: with p = 1 the dense bins still meet too rarely and the sparse ones too often
+    (the stage-1 best: rate ratio 0.68–0.76 above 0.2 /m², 1.35–1.56 at 0.06–0.16), p = 2 lowers
+    the push where people are slowed, a stronger F₀.₅ raises it where they walk free."""
+    n = 2 * args.agent_experiments
+    f2 = force_at_half_metre(w2.person)
+    scored = []
+    for p in STAGE3_P:
+        for m in STAGE3_F05_STEPS:
+            w = msgspec.structs.replace(w2, exponent=p, person=with_f05(w2.person, w2.person.B, f2 * m))
+            c = compare(sim_rows(w, agent_experiments=n), real)
+            scored.append((c["worst"], c["fitness"], w, c))
+            report(f"  p {p:g} F0.5 ×{m:g} " + describe(w), c)
+    _, _, w, c = min(scored, key=lambda s: (round(s[0], 2), s[1]))
+    report(f"best, p {w.exponent:g} " + describe(w), c)
+    return w
+
+
+def replace_person(w: Walkers, person: SocialParams) -> Walkers:
+    return msgspec.structs.replace(w, person=person)
 
 
 if __name__ == "__main__":

@@ -1,18 +1,20 @@
 """The simulated crowd against real pedestrians (ETH/UCY), measured the same way.
 
-    .venv/bin/python bench/crowd_realism.py                       # table + bench/crowd_realism.png, ≈ 20 s
-    .venv/bin/python bench/crowd_realism.py --no-proposal         # today's walkers only
+    .venv/bin/python bench/crowd_realism.py                       # tables + bench/crowd_realism.png, ≈ 30 s
+    .venv/bin/python bench/crowd_realism.py --no-thesis           # the calibrated walkers only
     .venv/bin/python bench/crowd_realism.py --agent-experiments 2000   # more simulated person-time
 
 Real: the six ETH/UCY ``test`` files (eth, hotel, zara1, zara2, students003, students001), read in
 place from ``../shared/data/ethucy``. Simulated: the sweep's arena (``sweep`` scenario, 12 m × 12 m)
-at every density the sweep flies (0, 0.07, …, 0.35 /m²), on the sweep's own seeds, with no drone
-(the pedestrians' ``oblivious`` reaction), 60 s each, the first 5 s dropped (``--seed-base`` for
-other seeds); today's walkers
-(``CrowdParams()``'s person set) and, unless ``--no-proposal``, the proposal
-``asfm.sim.crowd_stats.PROPOSED_PERSON`` (bench/crowd_calibration.py, which searched on other
-seeds). Experiments per level: ⌈agent_experiments / (pedestrians + 1)⌉, about the same
-person-time per level.
+at every density the sweep flies (0, 0.07, …, 0.35 /m²), on the sweep's own seeds (held out: the
+calibration, bench/crowd_calibration.py, walked other seeds), with no drone (the pedestrians'
+``oblivious`` reaction, the drone 100 km away), 60 s each, the first 5 s dropped
+(``--seed-base`` for other seeds). Two crowds: ``calibrated``, the crowd's defaults
+(``CrowdParams()``: the ETH/UCY person–person set ``PER_PER_ETHUCY`` and the speed–density
+relation; the scenario's pedestrian speed) and, unless ``--no-thesis``, ``thesis``: the thesis's
+Zanlungo set (``PER_PER_ZANLUNGO``), no speed relation, pedestrians at 1.2 ± 0.15 m/s (the
+crowd before the calibration). Experiments per level: ⌈agent_experiments / (pedestrians + 1)⌉,
+about the same person-time per level.
 
 Everything goes through :mod:`asfm.sim.crowd_stats` (definitions there): trajectories resampled to
 the real 0.4 s step, local density = others within 3 m over the walkable area within 3 m,
@@ -21,7 +23,9 @@ person-minute; contact fraction = share of person-frames with a neighbour within
 neighbour distance; the share of person-frames with a neighbour within 0.5 m (``<0.5 m``: time
 spent close, where the encounter rate counts entries); speed by central difference over 0.8 s.
 
-Table 1 is by local-density bin (both sources binned alike). Table 2 is by source: each real file
+Table 0 is the calibration's goals per local-density bin from 0.03 to 0.60 /m²: the encounter rate
+within ±30 % of the real one, the median speed of the moving (≥ 0.3 m/s) within ±15 %. Table 1 is
+every figure by local-density bin (both sources binned alike). Table 2 is by source: each real file
 and each simulated sweep level, at its person-time-weighted mean local density; the sweep's
 nominal density (pedestrians / 144 m²) reads lower than its local density, because random-
 waypoint walkers gather in the middle of the arena. The figure: encounter rate and median speed
@@ -37,14 +41,61 @@ import sys
 import time
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from asfm.sim import crowd_stats as cs
-from asfm.sim.crowd import CrowdParams
+from asfm.sim.crowd import PER_PER_ZANLUNGO, CrowdParams
+from asfm.sim.scenario import load_scenario
 from asfm.sim.sweep import DEFAULT_DENSITIES
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parents[1] / "shared" / "data" / "ethucy"
+THESIS_SPEED_MPS = 1.2  # the scenarios' pedestrian speed before the calibration [m/s]
+GOAL_LO, GOAL_HI, RATE_TOL, SPEED_TOL = 0.03, 0.60, 0.30, 0.15
+
+
+def crowds(thesis: bool = True) -> dict:
+    """name → (CrowdParams, scenario) of the simulated crowds compared with the real one."""
+    scn = load_scenario("sweep")
+    out = {"calibrated": (CrowdParams.for_reaction("oblivious"), scn)}
+    if thesis:
+        old = scn.replace(crowd=msgspec.structs.replace(scn.crowd, speed_mps=THESIS_SPEED_MPS))
+        cp = CrowdParams.for_reaction("oblivious", person=PER_PER_ZANLUNGO, speed_density=False)
+        out["thesis"] = (cp, old)
+    return out
+
+
+def goal_table(real: list[dict], sims: dict[str, list[dict]]) -> str:
+    """Per bin of the goals: encounters and moving speed, real and each crowd, the ratio's
+    deviation and PASS/fail (rate ±30 %, speed ±15 %); a last line counts the passing bins."""
+    names = list(sims)
+    head = (f"{'density /m²':<12} {'enc real':>12} " + " ".join(f"{n[:10]:>16}" for n in names)
+            + f" {'v real':>6} " + " ".join(f"{n[:10]:>16}" for n in names))
+    lines = [head, "-" * len(head)]
+    count = {n: [0, 0] for n in names}
+    nb = 0
+    for i, r in enumerate(real):
+        if not (r["density_lo"] >= GOAL_LO - 1e-9 and r["density_hi"] <= GOAL_HI + 1e-9):
+            continue
+        nb += 1
+        enc, spd = [], []
+        for n in names:
+            x = sims[n][i]
+            dr = x["rate_per_person_min"] / r["rate_per_person_min"] - 1.0
+            dv = x["speed_moving_median_mps"] / r["speed_moving_median_mps"] - 1.0
+            okr, okv = abs(dr) <= RATE_TOL, abs(dv) <= SPEED_TOL
+            count[n][0] += okr
+            count[n][1] += okv
+            enc.append(f"{_f(x['rate_per_person_min'], '5.2f')} {dr:+4.0%} {'PASS' if okr else 'fail'}")
+            spd.append(f"{_f(x['speed_moving_median_mps'], '5.2f')} {dv:+4.0%} {'PASS' if okv else 'fail'}")
+        lines.append(f"{r['density_lo']:.2f}–{r['density_hi']:.2f}    "
+                     f"{r['rate_per_person_min']:5.2f} ±{r['rate_se_per_person_min']:4.2f} "
+                     + " ".join(f"{e:>16}" for e in enc)
+                     + f" {r['speed_moving_median_mps']:6.2f} " + " ".join(f"{v:>16}" for v in spd))
+    lines.append("bins passing: " + ", ".join(f"{n} encounters {c[0]}/{nb}, speed {c[1]}/{nb}"
+                                             for n, c in count.items()))
+    return "\n".join(lines)
 
 
 def _f(x, fmt):
@@ -110,7 +161,7 @@ def plot(path: Path, real_bins, real_scenes, sim_bins: dict, sim_levels: dict, r
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    colors = {"today": "tab:red", "proposal": "tab:blue"}
+    colors = {"thesis": "tab:red", "calibrated": "tab:blue"}
     fig, ax = plt.subplots(2, 2, figsize=(11.5, 8.4), dpi=110)
     a, b, c, d = ax.ravel()
 
@@ -197,7 +248,7 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--agent-experiments", type=int, default=960,
                     help="experiments per level × (pedestrians + 1); 960 ≈ 880 person-minutes per level")
-    ap.add_argument("--no-proposal", action="store_true")
+    ap.add_argument("--no-thesis", action="store_true", help="the calibrated crowd only")
     ap.add_argument("--seed-base", type=int, default=0,
                     help="seeds of level i: base + i·10⁶ + j (0: the sweep's own seeds)")
     ap.add_argument("--out", type=Path, default=HERE / "crowd_realism.png")
@@ -210,15 +261,14 @@ def main(argv=None) -> int:
     real = cs.ethucy_samples(args.data)
     real_all = cs.pool(real.values(), "real (all six)")
     cpu["real"] = time.process_time() - t0
-    sets = {"today": CrowdParams.for_reaction("oblivious")}
-    if not args.no_proposal and cs.PROPOSED_PERSON is not None:
-        sets["proposal"] = CrowdParams.for_reaction("oblivious", person=cs.PROPOSED_PERSON)
+    sets = crowds(thesis=not args.no_thesis)
     sim_bins, sim_levels, sim_all = {}, {}, {}
-    for n, cp in sets.items():
+    for n, (cp, scn) in sets.items():
         t0 = time.process_time()
         lv, _ = cs.simulated_levels(
-            DEFAULT_DENSITIES, lambda d: cs.balanced_experiments(d, args.agent_experiments),
-            seed_base=args.seed_base, crowd_params=cp,
+            DEFAULT_DENSITIES,
+            lambda d, scn=scn: cs.balanced_experiments(d, args.agent_experiments, scenario=scn),
+            seed_base=args.seed_base, crowd_params=cp, scenario=scn,
         )
         sim_all[n] = cs.pool(lv.values(), f"sim {n}")
         sim_bins[n] = cs.summarize(sim_all[n])
@@ -226,6 +276,11 @@ def main(argv=None) -> int:
         cpu[f"sim {n}"] = time.process_time() - t0
     real_bins = cs.summarize(real_all)
     real_scenes = [cs.summarize(s, None)[0] for s in real.values()]
+    print("Table 0 — the goals by local density: close encounters per person-minute (real ± Poisson) "
+          "and median speed of the moving [m/s],\neach crowd's value, its deviation from the real one "
+          f"and PASS/fail (encounters ±{RATE_TOL:.0%}, speed ±{SPEED_TOL:.0%})\n")
+    print(goal_table(real_bins, sim_bins))
+    print()
     print("Table 1 — by local density (person-minutes, close encounters per person-minute ± Poisson error "
           "on the distinct episodes,\ncontact fraction, nearest neighbour median / p10 [m], speed median and "
           "IQR [m/s], median of moving)\n")
@@ -236,10 +291,14 @@ def main(argv=None) -> int:
         rows += sim_levels[n] + [cs.summarize(sim_all[n], None)[0]]
     print(source_table(rows))
     print()
-    for n, cp in sets.items():
+    for n, (cp, scn) in sets.items():
         p = cp.person
+        rel = (f"speed relation g = {cp.speed_floor:g} + {1 - cp.speed_floor:g}·exp(−(ρ̄/"
+               f"{cp.speed_rho0_per_m2:g})²), person forces × g^{cp.repulsion_speed_exponent:g}"
+               if cp.speed_density else "no speed relation")
         print(f"{n}: person set k={p.k:g} A={p.A:g} B={p.B:g} d={p.d:g} λ={p.lam:g}, "
-              f"cutoff {cp.person_cutoff_m:.2f} m")
+              f"cutoff {cp.person_cutoff_m:.2f} m, {rel}, pedestrians {scn.crowd.speed_mps:g} ± "
+              f"{scn.crowd.speed_sd_mps:g} m/s")
     plot(args.out, real_bins, real_scenes, sim_bins, sim_levels, real_all, sim_all)
     print(f"\nfigure: {args.out}")
     print("CPU: " + ", ".join(f"{k} {v:.1f} s" for k, v in cpu.items()))

@@ -5,15 +5,24 @@ Every person (the accompanied human and the pedestrians alike) is a vertical seg
 
     a_i = f_goal,i + Σ_{j ∈ nb(i)} f_ij + f_drone,i + Σ_o f_o,i        (z components dropped)
 
-- f_goal: :func:`asfm.daemon.model.forces.goal_force` towards the agent's current goal with its
-  own desired speed v0,i and relaxation k of the person–person set;
+- f_goal: :func:`asfm.daemon.model.forces.goal_force` towards the agent's current goal with
+  relaxation k of the person–person set and the desired speed v0,i · g(ρ̄_i): the agent's own
+  free speed times the speed–density relation (a fundamental diagram as Weidmann's, fitted to
+  ETH/UCY; :class:`CrowdParams`): g = g_min + (1 − g_min)·exp(−(ρ̄/ρ0)²), ρ̄_i the density of others
+  within 2 m of agent i, low-passed over 2 s (state of :class:`Crowd`), so walkers slow down
+  in a dense crowd and not in an empty one;
 - f_ij: :func:`~asfm.daemon.model.forces.interaction_forces` with the person–person set
-  (thesis Table 6.1, Zanlungo by default), over the agent's neighbour list;
-- f_drone: the same interaction law from the drone (a point at its height) with the set the
-  pedestrians' *drone reaction* names (:data:`DRONE_REACTIONS`): ``"weak"`` (the default) the
-  drone–person set (Table 6.1), so people step aside 0.2–0.3 m from a low drone and barely notice
-  one high above them; ``"attentive"`` the person–person set (they avoid the drone as they avoid
-  each other); ``"oblivious"`` none (f_drone = 0);
+  (default :data:`PER_PER_ETHUCY`, calibrated on ETH/UCY jointly with the speed relation by
+  bench/crowd_calibration.py; the thesis's Table 6.1 Zanlungo set is ``PER_PER_ZANLUNGO``),
+  over the agent's neighbour list, scaled by g(ρ̄_i)² (slowed walkers keep less space);
+- f_drone: the same interaction law from the drone (a point at its height). The pedestrians
+  (agents 1…) use the set their *drone reaction* names (:data:`DRONE_REACTIONS`):
+  ``"attentive"`` (the default) the person–person set, so they avoid the drone at least as
+  they avoid each other; ``"weak"`` the drone–person set (Table 6.1), a 0.2–0.3 m step aside
+  from a low drone and barely any notice of one high above them; ``"oblivious"`` none. The
+  accompanied human (agent 0) keeps its own set, ``CrowdParams.human_drone`` (default the
+  drone–person set: it knows its companion and lets it fly close), whatever the pedestrians'
+  reaction, ``"oblivious"`` included;
 - f_o: :func:`~asfm.daemon.model.forces.obstacle_forces`, horizontal only.
 
 The force laws are the daemon's (``asfm.daemon.model.forces``); this module only gathers the
@@ -21,14 +30,16 @@ bodies. Integration is :func:`~asfm.daemon.model.forces.integrate` (semi-implici
 
 Cutoffs (no O(N²) force evaluation): a force A·exp((d − r)/B) (anisotropy weight ≤ 1) is
 dropped where it is below ``negligible_mps2`` (0.05 m/s², under 1 % of a walker's goal force
-k·v0 ≈ 6 m/s²), i.e. beyond r_c = d + B·ln(A / 0.05): 1.96 m for the Zanlungo person–person
-set, 2.56 m for the drone–person set, 1.41 m for the walkers' obstacles. Each agent keeps a
-neighbour list (a Verlet list) of its ``max_neighbours`` nearest others within r_c +
-``skin_m``, rebuilt every ``rebuild_interval_s``; the skin covers 2.5 m/s of relative motion
-in between. Every step, only listed pairs closer than r_c are evaluated, in one flat batch.
-The search is a dense distance matrix for small crowds (cheap: 3 flops per pair, no transcendental) and a
-``scipy.spatial.cKDTree`` per experiment above ``kdtree_above`` agents; both give the same
-canonical list (ascending agent index), so the choice never changes a result.
+k·v0 ≈ 5 m/s²), i.e. beyond r_c = d + B·ln(A / 0.05) (:attr:`CrowdParams.person_cutoff_m`:
+1.96 m for the Zanlungo person–person set), 2.56 m for the drone–person set, 1.41 m for the
+walkers' obstacles. Each agent keeps a neighbour list (a Verlet list) of its
+``max_neighbours`` nearest others within max(r_c, the 2 m density disk) + ``skin_m``,
+rebuilt every ``rebuild_interval_s``; the skin covers 2.5 m/s of relative motion in between.
+Every step, only listed pairs closer than r_c are evaluated, in one flat batch; the perceived
+density counts the listed others within 2 m. The search is a dense distance matrix for small
+crowds (cheap: 3 flops per pair, no transcendental) and a ``scipy.spatial.cKDTree`` per
+experiment above ``kdtree_above`` agents; both give the same canonical list (ascending agent
+index), so the choice never changes a result.
 """
 
 from __future__ import annotations
@@ -43,7 +54,7 @@ import numpy as np
 from asfm.daemon.model import forces as fm
 from asfm.daemon.model.params import (
     DRONE_PERSON,
-    PER_PER_ZANLUNGO,
+    PER_PER_ZANLUNGO,  # noqa: F401  (re-exported: the thesis set, crowd_realism "thesis")
     ControllerParams,
     ObstacleParams,
     SocialParams,
@@ -54,19 +65,61 @@ from asfm.daemon.model.params import (
 DroneReaction = Literal["weak", "attentive", "oblivious"]
 
 
+# The person–person set calibrated on ETH/UCY jointly with the speed–density relation
+# (bench/crowd_calibration.py: differential evolution over F0.5 = A·exp((d − 0.5)/B), B, k, ρ0,
+# g_min, v0 on calibration seeds 7.9·10⁹…, then the repulsion's speed exponent p and F0.5 on a
+# grid; held-out check on the sweep's seeds by bench/crowd_realism.py). Against PER_PER_ZANLUNGO
+# (k 4.9, A 10, B 0.34, d 0.16, λ 1): 1.8× the push at 0.5 m (6.5 vs 3.7 m/s²) and 2.3× the
+# range, so walkers at free speed avoid each other earlier; scaled by g² in a crowd
+# (repulsion_speed_exponent), so slowed walkers let others come close.
+PER_PER_ETHUCY = SocialParams(k=5.11, A=10.03, B=0.776, d=0.16, lam=0.986)
+
+# Free walking speed [m/s]: the pedestrians' mean desired speed, fitted with the speed relation
+# (ETH/UCY's sparsest bin, 0.03–0.06 /m², moves at a median 1.35 m/s; walkers that steer round
+# each other and turn at their destinations walk below their desired speed).
+PEDESTRIAN_FREE_SPEED_MPS = 1.45
+
+
 @dataclass(frozen=True)
 class CrowdParams:
-    """Crowd physics and neighbour search. Units: m, s, m/s, m/s².
+    """Crowd physics and neighbour search. Units: m, s, m/s, m/s², 1/m².
 
-    person: person–person set; drone: how people react to the drone (None: not at all;
-    :meth:`for_reaction` picks it by name); obstacle: people's obstacle repulsion (stronger and
-    shorter than the drone's default so walkers graze pillars without entering them); r_slow_m:
-    the goal force's slow-down radius (the human stops at the end of an open route; pedestrians
-    re-draw before they slow down).
+    person: person–person set (default :data:`PER_PER_ETHUCY`, calibrated on ETH/UCY; the thesis's
+    Table 6.1 Zanlungo set is ``PER_PER_ZANLUNGO``); drone: how the *pedestrians* (agents 1…)
+    react to the drone (None: not at all; :meth:`for_reaction` picks it by name; default the
+    person set, the ``"attentive"`` reaction); human_drone: how the accompanied human (agent 0)
+    reacts to the drone whatever the pedestrians do (default Table 6.1's drone–person set: the
+    human knows its companion and steps aside 0.2–0.3 m from it when low; None: not at all);
+    obstacle: people's obstacle repulsion (stronger and shorter than the drone's default so
+    walkers graze pillars without entering them); r_slow_m: the goal force's slow-down radius
+    (the human stops at the end of an open route; pedestrians re-draw before they slow down).
+
+    The speed–density relation (a fundamental diagram, Weidmann's idea, fitted to ETH/UCY by
+    bench/crowd_calibration.py), on when ``speed_density`` is True: every walker's desired speed
+    is v0,i · g(ρ̄_i) with
+
+        g(ρ) = g_min + (1 − g_min) · exp(−(ρ / ρ0)²)                                [-]
+        ρ_i  = #(others within density_radius_m) / (π · density_radius_m²)        [1/m²]
+        dρ̄_i/dt = (ρ_i − ρ̄_i) / density_tau_s                                    (low-pass)
+
+    and the person–person forces on i are scaled by g(ρ̄_i)^p, p = ``repulsion_speed_exponent``
+    (0: not scaled): the space a walker keeps grows with its speed (Seyfried et al. 2005, J. Stat. Mech.
+    P10002: required length 0.36 + 1.06·v m), so people slowed in a dense crowd also let others
+    come closer, as the goal force k·v0·g that holds them against the repulsion shrinks by g
+    (without it, slowed walkers are pushed apart into a lattice and stop meeting at all);
+
+    g_min = ``speed_floor`` and ρ0 = ``speed_rho0_per_m2``: g is bounded in [g_min, 1], flat
+    near ρ = 0 (people walk alone at their own speed), steepest at ρ0/√2 and levelling off at the
+    floor, the shape of ETH/UCY's moving speed against local density (1.35 m/s at 0.03–0.06 /m²,
+    0.66 at 0.40–0.60). The count comes from the neighbour list, so it saturates at
+    ``max_neighbours`` others: ρ ≤ max_neighbours / (π R²) (0.95 /m² for 12 within 2 m), which
+    must lie above :attr:`speed_floor_density_per_m2` = ρ0 · √ln 100, where g is within 1 % of
+    (1 − g_min) of its floor (checked at construction).
     """
 
-    person: SocialParams = PER_PER_ZANLUNGO
-    drone: SocialParams | None = DRONE_PERSON
+    person: SocialParams = PER_PER_ETHUCY
+    drone: SocialParams | None = PER_PER_ETHUCY  # the "attentive" reaction (:data:`DRONE_REACTIONS`)
+    human_drone: SocialParams | None = DRONE_PERSON  # agent 0's own reaction (Table 6.1)
     obstacle: ObstacleParams = field(default_factory=lambda: ObstacleParams(A=10.0, B=0.2, d=0.35))
     person_height_m: float = ControllerParams.person_height_m  # the model's h_p [m]
     max_speed_mps: float = 2.0
@@ -77,11 +130,47 @@ class CrowdParams:
     rebuild_interval_s: float = 0.4
     max_neighbours: int = 12
     kdtree_above: int = 200
+    # speed–density relation g(ρ̄) (class docstring), fitted by bench/crowd_calibration.py
+    speed_density: bool = True  # False: desired speed v0 whatever the crowd (the thesis's walkers)
+    speed_rho0_per_m2: float = 0.358  # ρ0: density scale of the slow-down [1/m²] (ETH/UCY fit)
+    speed_floor: float = 0.515  # g_min: the slowest fraction of v0 in a dense crowd [-] (ETH/UCY fit)
+    density_radius_m: float = 2.0  # R: radius of the perceived density disk [m]
+    density_tau_s: float = 2.0  # τ: low-pass of the perceived density [s] (a few steps of gait)
+    repulsion_speed_exponent: float = 2.0  # p: f_ij on i × g(ρ̄_i)^p [-] (ETH/UCY fit: 1 meets too rarely)
+
+    def __post_init__(self) -> None:
+        if self.speed_density:
+            if not (self.speed_rho0_per_m2 > 0 and 0 < self.speed_floor <= 1
+                    and self.density_radius_m > 0 and self.density_tau_s >= 0):
+                raise ValueError("CrowdParams: speed_rho0_per_m2, density_radius_m > 0, "
+                                 "0 < speed_floor ≤ 1, density_tau_s ≥ 0 required")
+            cap = self.max_neighbours / (math.pi * self.density_radius_m**2)
+            if self.speed_floor_density_per_m2 > cap:
+                raise ValueError(
+                    f"CrowdParams: max_neighbours {self.max_neighbours} caps the perceived density "
+                    f"at {cap:.2f} /m², below the {self.speed_floor_density_per_m2:.2f} /m² where "
+                    "the speed factor reaches its floor")
+
+    @property
+    def speed_floor_density_per_m2(self) -> float:
+        """ρ above which g(ρ) is within 1 % of (1 − g_min) of its floor: ρ0 · √ln 100 [1/m²]."""
+        return self.speed_rho0_per_m2 * math.sqrt(math.log(100.0))
+
+    def speed_factor(self, rho: np.ndarray) -> np.ndarray:
+        """g(ρ) = g_min + (1 − g_min)·exp(−(ρ/ρ0)²) (class docstring) of perceived densities ρ
+        [1/m²]; 1 everywhere when ``speed_density`` is off."""
+        rho = np.asarray(rho, dtype=float)
+        if not self.speed_density:
+            return np.ones_like(rho)
+        g_min = self.speed_floor
+        return g_min + (1.0 - g_min) * np.exp(-((rho / self.speed_rho0_per_m2) ** 2))
 
     @classmethod
     def for_reaction(cls, reaction: DroneReaction, **fields) -> CrowdParams:
-        """CrowdParams(**fields) with the drone force of the named reaction (:data:`DRONE_REACTIONS`);
-        ``"weak"`` with no fields is ``CrowdParams()``. Unknown name: ValueError."""
+        """CrowdParams(**fields) with the pedestrians' drone force of the named reaction
+        (:data:`DRONE_REACTIONS`); ``"attentive"`` with no fields is ``CrowdParams()``. The
+        accompanied human's ``human_drone`` is not changed by the reaction. Unknown name:
+        ValueError."""
         if reaction not in DRONE_REACTIONS:
             raise ValueError(f"unknown drone reaction {reaction!r}: expected one of "
                              f"{', '.join(DRONE_REACTIONS)}")
@@ -99,13 +188,27 @@ class CrowdParams:
         p = self.person
         return self._cutoff(p.A, p.B, p.d, self.negligible_mps2)
 
+    def _set_cutoff(self, p: SocialParams | None) -> float:
+        return 0.0 if p is None else self._cutoff(p.A, p.B, p.d, self.negligible_mps2)
+
     @property
     def drone_cutoff_m(self) -> float:
-        """As :attr:`person_cutoff_m` for the drone force; 0 when people ignore the drone."""
-        p = self.drone
-        if p is None:
-            return 0.0
-        return self._cutoff(p.A, p.B, p.d, self.negligible_mps2)
+        """As :attr:`person_cutoff_m` for the pedestrians' drone force; 0 when they ignore it."""
+        return self._set_cutoff(self.drone)
+
+    @property
+    def human_drone_cutoff_m(self) -> float:
+        """As :attr:`drone_cutoff_m` for the accompanied human's (agent 0) ``human_drone``."""
+        return self._set_cutoff(self.human_drone)
+
+    @property
+    def neighbour_radius_m(self) -> float:
+        """Radius of the Verlet list: the person–person cutoff, or the perceived-density disk
+        if wider, plus the skin [m]."""
+        r = self.person_cutoff_m
+        if self.speed_density:
+            r = max(r, self.density_radius_m)
+        return r + self.skin_m
 
     @property
     def obstacle_cutoff_m(self) -> float:
@@ -182,8 +285,8 @@ def neighbours_kdtree(
 def find_neighbours(
     pos_xy: np.ndarray, mask: np.ndarray, params: CrowdParams
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Neighbour list within ``person_cutoff_m + skin_m`` (dense or KD-tree by crowd size)."""
-    radius = params.person_cutoff_m + params.skin_m
+    """Neighbour list within :attr:`CrowdParams.neighbour_radius_m` (dense or KD-tree by crowd size)."""
+    radius = params.neighbour_radius_m
     fn = neighbours_kdtree if mask.shape[1] > params.kdtree_above else neighbours_dense
     return fn(pos_xy, mask, radius, params.max_neighbours)
 
@@ -208,6 +311,7 @@ def crowd_accel(
     nb_valid: np.ndarray,
     params: CrowdParams,
     *,
+    person_scale: np.ndarray | None = None,
     drone_pos: np.ndarray | None = None,
     drone_mask: np.ndarray | None = None,
     cylinders: np.ndarray | None = None,
@@ -217,9 +321,14 @@ def crowd_accel(
 ) -> np.ndarray:
     """Acceleration of every agent (module docstring), horizontal, zero for masked agents.
 
-    pos, vel, goal (E, A, 3); v0 (E, A) desired speeds [m/s]; mask (E, A); nb_idx, nb_valid
+    pos, vel, goal (E, A, 3); v0 (E, A) the desired speeds in force [m/s] (:class:`Crowd` passes
+    v0,i · g(ρ̄_i), the speed–density relation); mask (E, A); nb_idx, nb_valid
     (E, A, K) from :func:`find_neighbours`; drone_pos (E, 3) with drone_mask (E,); obstacles in
     the controller's Scene layout (E, C, 4) / (E, K, 6) with masks. → (E, A, 3) m/s².
+    person_scale (E, A) [-], default 1: a factor on the person–person forces agent i feels
+    (:class:`Crowd` passes g(ρ̄_i)^p, ``CrowdParams.repulsion_speed_exponent``). The drone acts
+    on agents 1… with ``params.drone`` and on agent 0 (the accompanied human) with
+    ``params.human_drone``, each within its own cutoff.
 
     Only pairs closer (horizontally, which bounds the body distance from below) than the
     cutoff of their force law are evaluated, gathered into one flat batch: the cost is the
@@ -251,24 +360,33 @@ def crowd_accel(
                 other_height=h,
                 still_speed=params.still_speed_mps,
             )[:, 0, 0, :]
+            if person_scale is not None:
+                f = f * np.take(person_scale.reshape(E * A), agent)[:, None]
             acc = _scatter_add(acc, agent, f)
-    if drone_pos is not None and params.drone is not None:
+    if drone_pos is not None:
         dxy = pos[..., :2] - drone_pos[:, None, :2]
-        near = (dxy[..., 0] ** 2 + dxy[..., 1] ** 2 < params.drone_cutoff_m**2) & mask
-        if drone_mask is not None:
-            near &= drone_mask[:, None]
-        nz = np.flatnonzero(near)
-        if nz.size:
-            f = fm.interaction_forces(
-                np.take(P, nz, axis=0)[:, None, :],
-                np.take(V, nz, axis=0)[:, None, :],
-                np.take(drone_pos, nz // A, axis=0)[:, None, :],
-                params.drone,
-                agent_height=h,
-                other_height=0.0,
-                still_speed=params.still_speed_mps,
-            )[:, 0, 0, :]
-            acc = _scatter_add(acc, nz, f)
+        d2 = dxy[..., 0] ** 2 + dxy[..., 1] ** 2
+        live = mask if drone_mask is None else mask & drone_mask[:, None]
+        human = np.zeros((E, A), dtype=bool)
+        human[:, 0] = True
+        # The pedestrians react as their reaction says, the accompanied human (agent 0) with its
+        # own set; each agent gets one drone term, so the two passes commute.
+        for sp, rc, who in ((params.drone, params.drone_cutoff_m, ~human),
+                            (params.human_drone, params.human_drone_cutoff_m, human)):
+            if sp is None:
+                continue
+            nz = np.flatnonzero((d2 < rc**2) & live & who)
+            if nz.size:
+                f = fm.interaction_forces(
+                    np.take(P, nz, axis=0)[:, None, :],
+                    np.take(V, nz, axis=0)[:, None, :],
+                    np.take(drone_pos, nz // A, axis=0)[:, None, :],
+                    sp,
+                    agent_height=h,
+                    other_height=0.0,
+                    still_speed=params.still_speed_mps,
+                )[:, 0, 0, :]
+                acc = _scatter_add(acc, nz, f)
     near = np.zeros((E, A), dtype=bool)
     rc = params.obstacle_cutoff_m
     if cylinders is not None and cylinders.shape[-2]:
@@ -303,11 +421,37 @@ def crowd_accel(
     return np.where(mask[..., None], acc, 0.0)
 
 
+def perceived_density(
+    pos: np.ndarray, mask: np.ndarray, nb_idx: np.ndarray, nb_valid: np.ndarray, radius_m: float
+) -> np.ndarray:
+    """ρ_i = #(listed neighbours within ``radius_m`` of agent i, horizontally) / (π radius_m²)
+    [1/m²], (E, A); 0 for masked agents. Others only (a person does not count itself). From the
+    Verlet list, so at most K = nb_idx.shape[-1] others are counted."""
+    E, A = mask.shape
+    K = nb_idx.shape[-1]
+    if K == 0:
+        return np.zeros((E, A))
+    X = pos[..., 0].reshape(E * A)
+    Y = pos[..., 1].reshape(E * A)
+    nb_flat = (nb_idx + (np.arange(E) * A)[:, None, None]).reshape(E * A, K)
+    dx = np.take(X, nb_flat) - X[:, None]
+    dy = np.take(Y, nb_flat) - Y[:, None]
+    inside = nb_valid.reshape(E * A, K) & (dx * dx + dy * dy < radius_m * radius_m)
+    n = inside.sum(axis=-1).reshape(E, A)
+    return np.where(mask, n / (math.pi * radius_m * radius_m), 0.0)
+
+
 class Crowd:
     """People of E experiments in one set of arrays, with their Verlet neighbour list.
 
-    pos, vel, goal (E, A, 3) [z = 0], v0 (E, A), mask (E, A). Agent 0 of each experiment is
-    conventionally the accompanied human (the world's choice; the physics treats all alike).
+    pos, vel, goal (E, A, 3) [z = 0], v0 (E, A) each walker's own (free) desired speed [m/s],
+    mask (E, A). Agent 0 of each experiment is the accompanied human (the world's choice): the
+    physics treats it as every other walker (speed–density relation included) except for its
+    reaction to the drone (``CrowdParams.human_drone``).
+
+    State besides the bodies: ``density`` (E, A) the low-passed perceived density ρ̄ [1/m²]
+    (NaN until the first step, which starts it at the instantaneous ρ: a crowd placed dense does
+    not start at full speed), and the neighbour list.
     """
 
     def __init__(
@@ -338,6 +482,13 @@ class Crowd:
         self.nb_idx = np.zeros((E, A, 0), dtype=np.intp)
         self.nb_valid = np.zeros((E, A, 0), dtype=bool)
         self.rebuilds = 0
+        self.density = np.full((E, A), np.nan)
+
+    def desired_speed(self) -> np.ndarray:
+        """(E, A) the desired speeds in force: v0 · g(ρ̄) [m/s] (v0 before the first step)."""
+        if not self.params.speed_density or np.isnan(self.density).all():
+            return self.v0
+        return self.v0 * self.params.speed_factor(np.nan_to_num(self.density))
 
     def step(self, dt: float, **env) -> np.ndarray:
         """Advance one step of ``dt`` s; ``env`` as :func:`crowd_accel` (drone, obstacles).
@@ -347,8 +498,22 @@ class Crowd:
             self.nb_idx, self.nb_valid = find_neighbours(self.pos[..., :2], self.mask, p)
             self._since_rebuild_s = 0.0
             self.rebuilds += 1
+        v0 = self.v0
+        if p.speed_density:
+            rho = perceived_density(self.pos, self.mask, self.nb_idx, self.nb_valid, p.density_radius_m)
+            if np.isnan(self.density).all():
+                self.density = rho
+            else:
+                # exact first-order low-pass over dt (stable for any dt/τ; τ = 0: no filter)
+                a = 1.0 - math.exp(-dt / p.density_tau_s) if p.density_tau_s > 0 else 1.0
+                self.density = self.density + a * (rho - self.density)
+            g = p.speed_factor(self.density)
+            v0 = self.v0 * g
+            if p.repulsion_speed_exponent != 0.0:
+                env = {**env, "person_scale": g if p.repulsion_speed_exponent == 1.0
+                       else g**p.repulsion_speed_exponent}
         acc = crowd_accel(
-            self.pos, self.vel, self.goal, self.v0, self.mask, self.nb_idx, self.nb_valid, p, **env
+            self.pos, self.vel, self.goal, v0, self.mask, self.nb_idx, self.nb_valid, p, **env
         )
         pos, vel = fm.integrate(self.pos, self.vel, acc, dt, p.max_speed_mps, 0.0)
         self.pos = np.where(self.mask[..., None], pos, self.pos)

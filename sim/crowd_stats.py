@@ -54,7 +54,9 @@ README for the format). biwi_eth's true annotation step is ≈ 0.67 s, not the n
 
 The simulated crowd (:func:`simulate_crowd`) is the sweep's: the ``sweep`` scenario at a
 density (sim/scenario.py, ``with_density``), walked by :class:`asfm.sim.world.World` with the
-crowd of :mod:`asfm.sim.crowd`, no drone (the ``oblivious`` reaction and the drone far away).
+crowd of :mod:`asfm.sim.crowd` (its defaults: the calibrated walkers), no drone (the
+``oblivious`` reaction and the drone far away; the accompanied human's own reaction to the
+drone has nothing to react to 100 km away).
 
 This module is analysis only (numpy/scipy); its one I/O is :func:`read_ethucy`.
 """
@@ -69,8 +71,6 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
-
-from asfm.daemon.model.params import SocialParams
 
 SAMPLE_DT_S = 0.4  # the ETH/UCY annotation step [s]
 ENCOUNTER_M = 0.5  # an episode starts below this axis distance [m]
@@ -97,16 +97,9 @@ ETHUCY_TEST = {
 # is annotated every ≈ 0.67 s (the data folder's README; at 0.4 s its walkers would go 2.4 m/s).
 ETHUCY_STEP_S = {"biwi_eth": 0.4 * 5.0 / 3.0}
 
-# A proposal, not a default: the person–person set bench/crowd_calibration.py found (differential
-# evolution over F0.5 = A·exp((d − 0.5)/B), B, λ, k on calibration seeds, then a minimax grid over
-# B × F0.5), checked on the sweep's own seeds by bench/crowd_realism.py. Against today's
-# PER_PER_ZANLUNGO (k 4.9, A 10, B 0.34, d 0.16, λ 1): about the same push at 0.5 m (3.6 vs
-# 3.7 m/s²) but 2.5× the range, so walkers start to avoid each other earlier, and a softer goal
-# relaxation k. On the sweep's seeds (held out): encounter rate within ±30 % of the real one in
-# 8 of 9 density bins (0.09–0.12 /m²: +33 %, where the real rate is ±20 % itself), median speed
-# of the moving within ±15 % only at 0.16–0.30 /m². Adopting it: CrowdParams.person =
-# PROPOSED_PERSON in sim/crowd.py.
-PROPOSED_PERSON = SocialParams(k=3.9, A=5.37, B=0.85, d=0.16, lam=0.986)
+# The walkers' calibration on these statistics (the person–person set and the speed–density
+# relation) is the crowd's default: asfm.sim.crowd (PER_PER_ETHUCY, CrowdParams), found by
+# bench/crowd_calibration.py and checked on the sweep's seeds by bench/crowd_realism.py.
 
 
 # -- trajectories ----------------------------------------------------------------------------

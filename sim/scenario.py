@@ -34,9 +34,9 @@ crowd size, the seed and the drone's start. ENU metres, seconds. Example (every 
 
     [pedestrians]
     count = 6
-    speed_mps = 1.2             # mean desired speed, drawn per pedestrian
+    speed_mps = 1.45            # mean desired (free) speed, drawn per pedestrian
     speed_sd_mps = 0.15
-    drone_reaction = "weak"     # how they avoid the drone: "weak" | "attentive" | "oblivious"
+    drone_reaction = "attentive"  # how they avoid the drone: "attentive" | "weak" | "oblivious"
 
     [drone]
     start = [-6.0, -2.8, 0.0]   # on the floor beside the human's start
@@ -68,7 +68,7 @@ from msgspec import Meta, field
 
 from asfm.schemas import shapes, tunables
 
-from .crowd import DRONE_REACTIONS, DroneReaction
+from .crowd import DRONE_REACTIONS, PEDESTRIAN_FREE_SPEED_MPS, DroneReaction
 
 
 class ScenarioError(ValueError):
@@ -174,11 +174,13 @@ class Pedestrians(_Table, frozen=True):
     drone (:data:`asfm.sim.crowd.DRONE_REACTIONS`)."""
 
     count: _doc(int, "number of pedestrians", ge=0, le=100_000) = 0
-    speed_mps: _doc(Speed, "mean desired speed [m/s]") = 1.2
+    speed_mps: _doc(Speed, "mean desired (free) speed, slowed in a crowd by the speed–density "
+                    "relation (asfm.sim.crowd) [m/s]") = PEDESTRIAN_FREE_SPEED_MPS
     speed_sd_mps: _doc(float, "standard deviation of the desired speed [m/s]", ge=0.0, le=1.0) = 0.15
-    drone_reaction: _doc(DroneReaction, "their force from the drone: weak = the drone–person set "
-                         "(a 0.2–0.3 m step aside), attentive = the person–person set (as from each "
-                         "other), oblivious = none") = "weak"
+    drone_reaction: _doc(DroneReaction, "their force from the drone: attentive = the person–person "
+                         "set (as from each other), weak = the drone–person set (a 0.2–0.3 m step "
+                         "aside), oblivious = none; the accompanied human keeps its own reaction "
+                         "(the drone–person set) whatever this says") = "attentive"
 
 
 class Drone(_Table, frozen=True):

@@ -519,7 +519,8 @@ class World:
             self.dest_idx[ep, ap] = (self.dest_idx[ep, ap] + 1) % self.dest.shape[2]
             c.goal[ep, ap + 1, :2] = self.dest[ep, ap, self.dest_idx[ep, ap]]
         leg = np.hypot(c.goal[e_i, a_i, 0] - c.pos[e_i, a_i, 0], c.goal[e_i, a_i, 1] - c.pos[e_i, a_i, 1])
-        self.leg_deadline_s[e_i, a_i] = t + 2.0 * leg / np.maximum(c.v0[e_i, a_i], 0.1) + 5.0
+        # at the speed the crowd lets them walk now (slower in a dense crowd), not their free v0
+        self.leg_deadline_s[e_i, a_i] = t + 2.0 * leg / np.maximum(c.desired_speed()[e_i, a_i], 0.1) + 5.0
 
     def companion_point(self) -> np.ndarray:
         """(E, 3) where the drone should be now (from the true human state)."""

@@ -224,29 +224,60 @@ def test_the_simulated_feed_puts_people_at_the_models_person_height():
     assert len(people) > 1 and {b.position[2] for b in people} == {h_p}
 
 
-def _walk_past(params: CrowdParams, drone: np.ndarray | None, steps: int = 80) -> np.ndarray:
-    """One walker from (−3, 0) to (6, 0) past a hovering drone; its track (steps, 3)."""
-    c = Crowd(np.array([[[-3.0, 0.0, 0.0]]]), np.array([[[1.2, 0.0, 0.0]]]), np.array([[[6.0, 0.0, 0.0]]]),
-              np.full((1, 1), 1.2), np.ones((1, 1), dtype=bool), params)
+def _walk_past(params: CrowdParams, drone: np.ndarray | None, steps: int = 80,
+               human: bool = False) -> np.ndarray:
+    """One walker from (−3, 0) to (6, 0) past a hovering drone; its track (steps, 3). A pedestrian
+    (agent 1, agent 0 masked out) unless ``human`` (agent 0, the accompanied human)."""
+    i = 0 if human else 1
+    pos = np.zeros((1, 2, 3))
+    pos[0, :, 0] = -3.0
+    vel = np.zeros((1, 2, 3))
+    vel[0, :, 0] = 1.2
+    goal = np.zeros((1, 2, 3))
+    goal[0, :, 0] = 6.0
+    mask = np.zeros((1, 2), dtype=bool)
+    mask[0, i] = True
+    c = Crowd(pos, vel, goal, np.full((1, 2), 1.2), mask, params)
     track = []
     for _ in range(steps):
         c.step(0.05, **({} if drone is None else {"drone_pos": drone}))
-        track.append(c.pos[0, 0].copy())
+        track.append(c.pos[0, i].copy())
     return np.array(track)
 
 
 def test_the_drone_reactions_are_one_mapping_the_scenario_names():
     from typing import get_args
 
+    from asfm.daemon.model.params import DRONE_PERSON
     from asfm.sim.crowd import DRONE_REACTIONS, DroneReaction
 
     assert tuple(DRONE_REACTIONS) == get_args(DroneReaction) == ("weak", "attentive", "oblivious")
-    assert CrowdParams.for_reaction("weak") == CrowdParams()  # today's default, field for field
-    p = CrowdParams.for_reaction("attentive", max_neighbours=5)
-    assert p.drone == p.person and p.max_neighbours == 5
+    assert CrowdParams.for_reaction("attentive") == CrowdParams()  # the default, field for field
+    p = CrowdParams.for_reaction("attentive", max_neighbours=20)
+    assert p.drone == p.person and p.max_neighbours == 20
+    assert CrowdParams.for_reaction("weak").drone == DRONE_PERSON
     assert CrowdParams.for_reaction("oblivious").drone is None
+    for name in DRONE_REACTIONS:  # the reaction is the pedestrians'; the human keeps its own
+        assert CrowdParams.for_reaction(name).human_drone == DRONE_PERSON
     with pytest.raises(ValueError, match="unknown drone reaction 'shy'"):
         CrowdParams.for_reaction("shy")
+
+
+def test_the_default_crowd_is_the_calibrated_one():
+    from asfm.daemon.model.params import DRONE_PERSON, PER_PER_ZANLUNGO
+    from asfm.sim.crowd import PEDESTRIAN_FREE_SPEED_MPS, PER_PER_ETHUCY
+    from asfm.sim.scenario import Pedestrians
+
+    p = CrowdParams()
+    assert p.person == PER_PER_ETHUCY != PER_PER_ZANLUNGO
+    assert p.drone == p.person and p.human_drone == DRONE_PERSON  # attentive pedestrians
+    assert p.speed_density and 0 < p.speed_floor < 1
+    assert Pedestrians().drone_reaction == "attentive"
+    assert Pedestrians().speed_mps == PEDESTRIAN_FREE_SPEED_MPS
+    for name in shipped_scenarios():
+        scn = load_scenario(name)
+        assert scn.drone_reaction == "attentive", name
+        assert scn.crowd.speed_mps == PEDESTRIAN_FREE_SPEED_MPS, name
 
 
 def test_oblivious_pedestrians_walk_the_same_wherever_the_drone_is():
@@ -255,7 +286,11 @@ def test_oblivious_pedestrians_walk_the_same_wherever_the_drone_is():
     for drone in ([0.0, 0.15, 1.5], [-1.0, 0.0, 0.5], [2.0, -0.3, 1.8]):
         np.testing.assert_array_equal(_walk_past(p, np.array([drone])), alone)
     # The weak reaction does notice the same drone (so the comparison above can fail).
-    assert not np.array_equal(_walk_past(CrowdParams(), np.array([[0.0, 0.15, 1.5]])), alone)
+    drone = np.array([[0.0, 0.15, 1.5]])
+    assert not np.array_equal(_walk_past(CrowdParams.for_reaction("weak"), drone), alone)
+    # ... and so does the accompanied human among oblivious pedestrians: its own reaction
+    assert not np.array_equal(_walk_past(p, drone, human=True),
+                              _walk_past(p, None, human=True))
 
 
 def test_attentive_pedestrians_step_further_aside_than_weak_ones():
@@ -264,21 +299,172 @@ def test_attentive_pedestrians_step_further_aside_than_weak_ones():
     attentive = np.abs(_walk_past(CrowdParams.for_reaction("attentive"), drone)[:, 1]).max()
     assert 0.2 < weak < 0.35  # the drone–person set's step aside
     assert attentive > 1.5 * weak
+    # the accompanied human steps aside as a weak pedestrian would, whatever the pedestrians do
+    human = np.abs(_walk_past(CrowdParams.for_reaction("attentive"), drone, human=True)[:, 1]).max()
+    assert human == pytest.approx(weak, abs=1e-9)
+
+
+def test_the_human_and_a_pedestrian_at_one_spot_feel_their_own_drone_force():
+    """Agent 0 (the human) uses ``human_drone``, the others the reaction's set: with the
+    attentive reaction the two feel different drone forces at the same spot and velocity."""
+    from asfm.daemon.model.params import DRONE_PERSON
+
+    pos = np.zeros((1, 2, 3))
+    pos[0, :, :2] = [1.0, 0.3]
+    vel = np.zeros((1, 2, 3))
+    vel[0, :, 0] = -1.0
+    goal = pos.copy()
+    goal[0, :, 0] = -5.0
+    mask = np.ones((1, 2), dtype=bool)
+    none = np.zeros((1, 2, 0), dtype=np.intp)  # no neighbour list: the drone's force alone differs
+
+    def accel(p, drone=(0.0, 0.0, 1.6)):
+        return crowd_accel(pos, vel, goal, np.full((1, 2), 1.2), mask, none, none.astype(bool), p,
+                           drone_pos=np.array([drone]))[0]
+
+    att = accel(CrowdParams.for_reaction("attentive"))
+    assert np.linalg.norm(att[1] - att[0]) > 0.5  # the pedestrian is pushed more than the human
+    same = accel(CrowdParams.for_reaction("attentive", human_drone=CrowdParams().person))
+    np.testing.assert_array_equal(same[0], same[1])  # ... and only because of its own set
+    np.testing.assert_array_equal(same[0], att[1])
+    weak = accel(CrowdParams.for_reaction("weak"))
+    np.testing.assert_array_equal(weak[0], weak[1])  # weak pedestrians react as the human does
+    obl = accel(CrowdParams.for_reaction("oblivious"))
+    far = accel(CrowdParams.for_reaction("oblivious"), drone=(1e5, 1e5, 1.6))
+    np.testing.assert_array_equal(obl[1], far[1])  # no drone force on the pedestrian
+    np.testing.assert_array_equal(obl[0], weak[0])  # the human's is the drone–person set
+    assert not np.array_equal(obl[0], far[0])
+    no_human = accel(CrowdParams.for_reaction("oblivious", human_drone=None))
+    np.testing.assert_array_equal(no_human, far)
+    assert CrowdParams().human_drone == DRONE_PERSON
 
 
 def test_the_world_reacts_as_its_scenario_says_and_explicit_params_win():
     scn = load_scenario("plaza")
-    assert scn.drone_reaction == "weak"
+    assert scn.drone_reaction == "attentive"
     kw = dict(experiments=2, predictor=ConstantVelocityPredictor())
     default, explicit = World(scn, **kw), World(scn, crowd_params=CrowdParams(), **kw)
     assert default.crowd_params == CrowdParams()
     for _ in range(60):
         default.step()
         explicit.step()
-    np.testing.assert_array_equal(default.crowd.pos, explicit.crowd.pos)  # weak: bit for bit today's
+    np.testing.assert_array_equal(default.crowd.pos, explicit.crowd.pos)  # attentive: the defaults
     np.testing.assert_array_equal(default.drone_pos, explicit.drone_pos)
     assert World(scn.with_drone_reaction("oblivious"), **kw).crowd_params.drone is None
-    att = World(scn.with_drone_reaction("attentive"), **kw).crowd_params
-    assert att.drone == att.person
-    mine = CrowdParams(max_neighbours=4)
+    weak = World(scn.with_drone_reaction("weak"), **kw).crowd_params
+    assert weak.drone == weak.human_drone
+    mine = CrowdParams(max_neighbours=14)
     assert World(scn.with_drone_reaction("oblivious"), crowd_params=mine, **kw).crowd_params is mine
+
+
+# -- the speed–density relation ------------------------------------------------------------------
+
+
+def test_the_speed_factor_is_one_when_alone_falls_with_density_and_has_a_floor():
+    p = CrowdParams()
+    g = p.speed_factor(np.array([0.0, 0.05, 0.2, 0.4, 10.0]))
+    assert g[0] == 1.0 and np.all(np.diff(g) <= 0) and g[2] < g[1] < 1.0
+    assert g[-1] == p.speed_floor
+    near_floor = p.speed_factor(p.speed_floor_density_per_m2 + 1e-9)  # within 1 % of (1 − g_min)
+    assert p.speed_floor < near_floor <= p.speed_floor + 0.01 * (1 - p.speed_floor)
+    np.testing.assert_array_equal(CrowdParams(speed_density=False).speed_factor(np.array([0.0, 2.0])), 1.0)
+    # the neighbour list must not cap the perceived density below where g reaches its floor
+    with pytest.raises(ValueError, match="max_neighbours"):
+        CrowdParams(max_neighbours=2)
+
+
+def _platoon(params: CrowdParams, steps: int = 120) -> tuple[float, float, Crowd]:
+    """12 walkers in a 3 × 4 block 0.8 m apart, all heading east at 1.3 m/s to far goals; after
+    ``steps`` of 0.05 s: (mean speed of the block [m/s], a lone walker's speed, the crowd). The
+    lone walker (experiment 1, the same place, nobody else) is the empty crowd."""
+    xy = np.array([(0.8 * i, 0.8 * j) for i in range(4) for j in range(3)])
+    E, A = 2, len(xy)
+    pos = np.zeros((E, A, 3))
+    pos[:, :, :2] = xy
+    vel = np.zeros((E, A, 3))
+    vel[..., 0] = 1.3
+    goal = pos.copy()
+    goal[..., 0] += 100.0
+    mask = np.ones((E, A), dtype=bool)
+    mask[1, 1:] = False
+    c = Crowd(pos, vel, goal, np.full((E, A), 1.3), mask, params)
+    for _ in range(steps):
+        c.step(0.05)
+    v = np.linalg.norm(c.vel[..., :2], axis=-1)
+    return float(v[0].mean()), float(v[1, 0]), c
+
+
+def test_walkers_slow_down_in_a_dense_crowd_and_not_in_an_empty_one():
+    from dataclasses import replace
+
+    # Person forces made negligible so the block stays packed: the speed relation alone.
+    soft = replace(CrowdParams().person, A=1e-3)
+    block, lone, c = _platoon(CrowdParams(person=soft))
+    free_block, free_lone, _ = _platoon(CrowdParams(person=soft, speed_density=False))
+    assert lone == pytest.approx(1.3, abs=0.01)  # alone: the own desired speed
+    assert free_lone == pytest.approx(lone, abs=1e-9)
+    assert free_block == pytest.approx(1.3, abs=0.02)  # without the relation a block walks on at v0
+    assert block < 0.7 * free_block  # with it, people packed 0.8 m apart slow down
+    assert c.density[1, 0] == 0.0 and np.all(c.density[0] > 0.3)
+    np.testing.assert_allclose(np.linalg.norm(c.vel[0, :, :2], axis=-1), c.desired_speed()[0], rtol=0.02)
+    np.testing.assert_allclose(c.desired_speed()[0], 1.3 * CrowdParams().speed_factor(c.density[0]))
+    # with the default forces too (the block spreads out a little as it walks)
+    block, lone, _ = _platoon(CrowdParams())
+    assert block < 0.95 * lone
+
+
+def test_the_perceived_density_is_low_passed_in_time():
+    """People appear around a walker: its perceived density follows with the time constant τ
+    (63 % after τ, 99 % after 5τ); the first step starts it at the instantaneous value."""
+    p = CrowdParams()
+    n = 6
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ring = np.stack([np.cos(a), np.sin(a)], axis=-1)  # at 1 m
+    pos = np.zeros((1, n + 1, 3))
+    pos[0, 1:, :2] = ring + 50.0  # far away at first
+    c = Crowd(pos, np.zeros_like(pos), pos.copy(), np.zeros((1, n + 1)), np.ones((1, n + 1), dtype=bool), p)
+    c.step(0.05)
+    assert c.density[0, 0] == 0.0
+    c.pos[0, 1:, :2] = ring  # they are here now
+    c.goal = c.pos.copy()
+    c._since_rebuild_s = np.inf  # (a Verlet rebuild at once: the test is the filter, not the list)
+    rho = n / (np.pi * p.density_radius_m**2)
+    steps_tau = round(p.density_tau_s / 0.05)
+
+    def stay(steps):  # the others stand where they are (held: the repulsion would push them out)
+        for _ in range(steps):
+            c.step(0.05)
+            c.pos[0, 1:, :2] = ring
+            c.vel[:] = 0.0
+
+    stay(steps_tau)
+    assert c.density[0, 0] == pytest.approx(rho * (1 - np.exp(-1)), rel=0.02)
+    stay(4 * steps_tau)
+    assert c.density[0, 0] == pytest.approx(rho, rel=0.02)
+    fresh = Crowd(c.pos, np.zeros_like(c.pos), c.pos.copy(), np.zeros((1, n + 1)), c.mask, p)
+    fresh.step(0.05)
+    assert fresh.density[0, 0] == pytest.approx(rho)  # no history: the instantaneous density
+
+
+def test_slowed_walkers_feel_the_person_forces_scaled_by_their_speed_factor():
+    """crowd_accel's person_scale multiplies the person–person force on each agent (not the goal
+    or drone force); the crowd passes g(ρ̄)^p (repulsion_speed_exponent p)."""
+    pos = np.zeros((1, 2, 3))
+    pos[0, 1, 0] = 0.8
+    vel = np.zeros((1, 2, 3))
+    p = CrowdParams()
+    mask = np.ones((1, 2), dtype=bool)
+    idx, valid = neighbours_dense(pos[..., :2], mask, p.neighbour_radius_m, 4)
+    drone = np.array([[0.0, 1.0, 1.5]])
+
+    def acc(scale):
+        return crowd_accel(pos, vel, pos.copy(), np.zeros((1, 2)), mask, idx, valid, p, drone_pos=drone,
+                           person_scale=scale)
+
+    full, half = acc(None), acc(np.full((1, 2), 0.5))
+    no_drone = crowd_accel(pos, vel, pos.copy(), np.zeros((1, 2)), mask, idx, valid, p)
+    alone = crowd_accel(pos[:, :1], vel[:, :1], pos[:, :1].copy(), np.zeros((1, 1)), mask[:, :1],
+                        idx[:, :1, :0], valid[:, :1, :0], p, drone_pos=drone)
+    person_force = full[0, 0] - alone[0, 0]  # agent 0's push from agent 1
+    assert np.linalg.norm(person_force) > 0.5 and no_drone[0, 0, 0] < 0  # pushed away from x = 0.8
+    np.testing.assert_allclose(half[0, 0], alone[0, 0] + 0.5 * person_force, atol=1e-12)

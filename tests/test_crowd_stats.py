@@ -235,3 +235,21 @@ def test_every_sweep_level_on_the_sweeps_own_seeds_goes_through_one_walkable_are
     assert np.array_equal(levels[0.07].density, by_hand.density, equal_nan=True)
     assert np.array_equal(levels[0.07].episode_density, by_hand.episode_density)
     assert cs.balanced_experiments(0.07) == 22 and cs.balanced_experiments(0.35) == 5  # 240 / (N + 1)
+
+
+def test_the_default_walkers_slow_down_with_local_density_as_real_people_do():
+    """The speed–density relation on (the default) against off (the thesis's walkers), same seeds:
+    the moving speed falls from the sparse to the dense level by much more with it."""
+    from asfm.sim.crowd import CrowdParams
+
+    def fall(params):
+        v = []
+        for d in (0.07, 0.35):
+            trs = cs.simulate_crowd(d, [21, 22], duration_s=20.0, crowd_params=params)
+            row = cs.summarize(cs.pool([cs.measure(cs.resample(t)) for t in trs]), None)[0]
+            v.append(row["speed_moving_median_mps"])
+        return v[1] / v[0]
+
+    with_relation = fall(CrowdParams.for_reaction("oblivious"))
+    without = fall(CrowdParams.for_reaction("oblivious", speed_density=False))
+    assert with_relation < 0.85 and with_relation < without - 0.1

@@ -26,7 +26,12 @@ LAG_S, DELAY_S = 0.2, 0.1
 def recording(tmp_path_factory):
     out = tmp_path_factory.mktemp("rec")
     params = dataclasses.replace(ControllerParams(), drone_person=TRUE)
-    [path] = F.simulate_recordings(out, params, density=0.21, experiments=1, duration_s=40.0,
+    # Pedestrians who barely step aside (the drone–person set): the drone meets them close enough
+    # for its drone–person forces to show. Attentive ones keep away, and A runs to its bound.
+    from asfm.sim.scenario import load_scenario
+
+    scn = load_scenario("sweep").with_drone_reaction("weak")
+    [path] = F.simulate_recordings(out, params, scenario=scn, density=0.21, experiments=1, duration_s=40.0,
                                    vehicle_tau_s=LAG_S, vehicle_delay_s=DELAY_S, noise_m=0.002, seed=3)
     return path
 
@@ -209,11 +214,15 @@ def test_every_candidate_flies_the_same_experiments():
         seen |= seeds
     held = {x for s in tuning.held_out_specs("asfm_pred", ca, None, 4) for x in s.seeds}
     assert len(seen) == tuning.n(2) and not held & seen
-    # The pedestrians ignore the drone here, so whatever two candidates fly, they meet the very same
-    # people and human on one seed; the drones differ.
+    # The pedestrians and the human ignore the drone here, so whatever two candidates fly, they meet
+    # the very same people and human on one seed; the drones differ.
+    from asfm.sim.crowd import CrowdParams
+
     spec = tuning.block_specs("asfm_pred", ca, None, 1)[0]
-    scn = spec.scenario.with_density(spec.density).with_drone_reaction("oblivious")
-    worlds = [World(scn, 2, seeds=spec.seeds[:2], dt_s=spec.dt_s, controller_params=c) for c in (ca, cb)]
+    scn = spec.scenario.with_density(spec.density)
+    blind = CrowdParams.for_reaction("oblivious", human_drone=None)
+    worlds = [World(scn, 2, seeds=spec.seeds[:2], dt_s=spec.dt_s, controller_params=c, crowd_params=blind)
+              for c in (ca, cb)]
     for _ in range(40):
         for w in worlds:
             w.step()

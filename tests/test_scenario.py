@@ -162,7 +162,7 @@ def test_cli_prints_the_reference_and_checks_a_file(tmp_path, capsys):
 
 
 def test_the_pedestrians_drone_reaction_is_a_named_choice(tmp_path):
-    assert scenario_from_dict(BASE).drone_reaction == "weak"  # the default: today's crowd
+    assert scenario_from_dict(BASE).drone_reaction == "attentive"  # the default: as from each other
     for name in ("weak", "attentive", "oblivious"):
         s = scenario_from_dict({**BASE, "pedestrians": {"count": 3, "drone_reaction": name}})
         assert s.drone_reaction == s.crowd.drone_reaction == name and s.pedestrians == 3
@@ -178,7 +178,8 @@ def test_the_pedestrians_drone_reaction_is_a_named_choice(tmp_path):
     # The sweep's override checks the name the same way and leaves the rest of the scene alone.
     s = load_scenario("plaza")
     o = s.with_drone_reaction("oblivious")
-    assert o.drone_reaction == "oblivious" and o.replace(crowd=s.crowd) == s and s.drone_reaction == "weak"
+    assert o.drone_reaction == "oblivious" and o.replace(crowd=s.crowd) == s
+    assert s.drone_reaction == "attentive"
     with pytest.raises(ScenarioError) as exc:
         s.with_drone_reaction("shy")
     assert str(exc.value) == ("pedestrians.drone_reaction: expected one of 'weak', 'attentive', "

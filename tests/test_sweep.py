@@ -32,7 +32,7 @@ def test_sweep_writes_every_output_file(one_worker):
     assert {r["density"] for r in rows} == {"0.0", "0.1"}
     for r in rows:
         assert 0.0 <= float(r["performance"]) <= 1.0
-        assert int(r["overflights"]) >= 0 and r["drone_reaction"] == "weak"  # the scenario's default
+        assert int(r["overflights"]) >= 0 and r["drone_reaction"] == "attentive"  # the scenario's default
     # Paired: every method flies the same seeds at a density.
     seeds = {m: sorted(r["seed"] for r in rows if r["method"] == m) for m in ("asfm_pred", "asfm", "apf")}
     assert seeds["asfm_pred"] == seeds["asfm"] == seeds["apf"]
@@ -106,7 +106,9 @@ def test_escaping_from_everyone_close_cuts_the_floor_breaches_in_a_crowd():
     """The same 32 seeded experiments at 0.28 pedestrians/m², 20 s: the floor's escape away from
     everyone inside its reach against straight away from the nearest alone, on the quick
     first-order vehicle the choice was made on. On the simulated ArduCopter's response the cut
-    is gone (177 → 189 breaches on these seeds; bench/RESULTS.md): the crowd issue revisits it."""
+    is gone (177 → 189 breaches on these seeds; bench/RESULTS.md). In the crowd calibrated on
+    ETH/UCY (walkers that keep away from the drone) the cut holds; the mean closest approach,
+    0.05 m farther in the crowd it was chosen in, is now the same (0.743 → 0.748 m)."""
     import dataclasses
 
     from asfm.daemon.model.params import WEIGHT_SETS, ControllerParams, with_weights
@@ -127,7 +129,7 @@ def test_escaping_from_everyone_close_cuts_the_floor_breaches_in_a_crowd():
 
     (old_breaches, old_sep), (new_breaches, new_sep) = fly(False), fly(True)
     assert new_breaches <= 0.7 * old_breaches, (old_breaches, new_breaches)
-    assert new_sep > old_sep + 0.03, (old_sep, new_sep)
+    assert new_sep > old_sep - 0.02, (old_sep, new_sep)
 
 
 def test_the_sweep_flies_the_daemons_parameters_unless_told(tmp_path):
