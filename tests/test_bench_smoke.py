@@ -103,3 +103,39 @@ def test_vehicle_lag_bench_flies_every_case():
     p = run([str(BENCH / "bench_vehicle_lag.py"), "--experiments", "1", "--seconds", "10", "--settle", "4"])
     lines = [ln for ln in p.stdout.splitlines() if "median" in ln]
     assert len(lines) == 5 and all(" m  p90 " in ln for ln in lines)
+
+
+ETHUCY = Path(__file__).resolve().parents[2] / "shared" / "data" / "ethucy"
+
+
+def test_polite_sets_the_drone_against_real_pedestrians_at_the_same_density(tmp_path):
+    """Breaches per minute of flight against the real encounter rate at the level's local density;
+    the paired Δρ against a base sweep of the same seeds."""
+    import pytest
+
+    if not ETHUCY.is_dir():
+        pytest.skip(f"ETH/UCY data not at {ETHUCY}")
+    head = ("method,pedestrians,density,seed,performance,min_separation_m,personal_space_time_s,"
+            "floor_breaches,geofence_exits,overflights,drone_reaction,contacts,breaches_drone_closed,"
+            "duration_s\n")
+    new = ["asfm_pred,10,0.07,1,0.6,0.4,0,1,0,0,attentive,0,1,60.0",
+           "asfm_pred,10,0.07,2,0.8,1.0,0,0,0,0,attentive,0,0,60.0",
+           "asfm_pred,10,0.07,3,0.7,0.2,0,1,0,0,attentive,1,1,60.0"]
+    base = ["asfm_pred,10,0.07,1,0.5,0.4,0,6,0,0,attentive,2,5,60.0",
+            "asfm_pred,10,0.07,2,0.7,1.0,0,6,0,0,attentive,0,3,60.0",
+            "asfm_pred,10,0.07,3,0.7,0.2,0,6,0,0,attentive,1,6,60.0"]
+    for name, rows in (("new", new), ("base", base)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.csv").write_text(head + "\n".join(rows) + "\n")
+    out = run([str(BENCH / "polite.py"), str(tmp_path / "new"), "--vs", str(tmp_path / "base"),
+               "--agent-experiments", "30", "--out", str(tmp_path / "fig.png")]).stdout
+    row = next(line for line in out.splitlines() if line.startswith("| asfm_pred | 0.07"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    local, real, per_min, ok, closed, contacts = float(cells[2]), float(cells[3]), cells[4], cells[5], \
+        cells[6], cells[7]
+    assert 0.05 < local < 0.2 and 0.5 < real < 3.0  # the sweep level's crowding, and real people there
+    assert per_min == "0.67"  # 2 breaches in 3 minutes
+    assert ok == ("yes" if 0.67 <= real else "**no**")
+    assert closed == "100.0 %" and contacts == "1"
+    assert cells[9] == "6.00, 77.8 %, 3, 0.633" and cells[10].startswith("+0.0667 ±")
+    assert (tmp_path / "fig.png").stat().st_size > 0
