@@ -182,11 +182,13 @@ class _Recorder:
         self.prev_frame: bytes | None = None  # the one before it (the velocities of a breach's start)
         self.floor_m = separation_floor_m()
         self.in_breach = False  # the last telemetry was inside the floor (Zenoh calls on_tel in order)
+        self.mocap_frames = 0  # received: without them no breach can be named
         self.bad = 0
 
     def on_mocap(self, s) -> None:
         # 120 Hz: keep the bytes, decode only when needed (one tuple assignment: a consistent pair)
         self.prev_frame, self.frame = self.frame, s.payload.to_bytes()
+        self.mocap_frames += 1
 
     def _nearest(self, t: Telemetry, first: bool) -> tuple[str, str, str | None] | None:
         """The person the newest mocap frame puts nearest the drone, when its distance agrees
@@ -319,6 +321,7 @@ def build_report(rec: _Recorder, started: float, ended: float, *, t0: float | No
         "latency_ms_p50": _percentile(lats, 50),
         "latency_ms_p99": _percentile(lats, 99),
         "telemetry_messages": len(tel),
+        "mocap_frames": rec.mocap_frames,
         "overruns": int(c.get("overruns", 0)),
     }
 
@@ -443,7 +446,8 @@ def _demo(args) -> int:
     report: dict | None = None
     try:
         try:
-            session = connect(args, wait_s=START_TIMEOUT_S, what="asfm demo")
+            # a client: routed by the daemon's peer, it sees the world's mocap too (names a breach)
+            session = connect(args, wait_s=START_TIMEOUT_S, what="asfm demo", role="client")
         except CliError:
             kids.check()  # the daemon died: say why, not "nobody answers"
             raise
