@@ -54,7 +54,7 @@ import numpy as np
 from asfm.daemon.model.forces import segment_offset
 from asfm.daemon.model.params import ControllerParams, GuardParams
 
-from .verdict import CONTACT_M
+from .verdict import BREACH_HYSTERESIS_M, CONTACT_M
 
 _GOLDEN = math.pi * (3.0 - math.sqrt(5.0))
 
@@ -75,7 +75,7 @@ class MetricParams:
     samples: int = 64
     person_height_m: float = ControllerParams.person_height_m
     separation_floor_m: float = GuardParams.separation_floor_m
-    breach_hysteresis_m: float = 0.1
+    breach_hysteresis_m: float = BREACH_HYSTERESIS_M
     overflight_radius_m: float = 0.5
     contact_m: float = CONTACT_M
 

@@ -49,6 +49,10 @@ CONTACT_M = 0.3
 FOLLOW_COVERAGE = 0.8
 TAKEOFF_ALLOWANCE_S = 8.0
 
+# An episode inside the floor ends only this far beyond it [m] (the sweep metric's η,
+# MetricParams.breach_hysteresis_m): a drone hovering at the floor is one episode, not one a tick.
+BREACH_HYSTERESIS_M = 0.1
+
 # The drone is flying (rotors turning, near people): separation counts in these states.
 FLYING_STATES = ("TAKEOFF", "FOLLOW", "HOLD", "LANDING", "FAILSAFE")
 MAX_NAMED = 3  # breaches spelt out in the reasons (the report lists every one)
@@ -111,17 +115,21 @@ def gap_closer(before, after, name: str, person_height_m: float = ControllerPara
     return "drone" if -(v_d @ n_hat) > v_p @ n_hat else "person"
 
 
-def separation_episodes(samples: Iterable[tuple], floor_m: float, contact_m: float = CONTACT_M) -> list[dict]:
+def separation_episodes(samples: Iterable[tuple], floor_m: float, contact_m: float = CONTACT_M,
+                        hysteresis_m: float = BREACH_HYSTERESIS_M) -> list[dict]:
     """Every episode inside the floor from time-ordered samples (t_s, state, distance_m, person,
-    kind[, closed_by]): a run of flying samples (:data:`FLYING_STATES`) closer than ``floor_m``.
+    kind[, closed_by]): it starts at a flying sample (:data:`FLYING_STATES`) closer than
+    ``floor_m`` and lasts while the samples stay flying and closer than ``floor_m`` +
+    ``hysteresis_m`` (the sweep metric's rule, :mod:`asfm.sim.metrics`: jitter at the floor is one
+    episode).
     Each episode: start_s, end_s, the closest moment (t_s, distance_m, and the person there: name
     and kind, None when unknown), contact (closer than ``contact_m``) and closed_by (who closed
     the gap at its first sample, :func:`gap_closer`: "drone", "person" or None when unknown)."""
     out: list[dict] = []
     cur: dict | None = None
     for t_s, state, d, person, kind, *rest in samples:
-        inside = state in FLYING_STATES and d is not None and math.isfinite(d) and d < floor_m
-        if not inside:
+        known = state in FLYING_STATES and d is not None and math.isfinite(d)
+        if not (known and d < (floor_m if cur is None else floor_m + hysteresis_m)):
             cur = None
             continue
         if cur is None:

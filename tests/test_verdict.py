@@ -101,6 +101,17 @@ def test_separation_counts_only_while_flying_and_each_episode_once():
     assert len(many) == 4 and many[-1] == "3 more times inside the floor (report: floor_breaches)"
 
 
+
+def test_jitter_at_the_floor_is_one_episode_and_leaving_it_by_the_hysteresis_ends_it():
+    # 0.49 / 0.51 / 0.49 at the 0.5 m floor: one episode (the sweep's 0.1 m hysteresis); out to
+    # 0.65 and back to 0.45: a second one
+    samples = [(t, "FOLLOW", d, "ped45", "pedestrian") for t, d in
+               ((35.30, 0.496), (35.32, 0.51), (35.34, 0.494), (35.36, 0.58), (35.5, 0.65), (36.0, 0.45))]
+    eps = separation_episodes(samples, FLOOR_M)
+    got = [(e["start_s"], e["end_s"], e["distance_m"]) for e in eps]
+    assert got == [(35.3, 35.36, 0.494), (36.0, 36.0, 0.45)]
+    assert len(separation_episodes(samples, FLOOR_M, hysteresis_m=0.0)) == 3  # without it: one a crossing
+
 def test_a_landing_the_demo_did_not_ask_for_fails_with_its_cause():
     stale = "drone pose stale for 3 s (body 'drone1' missing from the mocap frames)"
     report = {**CLEAN, "followed_s": 6.0, "land_requested_s": None, "state_transitions": [
