@@ -72,6 +72,14 @@ def _t3(a) -> tuple[float, float, float]:
     return (float(a[0]), float(a[1]), float(a[2]))
 
 
+DAEMON_QUERY_S = 1.0  # how long a starting daemon listens for another one's token [s]
+
+
+def _daemon_present(session, key: str, timeout_s: float) -> bool:
+    """True when a liveliness token ``key`` is live somewhere this session reaches."""
+    return any(r.ok is not None for r in session.liveliness().get(key, timeout=timeout_s))
+
+
 class Daemon:
     """One drone's control daemon. ``await Daemon(cfg).run()`` until stopped."""
 
@@ -146,6 +154,7 @@ class Daemon:
 
     # ================================================================ lifecycle
     async def run(self) -> int:
+        """Fly until stopped: 0; 2 when another daemon already flies this drone on this site."""
         # The MAVLink reader and Zenoh's Python callbacks share the GIL with the loop; the default
         # 5 ms switch interval would let one of them hold the loop that long when it has a frame.
         sys.setswitchinterval(SWITCH_INTERVAL_S)
@@ -165,6 +174,18 @@ class Daemon:
         # into this log with the peer's identity, repeats summarised (drivers/zenoh_log.py)
         zenoh_refusals = start_refusal_log(conf)
         session = await asyncio.to_thread(open_session, conf, what="daemon")
+        # One daemon per drone: two would both command the vehicle. A daemon already flying this
+        # drone on this site holds its liveliness token (gone the moment it dies).
+        other = await asyncio.to_thread(_daemon_present, session, self.keys.daemon, DAEMON_QUERY_S)
+        if other:
+            log.error("drone %r on site %r is already flown by another asfm daemon (its token %s is "
+                      "live): one daemon per drone; stop it or give this config another `drone` name",
+                      self.cfg.drone, self.cfg.site, self.keys.daemon)
+            await asyncio.to_thread(session.close)
+            zenoh_refusals.stop()
+            self.cpu_latency.close()
+            return 2
+        self._token = session.liveliness().declare_token(self.keys.daemon)
         try:
             self._session = session
             self._pub_tel = session.declare_publisher(self.keys.telemetry)

@@ -16,6 +16,9 @@ key                                         kind           payload
 ``asfm/<site>/<drone>/control/<operator>``  queryable      :class:`ControlRequest` → ``ControlReply``
                                                            (the daemon serves ``control/**``; the
                                                            last chunk names the operator)
+``asfm/<site>/<drone>/daemon``              liveliness     none: the token of the one daemon that
+                                                           flies ``<drone>`` (a second one refuses
+                                                           to start)
 ``asfm/<site>/sim/truth``                   pub/sub        :class:`MocapFrame` (the simulator's
                                                            noiseless world, incl. the vehicle)
 ==========================================  =============  ==================================
@@ -93,6 +96,11 @@ class Keys:
     @property
     def status(self) -> str:
         return self._drone("status")
+
+    @property
+    def daemon(self) -> str:
+        """The liveliness token of the daemon that flies this drone: one per drone on a site."""
+        return self._drone("daemon")
 
     @property
     def control(self) -> str:
