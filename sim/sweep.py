@@ -273,7 +273,8 @@ def summarize(rows: Iterable[dict]) -> list[dict]:
                 "breaches_drone_closed_total": (closed := int(sum(r.get("breaches_drone_closed", 0)
                                                                   for r in rs))),
                 "drone_closed_frac": closed / breaches if breaches else float("nan"),
-                "contacts_total": int(sum(r.get("contacts", 0) for r in rs)),
+                "contacts_total": (contacts := int(sum(r.get("contacts", 0) for r in rs))),
+                "contacts_per_min": contacts / (sum(float(r.get("duration_s", 60.0)) for r in rs) / 60.0),
                 "geofence_exits_total": int(sum(r["geofence_exits"] for r in rs)),
                 "overflights_total": int(sum(r["overflights"] for r in rs)),
                 "drone_reaction": rs[0]["drone_reaction"],
@@ -293,9 +294,9 @@ def _write_csv(path: Path, rows: list[dict], fields: Sequence[str]) -> None:
 def plot(summary: list[dict], path: Path, title: str = "", reference: dict[float, float] | None = None
          ) -> None:
     """Fig 6.4 style: mean performance against density, one line per method with its 95 % band;
-    beside it the floor breaches (overflights included) per minute, with ``reference`` {density:
-    encounters per person-minute} (real pedestrians at the sweep's densities, bench/polite.py) as
-    the line not to cross."""
+    beside it the floor breaches (overflights included) and the contacts per minute, with
+    ``reference`` {density: encounters per person-minute} (real pedestrians at the sweep's
+    densities, bench/polite.py) as the line not to cross."""
     from . import plotting
 
     labels = {"asfm_pred": "ASFM + prediction", "asfm": "ASFM (no prediction)", "apf": "APF"}
@@ -311,14 +312,16 @@ def plot(summary: list[dict], path: Path, title: str = "", reference: dict[float
             x, [r["ci95_low"] for r in s], [r["ci95_high"] for r in s], color=colors[m], alpha=0.2
         )
         bx.plot(x, [r["breaches_per_min"] for r in s], marker="o", color=colors[m], label=labels[m])
+        bx.plot(x, [r["contacts_per_min"] for r in s], ls=":", marker=".", color=colors[m],
+                label=f"{labels[m]}: contacts (< 0.3 m)")
     if reference:
         rx, ry = zip(*sorted(reference.items()), strict=True)
         bx.plot(rx, ry, "k--", marker="s", mfc="none", label="real pedestrians' close encounters")
-        bx.legend(fontsize=7)
+    bx.legend(fontsize=7)
     plotting.label(ax, "pedestrian density [pedestrians/m²]", "companion performance ρ (mean, 95 % interval)")
     ax.set_ylim(0, 1)
-    plotting.label(bx, "pedestrian density [pedestrians/m²]", "separation-floor breaches per minute",
-                   legend=False)
+    plotting.label(bx, "pedestrian density [pedestrians/m²]",
+                   "separation-floor breaches, contacts per minute", legend=False)
     bx.set_ylim(bottom=0)
     plotting.save(fig, path, title=title)
 
