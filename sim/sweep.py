@@ -256,6 +256,10 @@ def summarize(rows: Iterable[dict]) -> list[dict]:
         n = perf.size
         mean = float(perf.mean())
         half = float(1.96 * perf.std(ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
+        minutes = sum(float(r.get("duration_s", 60.0)) for r in rs) / 60.0  # of flight, all experiments
+        breaches = int(sum(r["floor_breaches"] for r in rs))
+        closed = int(sum(r.get("breaches_drone_closed", 0) for r in rs))
+        contacts = int(sum(r.get("contacts", 0) for r in rs))
         out.append(
             {
                 "method": m,
@@ -268,13 +272,12 @@ def summarize(rows: Iterable[dict]) -> list[dict]:
                 "min_separation_m_mean": float(np.mean([r["min_separation_m"] for r in rs])),
                 "min_separation_m_min": float(np.min([r["min_separation_m"] for r in rs])),
                 "personal_space_time_s_mean": float(np.mean([r["personal_space_time_s"] for r in rs])),
-                "floor_breaches_total": (breaches := int(sum(r["floor_breaches"] for r in rs))),
-                "breaches_per_min": breaches / (sum(float(r.get("duration_s", 60.0)) for r in rs) / 60.0),
-                "breaches_drone_closed_total": (closed := int(sum(r.get("breaches_drone_closed", 0)
-                                                                  for r in rs))),
+                "floor_breaches_total": breaches,
+                "breaches_per_min": breaches / minutes,
+                "breaches_drone_closed_total": closed,
                 "drone_closed_frac": closed / breaches if breaches else float("nan"),
-                "contacts_total": (contacts := int(sum(r.get("contacts", 0) for r in rs))),
-                "contacts_per_min": contacts / (sum(float(r.get("duration_s", 60.0)) for r in rs) / 60.0),
+                "contacts_total": contacts,
+                "contacts_per_min": contacts / minutes,
                 "geofence_exits_total": int(sum(r["geofence_exits"] for r in rs)),
                 "overflights_total": int(sum(r["overflights"] for r in rs)),
                 "drone_reaction": rs[0]["drone_reaction"],
