@@ -54,7 +54,7 @@ import numpy as np
 from asfm.daemon.model.forces import segment_offset
 from asfm.daemon.model.params import ControllerParams, GuardParams
 
-from .verdict import BREACH_HYSTERESIS_M, CONTACT_M
+from .verdict import BREACH_HYSTERESIS_M, CONTACT_M, drone_closed_gap
 
 _GOLDEN = math.pi * (3.0 - math.sqrt(5.0))
 
@@ -214,8 +214,7 @@ class MetricAccumulator:
             n_hat = off[rows, j] / np.maximum(dist, 1e-9)[:, None]
             v_d = (drone_pos - self._prev[0]) / dt
             v_p = (everyone[rows, j] - self._prev[1][rows, j]) / dt
-            by_drone = -(v_d * n_hat).sum(axis=-1) > (v_p * n_hat).sum(axis=-1)
-            self.drone_closed += start & by_drone
+            self.drone_closed += start & drone_closed_gap(v_d, v_p, n_hat)
         held = (dist < p.separation_floor_m + eta) | self._in_overflight
         self._in_breach = (self._in_breach | start) & held
         start = (dist < p.contact_m) & ~self._in_contact

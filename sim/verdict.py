@@ -84,14 +84,20 @@ def nearest_in_frame(bodies: Iterable, person_height_m: float = ControllerParams
     return people[j].name, people[j].kind, float(dist[j])
 
 
+def drone_closed_gap(v_drone: np.ndarray, v_person: np.ndarray, n_hat: np.ndarray) -> np.ndarray:
+    """Whether the drone, not the person, closed the gap between them: the closing speed
+    −d|r|/dt = −v_d·n̂ + v_p·n̂ split between the two movers, the drone's share −v_d·n̂ the larger.
+    v_d, v_p, n̂ (..., 3) [m/s, m/s, -], n̂ the unit vector from the person's body to the drone
+    → (...) bool. The one rule of the sweep's metric (:mod:`asfm.sim.metrics`) and the demo's."""
+    return -(v_drone * n_hat).sum(axis=-1) > (v_person * n_hat).sum(axis=-1)
+
+
 def gap_closer(before, after, name: str, person_height_m: float = ControllerParams().person_height_m
                ) -> str | None:
     """Who closed the gap between the drone and person ``name`` from one mocap frame to the next
-    (``before``, ``after``: frames with ``stamp_s`` and ``bodies``): ``"drone"`` when the drone's
-    share of the closing speed, −v_d·n̂, exceeds the person's, v_p·n̂ (n̂ the unit vector from the
-    person's body to the drone, velocities over the frames' stamps; the rule of
-    :mod:`asfm.sim.metrics`), else ``"person"``; None when either is missing from a frame or the
-    stamps do not advance."""
+    (``before``, ``after``: frames with ``stamp_s`` and ``bodies``): ``"drone"`` when the drone
+    closed it (:func:`drone_closed_gap`, velocities over the frames' stamps), else ``"person"``;
+    None when either is missing from a frame or the stamps do not advance."""
     dt = after.stamp_s - before.stamp_s
     if not dt > 0:
         return None
@@ -111,8 +117,7 @@ def gap_closer(before, after, name: str, person_height_m: float = ControllerPara
     if not (math.isfinite(r) and r > 1e-9):
         return None
     n_hat = off / r
-    v_d, v_p = (b[0] - a[0]) / dt, (b[1] - a[1]) / dt
-    return "drone" if -(v_d @ n_hat) > v_p @ n_hat else "person"
+    return "drone" if drone_closed_gap((b[0] - a[0]) / dt, (b[1] - a[1]) / dt, n_hat) else "person"
 
 
 def separation_episodes(samples: Iterable[tuple], floor_m: float, contact_m: float = CONTACT_M,
