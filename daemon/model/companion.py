@@ -51,14 +51,14 @@ def around_person(pos: np.ndarray, goal: np.ndarray, human_xy: np.ndarray, radiu
     """The goal, moved so the way to it goes round the human: (..., 3) → (..., 3).
 
     In the floor plane, with c the human (where they will be: the caller's choice), r the drone
-    and g the goal: where the segment r → g
-    passes closer than ``radius_m`` (R) to c, and g itself is outside the circle of R about c,
-    the goal is replaced by the point at the same distance |g − r| from r in the direction of the
-    tangent point t on that circle (t = c + R·[cos β, sin β], β = ψ_r ± arccos(R / |r − c|), ψ_r
-    the bearing of r from c), on the side of the shorter turn from r's bearing to g's. From
-    inside the circle, the way leads out along the bearing ψ_r ± π/4 at R. The distance is kept so
-    the goal force's slow-down (:func:`asfm.daemon.model.forces.goal_force`) still acts only at the
-    goal itself; z is the goal's. Elsewhere the goal is returned unchanged. ``radius_m`` 0: off.
+    and g the goal: where the segment r → g passes closer than ``radius_m`` (R) to c, and g
+    itself is outside the circle of R about c, the goal is replaced by the point at the same
+    distance |g − r| from r in the direction of the tangent point t on that circle
+    (t = c + R·[cos β, sin β], β = ψ_r ± arccos(R / |r − c|), ψ_r the bearing of r from c), on the
+    side of the shorter turn from r's bearing to g's. From inside the circle, the way leads out
+    along the bearing ψ_r ± π/4 at R. The distance is kept so the goal force's slow-down
+    (:func:`asfm.daemon.model.forces.goal_force`) still acts only at the goal itself; z is the
+    goal's. Elsewhere the goal is returned unchanged. ``radius_m`` 0: off.
     """
     if not radius_m > 0:
         return goal
