@@ -65,6 +65,7 @@ import numpy as np
 from asfm.daemon.model.forces import segment_offset
 from asfm.daemon.model.params import ControllerParams, GuardParams
 
+from . import crowd_kernels as _kern
 from .verdict import BREACH_HYSTERESIS_M, CONTACT_M, drone_closed_gap
 
 _GOLDEN = math.pi * (3.0 - math.sqrt(5.0))
@@ -156,7 +157,11 @@ def companion_score(
 
 
 class MetricAccumulator:
-    """Running per-experiment figures over a run; :meth:`update` after every world step."""
+    """Running per-experiment figures over a run; :meth:`update` after every world step.
+
+    ``jit``: the compiled pass (:func:`asfm.sim.metric_kernels.metric_update_core`) or the numpy
+    path (the reference); default the compiled one where numba is on
+    (:data:`asfm.sim.crowd_kernels.ENABLED`)."""
 
     def __init__(
         self,
@@ -164,8 +169,10 @@ class MetricAccumulator:
         fence: tuple,
         companion_angle_rad: float,
         params: MetricParams = MetricParams(),
+        jit: bool | None = None,
     ) -> None:
         self.p = params
+        self.jit = _kern.ENABLED if jit is None else bool(jit) and _kern.ENABLED
         self.angle = companion_angle_rad
         self.lo = np.asarray(fence[0], dtype=float)
         self.hi = np.asarray(fence[1], dtype=float)
@@ -185,6 +192,14 @@ class MetricAccumulator:
         self._in_breach = np.zeros(E, dtype=bool)
         self._in_overflight = np.zeros(E, dtype=bool)
         self._outside = np.zeros(E, dtype=bool)
+        if self.jit:
+            from . import metric_kernels
+
+            self._core = metric_kernels.metric_update_core
+            self._prm = metric_kernels.pack_params(params)
+            self._prev_drone = np.zeros((E, 3))
+            self._prev_every: np.ndarray | None = None
+            self._has_prev = False
 
     def update(
         self,
@@ -197,6 +212,9 @@ class MetricAccumulator:
         people_mask: np.ndarray,
     ) -> None:
         p = self.p
+        if self.jit:
+            self._update_jit(t, dt, drone_pos, human_pos, heading, people_pos, people_mask)
+            return
         if t >= p.settle_s - 1e-9:
             self.rho_sum += companion_score(
                 drone_pos, human_pos, heading, people_pos, people_mask, self.angle, p, self.samples
@@ -239,6 +257,24 @@ class MetricAccumulator:
         outside = np.any((drone_pos < self.lo) | (drone_pos > self.hi), axis=-1)
         self.exits += outside & ~self._outside
         self._outside = outside
+
+    def _update_jit(self, t, dt, drone_pos, human_pos, heading, people_pos, people_mask) -> None:
+        """:meth:`update` in one compiled pass (its figures to rounding)."""
+        do_rho = t >= self.p.settle_s - 1e-9
+        E, P = people_mask.shape
+        if self._prev_every is None or self._prev_every.shape[1] != P + 1:
+            self._prev_every = np.zeros((E, P + 1, 3))
+        f64 = np.float64
+        self._core(
+            do_rho, float(dt), np.ascontiguousarray(drone_pos, f64), np.ascontiguousarray(human_pos, f64),
+            np.ascontiguousarray(np.broadcast_to(heading, (E,)), f64), np.ascontiguousarray(people_pos, f64),
+            np.ascontiguousarray(people_mask, bool), self.samples, float(self.angle), self._prm,
+            self.lo, self.hi, self._prev_drone, self._prev_every, self._has_prev,
+            self.rho_sum, self.min_sep, self.ps_time, self.breaches, self.overflights, self.contacts,
+            self.drone_closed, self.exits, self._in_breach, self._in_overflight, self._in_contact,
+            self._outside)
+        self._has_prev = True
+        self.rho_n += do_rho
 
     def results(self) -> dict[str, np.ndarray]:
         """performance (mean ρ after settling; NaN if the run was shorter), min_separation_m,

@@ -189,3 +189,45 @@ def test_a_breach_is_the_drones_when_it_closed_the_gap_and_the_persons_when_they
     assert r["floor_breaches"][0] == 1 and r["breaches_drone_closed"][0] == 0
     r = _approach([1.5 - 0.2 * i for i in range(7)], [-0.02 * i for i in range(7)])
     assert r["floor_breaches"][0] == 1 and r["breaches_drone_closed"][0] == 1
+
+
+def _random_walk_run(jit: bool, seed: int = 7, E: int = 48, P: int = 9, steps: int = 160):
+    """A batch of drones wandering among walking people, some masked, some flights over heads and
+    out of the fence: every counter of the metric gets exercised."""
+    rng = np.random.default_rng(seed)
+    fence = ((-3.0, -3.0, 0.3), (3.0, 3.0, 2.4))
+    acc = MetricAccumulator(E, fence, LEFT, MetricParams(settle_s=1.0), jit=jit)
+    human = rng.uniform(-2, 2, (E, 3)) * [1, 1, 0] + [0, 0, 1.75]
+    people = rng.uniform(-2.5, 2.5, (E, P, 3)) * [1, 1, 0] + [0, 0, 1.75]
+    drone = human + rng.uniform(-1.5, 1.5, (E, 3)) * [1, 1, 0] + [0, 0, 1.5]
+    mask = rng.random((E, P)) < 0.8
+    heading = rng.uniform(-np.pi, np.pi, E)
+    for i in range(steps):
+        drone = drone + rng.normal(0, 0.12, (E, 3)) * [1, 1, 0.6]
+        drone[:, 2] = np.clip(drone[:, 2], 0.2, 2.8)
+        human = human + rng.normal(0, 0.05, (E, 3)) * [1, 1, 0]
+        people = people + rng.normal(0, 0.06, (E, P, 3)) * [1, 1, 0]
+        if i % 40 == 0:
+            mask = rng.random((E, P)) < 0.8
+        if i == 50:  # a drone on top of its human and one on a pedestrian: coincident bodies
+            drone[0, :2] = human[0, :2]
+            drone[1] = people[1, 0]
+        heading = heading + rng.normal(0, 0.1, E)
+        acc.update(0.05 * (i + 1), 0.05, drone, human, heading, people, mask)
+    return acc.results()
+
+
+@pytest.mark.skipif(not __import__("asfm.sim.crowd_kernels", fromlist=["ENABLED"]).ENABLED,
+                    reason="numba off (ASFM_NO_JIT or not installed)")
+@pytest.mark.parametrize("seed", [1, 7, 13])
+def test_compiled_metric_matches_the_numpy_path(seed):
+    ref = _random_walk_run(False, seed)
+    got = _random_walk_run(True, seed)
+    assert ref["floor_breaches"].sum() > 0 and ref["contacts"].sum() > 0  # the scene does exercise them
+    assert ref["overflights"].sum() > 0 and ref["geofence_exits"].sum() > 0
+    assert ref["breaches_drone_closed"].sum() > 0
+    for key, want in ref.items():
+        if want.dtype.kind == "f":
+            np.testing.assert_allclose(got[key], want, rtol=0, atol=1e-12, err_msg=key)
+        else:
+            np.testing.assert_array_equal(got[key], want, err_msg=key)
