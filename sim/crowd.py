@@ -305,8 +305,9 @@ def _scatter_add(acc: np.ndarray, flat: np.ndarray, f: np.ndarray) -> np.ndarray
 
 
 def _social_accel_numpy(pos, vel, goal, v0, mask, nb_idx, nb_valid, params: CrowdParams,
-                        person_scale, drone_pos, drone_mask) -> np.ndarray:
-    """Goal, person–person and drone accelerations of :func:`crowd_accel`, numpy: (E, A, 3)."""
+                        person_scale, drone_pos, drone_live, drone_owner) -> np.ndarray:
+    """Goal, person–person and drone accelerations of :func:`crowd_accel`, numpy: (E, A, 3);
+    the drones as :func:`_drones` gives them."""
     E, A = mask.shape
     h = params.person_height_m
     acc = fm.goal_force(pos, vel, goal, params.person.k, v0[..., None], params.r_slow_m)
@@ -336,14 +337,15 @@ def _social_accel_numpy(pos, vel, goal, v0, mask, nb_idx, nb_valid, params: Crow
             if person_scale is not None:
                 f = f * np.take(person_scale.reshape(E * A), agent)[:, None]
             acc = _scatter_add(acc, agent, f)
-    if drone_pos is not None:
-        dxy = pos[..., :2] - drone_pos[:, None, :2]
+    agents = np.arange(A)
+    for k in range(drone_pos.shape[1]):
+        dk = drone_pos[:, k]
+        dxy = pos[..., :2] - dk[:, None, :2]
         d2 = dxy[..., 0] ** 2 + dxy[..., 1] ** 2
-        live = mask if drone_mask is None else mask & drone_mask[:, None]
-        human = np.zeros((E, A), dtype=bool)
-        human[:, 0] = True
-        # The pedestrians react as their reaction says, the accompanied human (agent 0) with its
-        # own set; each agent gets one drone term, so the two passes commute.
+        live = mask & drone_live[:, k, None]
+        human = np.broadcast_to(agents == drone_owner[k], (E, A))
+        # The pedestrians react as their reaction says, the drone's own human with its own set;
+        # each agent gets one term of each drone, so the two passes commute.
         for sp, rc, who in ((params.drone, params.drone_cutoff_m, ~human),
                             (params.human_drone, params.human_drone_cutoff_m, human)):
             if sp is None:
@@ -353,7 +355,7 @@ def _social_accel_numpy(pos, vel, goal, v0, mask, nb_idx, nb_valid, params: Crow
                 f = fm.interaction_forces(
                     np.take(P, nz, axis=0)[:, None, :],
                     np.take(V, nz, axis=0)[:, None, :],
-                    np.take(drone_pos, nz // A, axis=0)[:, None, :],
+                    np.take(dk, nz // A, axis=0)[:, None, :],
                     sp,
                     agent_height=h,
                     other_height=0.0,
@@ -390,13 +392,33 @@ def _kernel_params(params: CrowdParams, dt: float) -> np.ndarray:
     return prm
 
 
-def _kernel_env(E: int, drone_pos, drone_mask, cylinders, cylinders_mask, boxes, boxes_mask):
-    """The kernels' drone and obstacle arrays, filled in where the caller gave none."""
+def _drones(E: int, drone_pos, drone_mask, drone_owner):
+    """The drones as (E, D, 3) positions, (E, D) liveness and (D,) owners: ``drone_pos`` (E, 3) is
+    one drone, (E, D, 3) several; ``drone_mask`` (E,) or (E, D), default all live; ``drone_owner``
+    (D,) the agent each drone accompanies (its human, who reacts with ``CrowdParams.human_drone``),
+    default drone k → agent k (one drone: agent 0); −1: no one's."""
     if drone_pos is None:
-        dpos, live = np.zeros((E, 3)), np.zeros(E, dtype=bool)
+        return np.zeros((E, 0, 3)), np.zeros((E, 0), dtype=bool), np.zeros(0, dtype=np.int64)
+    dpos = np.asarray(drone_pos, dtype=float)
+    one = dpos.ndim == 2
+    if one:
+        dpos = dpos[:, None, :]
+    D = dpos.shape[1]
+    if drone_mask is None:
+        live = np.ones((E, D), dtype=bool)
     else:
-        dpos = np.ascontiguousarray(drone_pos, dtype=float)
-        live = np.ones(E, dtype=bool) if drone_mask is None else np.ascontiguousarray(drone_mask, dtype=bool)
+        live = np.asarray(drone_mask, dtype=bool)
+        live = live[:, None] if live.ndim == 1 else live
+        live = np.broadcast_to(live, (E, D))
+    owner = np.arange(D, dtype=np.int64) if drone_owner is None else np.asarray(drone_owner, dtype=np.int64)
+    if owner.shape != (D,):
+        raise ValueError(f"drone_owner must have shape ({D},), got {owner.shape}")
+    return dpos, live, owner
+
+
+def _kernel_env(E: int, drone_pos, drone_mask, drone_owner, cylinders, cylinders_mask, boxes, boxes_mask):
+    """The kernels' drone and obstacle arrays, filled in where the caller gave none."""
+    dpos, live, owner = _drones(E, drone_pos, drone_mask, drone_owner)
     if cylinders is None:
         cylinders = np.zeros((E, 0, 4))
     if boxes is None:
@@ -404,7 +426,7 @@ def _kernel_env(E: int, drone_pos, drone_mask, cylinders, cylinders_mask, boxes,
     cm = np.ones(cylinders.shape[:2], dtype=bool) if cylinders_mask is None else cylinders_mask
     bm = np.ones(boxes.shape[:2], dtype=bool) if boxes_mask is None else boxes_mask
     c = np.ascontiguousarray
-    return (dpos, live, c(cylinders, dtype=float), c(cm, dtype=bool), c(boxes, dtype=float),
+    return (c(dpos), c(live), c(owner), c(cylinders, dtype=float), c(cm, dtype=bool), c(boxes, dtype=float),
             c(bm, dtype=bool))
 
 
@@ -421,6 +443,7 @@ def crowd_accel(
     person_scale: np.ndarray | None = None,
     drone_pos: np.ndarray | None = None,
     drone_mask: np.ndarray | None = None,
+    drone_owner: np.ndarray | None = None,
     cylinders: np.ndarray | None = None,
     cylinders_mask: np.ndarray | None = None,
     boxes: np.ndarray | None = None,
@@ -431,12 +454,13 @@ def crowd_accel(
 
     pos, vel, goal (E, A, 3); v0 (E, A) the desired speeds in force [m/s] (:class:`Crowd` passes
     v0,i · g(ρ̄_i), the speed–density relation); mask (E, A); nb_idx, nb_valid
-    (E, A, K) from :func:`find_neighbours`; drone_pos (E, 3) with drone_mask (E,); obstacles in
+    (E, A, K) from :func:`find_neighbours`; drone_pos (E, 3) with drone_mask (E,) one drone, or
+    (E, D, 3) with (E, D) several, ``drone_owner`` (D,) their humans (:func:`_drones`); obstacles in
     the controller's Scene layout (E, C, 4) / (E, K, 6) with masks. → (E, A, 3) m/s².
     person_scale (E, A) [-], default 1: a factor on the person–person forces agent i feels
     (:class:`Crowd` passes g(ρ̄_i)^p, ``CrowdParams.repulsion_speed_exponent``). The drone acts
-    on agents 1… with ``params.drone`` and on agent 0 (the accompanied human) with
-    ``params.human_drone``, each within its own cutoff.
+    on every agent with ``params.drone`` but on its own human (agent 0 for one drone) with
+    ``params.human_drone``, each within its own cutoff; several drones' terms add in drone order.
 
     Only pairs closer (horizontally, which bounds the body distance from below) than the
     cutoff of their force law are evaluated, gathered into one flat batch: the cost is the
@@ -452,10 +476,10 @@ def crowd_accel(
             c(pos, dtype=float), c(vel, dtype=float), c(goal, dtype=float),
             c(np.broadcast_to(v0, (E, A)), dtype=float), c(scale, dtype=float), c(mask, dtype=bool),
             c(nb_idx, dtype=np.int64), c(nb_valid, dtype=bool), _kernel_params(params, 0.0),
-            *_kernel_env(E, drone_pos, drone_mask, cylinders, cylinders_mask, boxes, boxes_mask))
+            *_kernel_env(E, drone_pos, drone_mask, drone_owner, cylinders, cylinders_mask, boxes, boxes_mask))
     P = pos.reshape(E * A, 3)
     acc = _social_accel_numpy(pos, vel, goal, v0, mask, nb_idx, nb_valid, params, person_scale,
-                              drone_pos, drone_mask)
+                              *_drones(E, drone_pos, drone_mask, drone_owner))
     near = np.zeros((E, A), dtype=bool)
     rc = params.obstacle_cutoff_m
     if cylinders is not None and cylinders.shape[-2]:
@@ -592,7 +616,8 @@ class Crowd:
         if _kern.ENABLED if jit is None else jit:
             first = bool(np.isnan(self.density).all())
             E = self.mask.shape[0]
-            names = ("drone_pos", "drone_mask", "cylinders", "cylinders_mask", "boxes", "boxes_mask")
+            names = ("drone_pos", "drone_mask", "drone_owner", "cylinders", "cylinders_mask", "boxes",
+                     "boxes_mask")
             if set(env) - set(names):  # as crowd_accel would refuse it on the numpy path
                 raise TypeError(f"Crowd.step() got unexpected keyword(s) {sorted(set(env) - set(names))}")
             ks = (env.get(n) for n in names)

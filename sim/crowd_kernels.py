@@ -3,15 +3,16 @@ numpy path, one loop over agents instead of a dozen array passes over the flat p
 
 Per agent i (of E·A, masked agents skipped), in this order (the numpy path's summation order):
 
-    a_i = f_goal,i + Σ_{j ∈ nb(i), r_ij < r_c} s_i · f_ij + f_drone,i              [m/s²]
+    a_i = f_goal,i + Σ_{j ∈ nb(i), r_ij < r_c} s_i · f_ij + Σ_k f_drone,ik         [m/s²]
 
 - f_goal = k (v0_i · min(1, |g − r|/r_slow) · ê(g − r) − v)   (:func:`~asfm.daemon.model.forces.goal_force`);
 - f_ij = A · exp(min((d − r_ij)/B, 50)) · w(φ) · n̂_ij, r_ij the body distance of two upright
   segments of one height (their horizontal distance), n̂ from j to i, w = λ + (1 − λ)(1 + cos φ)/2,
   cos φ = −n̂ · ê_i (1 below ``still_speed``) (:func:`~asfm.daemon.model.forces.interaction_forces`);
   coincident bodies back off along −ê_i, or +x when still;
-- f_drone: the same law from the drone, a point at its height (segment gap in z), the
-  pedestrians' set on agents 1…, the human's own set on agent 0, each inside its cutoff;
+- f_drone: the same law from each drone k, a point at its height (segment gap in z), summed in
+  drone order: the pedestrians' set on every agent but drone k's own human (agent ``owner[k]``),
+  who reacts with the human's set, each inside its cutoff;
 - s_i the person-force scale g(ρ̄_i)^p.
 
 :func:`crowd_step_core` is the whole step after the neighbour search (which stays in numpy: it
@@ -173,7 +174,7 @@ def _obstacles(px, py, pz, e, cyl, cyl_mask, box, box_mask, oA, oB, od, ocut):
 
 @_jit(inline="always")
 def _agent_accel(e, i, pos, vel, goal, v0i, sc, nb_idx, nb_valid, q,
-                 drone_pos, drone_live, cyl, cyl_mask, box, box_mask):
+                 drone_pos, drone_live, owner, cyl, cyl_mask, box, box_mask):
     """(a_x, a_y) of agent i of experiment e (module docstring) with desired speed v0i [m/s] and
     person-force scale sc; the walkers' obstacle forces included."""
     K = nb_idx.shape[2]
@@ -203,13 +204,16 @@ def _agent_accel(e, i, pos, vel, goal, v0i, sc, nb_idx, nb_valid, q,
         sy += fy * sc
     ax += sx
     ay += sy
-    # the drone, a point at its height, on the segment z ∈ [0, h]
-    if drone_live[e]:
-        ddx = px - drone_pos[e, 0]
-        ddy = py - drone_pos[e, 1]
-        o = H_A if i == 0 else D_A
+    # the drones, points at their heights, on the segment z ∈ [0, h], in drone order; drone k's
+    # own human (agent owner[k]) with the human's set
+    for k in range(drone_pos.shape[1]):
+        if not drone_live[e, k]:
+            continue
+        ddx = px - drone_pos[e, k, 0]
+        ddy = py - drone_pos[e, k, 1]
+        o = H_A if i == owner[k] else D_A
         if ddx * ddx + ddy * ddy < q[o + 4]:
-            dz = drone_pos[e, 2]
+            dz = drone_pos[e, k, 2]
             oz = max(0.0 - dz, 0.0) - max(dz - q[HEIGHT], 0.0)
             fx, fy, _ = _pair(ddx, ddy, oz, ex, ey, ez, speed,
                               q[o], q[o + 1], q[o + 2], q[o + 3], q[STILL])
@@ -222,7 +226,7 @@ def _agent_accel(e, i, pos, vel, goal, v0i, sc, nb_idx, nb_valid, q,
 
 @_jit
 def crowd_accel_core(pos, vel, goal, v0, scale, mask, nb_idx, nb_valid, prm,
-                     drone_pos, drone_live, cyl, cyl_mask, box, box_mask):
+                     drone_pos, drone_live, owner, cyl, cyl_mask, box, box_mask):
     """(E, A, 3) the accelerations of :func:`asfm.sim.crowd.crowd_accel` (desired speeds v0 and
     person-force scales ``scale`` (E, A) given), 0 for masked agents."""
     q = _unpack(prm)
@@ -232,7 +236,7 @@ def crowd_accel_core(pos, vel, goal, v0, scale, mask, nb_idx, nb_valid, prm,
         for i in range(NA):
             if mask[e, i]:
                 ax, ay = _agent_accel(e, i, pos, vel, goal, v0[e, i], scale[e, i], nb_idx, nb_valid,
-                                      q, drone_pos, drone_live, cyl, cyl_mask, box, box_mask)
+                                      q, drone_pos, drone_live, owner, cyl, cyl_mask, box, box_mask)
                 acc[e, i, 0] = ax
                 acc[e, i, 1] = ay
     return acc
@@ -240,7 +244,7 @@ def crowd_accel_core(pos, vel, goal, v0, scale, mask, nb_idx, nb_valid, prm,
 
 @_jit
 def crowd_step_core(pos, vel, goal, v0, mask, nb_idx, nb_valid, density, first, prm,
-                    drone_pos, drone_live, cyl, cyl_mask, box, box_mask):
+                    drone_pos, drone_live, owner, cyl, cyl_mask, box, box_mask):
     """One :meth:`asfm.sim.crowd.Crowd.step` after the neighbour search, in place on pos, vel
     (E, A, 3) and density (E, A); returns the accelerations (E, A, 3). ``first``: the density
     starts at the instantaneous one. ``prm``: the packed parameters (the slot constants)."""
@@ -281,7 +285,7 @@ def crowd_step_core(pos, vel, goal, v0, mask, nb_idx, nb_valid, density, first, 
                 elif q[P_EXP] != 0.0:
                     sc = g ** q[P_EXP]
             ax, ay = _agent_accel(e, i, pos, vel, goal, v0i, sc, nb_idx, nb_valid, q,
-                                  drone_pos, drone_live, cyl, cyl_mask, box, box_mask)
+                                  drone_pos, drone_live, owner, cyl, cyl_mask, box, box_mask)
             acc[e, i, 0] = ax
             acc[e, i, 1] = ay
     # semi-implicit Euler (forces.integrate), horizontal speed ≤ MAX_SPEED, people stay on the floor

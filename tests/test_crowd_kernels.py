@@ -141,3 +141,48 @@ def test_a_step_refuses_an_unknown_keyword_on_either_path(jit):
     pos, vel, goal, v0, mask, *_ = _scene(6, E=2, A=20)
     with pytest.raises(TypeError, match="drone_posx"):
         Crowd(pos, vel, goal, v0, mask).step(0.05, jit=jit, drone_posx=np.zeros((2, 3)))
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_several_drones_each_with_its_own_human_on_both_paths(seed):
+    pos, vel, goal, v0, mask, drone, drone_mask, scale = _scene(seed)
+    E = pos.shape[0]
+    rng = np.random.default_rng(seed + 100)
+    drones = np.stack([drone, drone + [0.4, -0.3, 0.0], np.zeros((E, 3))], axis=1)
+    drones[:, 1, :2] = pos[:, 1, :2] + rng.normal(0, 0.5, (E, 2))  # drone 1 beside agent 1, its human
+    drones[:, 2, :2] = pos[:, 2, :2] + 0.3
+    drones[:, 2, 2] = 1.5
+    live = np.ones((E, 3), dtype=bool)
+    live[0, 1] = live[2, 2] = False
+    owner = np.array([0, 1, -1])  # drone 2 accompanies no one in the crowd
+    mask[:, :3] = True
+    p = CrowdParams.for_reaction("attentive")
+    assert p.human_drone is not None and p.human_drone != p.drone  # the owners' set differs
+    idx, valid = find_neighbours(pos[..., :2], mask, p)
+    kw = dict(person_scale=scale, drone_pos=drones, drone_mask=live, drone_owner=owner, **_obstacles(pos))
+    a_np = crowd_accel(pos, vel, goal, v0, mask, idx, valid, p, jit=False, **kw)
+    a_jit = crowd_accel(pos, vel, goal, v0, mask, idx, valid, p, jit=True, **kw)
+    np.testing.assert_allclose(a_jit, a_np, rtol=0, atol=1e-12)
+    # the drones' terms are the sum of each drone alone: drone k's owner reacts with the human's set
+    base = crowd_accel(pos, vel, goal, v0, mask, idx, valid, p, jit=True, person_scale=scale,
+                       **_obstacles(pos))
+    total = base.copy()
+    for k in range(3):
+        one = crowd_accel(pos, vel, goal, v0, mask, idx, valid, p, jit=True, person_scale=scale,
+                          drone_pos=drones[:, k:k + 1], drone_mask=live[:, k:k + 1],
+                          drone_owner=owner[k:k + 1], **_obstacles(pos))
+        total += one - base
+    np.testing.assert_allclose(a_jit, total, rtol=0, atol=1e-9)
+    assert np.abs(a_jit - base).max() > 0.1  # the drones push
+
+
+def test_one_drone_as_e_by_3_or_e_by_1_by_3_is_the_same_step():
+    pos, vel, goal, v0, mask, drone, drone_mask, scale = _scene(4)
+    p = CrowdParams()
+    idx, valid = find_neighbours(pos[..., :2], mask, p)
+    for jit in (True, False):
+        a = crowd_accel(pos, vel, goal, v0, mask, idx, valid, p, jit=jit, drone_pos=drone,
+                        drone_mask=drone_mask)
+        b = crowd_accel(pos, vel, goal, v0, mask, idx, valid, p, jit=jit, drone_pos=drone[:, None],
+                        drone_mask=drone_mask[:, None], drone_owner=[0])
+        np.testing.assert_array_equal(a, b)
