@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from asfm.schemas import defaults
 
-from .common import CliError, add_key_args
+from .common import CliError
 
 # deploy/zenoh/secure/ is exactly `asfm site init deploy/zenoh/secure --template` with these
 # (tests/test_security.py checks it): a ground station on the LAN and a router for other machines.
@@ -28,27 +28,39 @@ def register(sub) -> None:
         "file and every member's Zenoh config (mutual TLS + user/password, access control held by the "
         "daemon). Keys, credentials and configs with a password are created mode 0600, DIR 0700. "
         "DIR must be new, or empty and yours; no folder above it may be writable by others (unless "
-        "sticky, like /tmp) or owned by anyone but you or root; no file is written through a link.",
+        "sticky, like /tmp) or owned by anyone but you or root; no file is written through a link. "
+        "Several --drone: one daemon identity per drone (daemon-NAME), each allowed to publish and "
+        "serve only its own drone's keys; every session, daemons included, connects to the site "
+        "router (router.json5), which holds the access control; no daemon listens.",
         epilog="""examples:
   asfm site init site/                                    # everything on this machine, loopback TLS
   asfm site init /etc/asfm/site --daemon-endpoint tls/gs.local:7450 --daemon-listen tls/0.0.0.0:7450 \\
       --host gs.local --host 192.168.1.10 --operator alice --operator bob --viewer wall --mocap optitrack
   asfm site init site/ --router-endpoint tls/router.local:7451 --router-host router.local
+  asfm site init site/ --drone drone1 --drone drone2 --operator alice   # two drones, the router as hub
 
 then:  asfm run --zenoh-config DIR/daemon.json5
        asfm ctl status --zenoh-config DIR/alice.json5     (operator alice: commands as alice)
        asfm watch --zenoh-config DIR/wall.json5           (viewer)
+several drones:
+       asfm site router --zenoh-config DIR/router.json5   (first: every session connects to it)
+       asfm run --config drone1.toml --zenoh-config DIR/daemon-drone1.json5   (one per drone)
+       asfm ctl status --drone drone2 --zenoh-config DIR/alice.json5
 """)
     i.add_argument("dir", metavar="DIR", help="folder to create the site in (new, or empty and yours)")
-    add_key_args(i)
-    i.add_argument("--daemon-endpoint", default=f"tls/127.0.0.1:{defaults.ZENOH_PORT}", metavar="EP",
-                   help="where sessions reach the daemon")
+    i.add_argument("--site", default=defaults.SITE, help="site key chunk")
+    i.add_argument("--drone", action="append", default=[], metavar="NAME",
+                   help=f"a drone of the site (repeatable, default {defaults.DRONE}); several: a daemon "
+                   "identity per drone, daemon-NAME, and the router as the site's hub")
+    i.add_argument("--daemon-endpoint", default=None, metavar="EP",
+                   help=f"where sessions reach the daemon (default tls/127.0.0.1:{defaults.ZENOH_PORT}; "
+                   "one drone only)")
     i.add_argument("--daemon-listen", default="", metavar="EP",
                    help="what the daemon listens on, if not --daemon-endpoint "
-                   f"(e.g. tls/0.0.0.0:{defaults.ZENOH_PORT})")
+                   f"(e.g. tls/0.0.0.0:{defaults.ZENOH_PORT}; one drone only)")
     i.add_argument("--host", action="append", default=[], metavar="NAME",
-                   help="a name or address the daemon is reached by, for its certificate (repeatable; "
-                   "localhost and 127.0.0.1 are always included)")
+                   help="a name or address the daemon (several drones: the router) is reached by, for its "
+                   "certificate (repeatable; localhost and 127.0.0.1 are always included)")
     i.add_argument("--operator", action="append", default=[], metavar="NAME",
                    help="an operator (repeatable; default one named 'operator')")
     i.add_argument("--viewer", action="append", default=[], metavar="NAME",
@@ -56,7 +68,8 @@ then:  asfm run --zenoh-config DIR/daemon.json5
     i.add_argument("--mocap", action="append", default=[], metavar="NAME",
                    help="a mocap bridge (repeatable; default one named 'mocap')")
     i.add_argument("--router-endpoint", default="", metavar="EP",
-                   help="also a router for members on other machines, reached here (tls/HOST:PORT)")
+                   help="also a router for members on other machines, reached here (tls/HOST:PORT); several "
+                   f"drones: where every session reaches it (default tls/127.0.0.1:{defaults.ZENOH_PORT})")
     i.add_argument("--router-listen", default="", metavar="EP",
                    help="what the router listens on, if not that")
     i.add_argument("--router-host", action="append", default=[], metavar="NAME",
@@ -69,7 +82,9 @@ then:  asfm run --zenoh-config DIR/daemon.json5
 
     r = s.add_parser("router", help="run a Zenoh router with a site's router.json5 (what zenohd -c would do)",
                      description="Open one Zenoh session in router mode with the given config and keep it "
-                     "open until SIGINT/SIGTERM: the hub that members on other machines connect to. "
+                     "open until SIGINT/SIGTERM: the hub that members on other machines connect to (on a "
+                     "site with several drones, every session, the daemons included; start it first). "
+                     "What its access control refuses is logged with the peer's identity. "
                      "zenohd with the same file does the same job (it is not on PyPI).")
     r.epilog = "examples:\n" + "".join(f"  {x}\n" for x in (
         'asfm site router site/router.json5',
@@ -83,10 +98,17 @@ def _init(args) -> int:
     from asfm.drivers.zenoh_site import write_site
     from asfm.schemas import Keys
 
+    drones = args.drone or [defaults.DRONE]
+    twice = next((d for k, d in enumerate(drones) if d in drones[:k]), None)
+    if twice is not None:
+        raise CliError(f"site init: drone {twice!r} is given twice (one daemon per drone)")
+    if len(drones) > 1:
+        return _init_drones(args, drones)
     try:
-        keys = Keys(args.site, args.drone)
+        keys = Keys(args.site, drones[0])
         plan = write_site(
-            args.dir, keys, daemon_endpoint=args.daemon_endpoint, daemon_listen=args.daemon_listen,
+            args.dir, keys, daemon_endpoint=args.daemon_endpoint or f"tls/127.0.0.1:{defaults.ZENOH_PORT}",
+            daemon_listen=args.daemon_listen,
             operators=tuple(args.operator or ["operator"]), viewers=tuple(args.viewer or ["viewer"]),
             mocaps=tuple(args.mocap or ["mocap"]), daemon_hosts=("localhost", "127.0.0.1", *args.host),
             router_endpoint=args.router_endpoint, router_listen=args.router_listen,
@@ -115,6 +137,42 @@ def _init(args) -> int:
     return 0
 
 
+def _init_drones(args, drones: list[str]) -> int:
+    """``asfm site init`` with several drones: a daemon identity each, the router as the hub."""
+    from asfm.drivers.zenoh_site_drones import write_drone_site
+
+    if args.daemon_endpoint or args.daemon_listen:
+        raise CliError("site init: with several drones no daemon listens (each connects to the site router): "
+                       "give --router-endpoint/--router-listen, not --daemon-endpoint/--daemon-listen")
+    endpoint = args.router_endpoint or f"tls/127.0.0.1:{defaults.ZENOH_PORT}"
+    try:
+        plan = write_drone_site(
+            args.dir, args.site, tuple(drones), endpoint=endpoint, listen=args.router_listen,
+            operators=tuple(args.operator or ["operator"]), viewers=tuple(args.viewer or ["viewer"]),
+            mocaps=tuple(args.mocap or ["mocap"]),
+            hosts=("localhost", "127.0.0.1", *args.host, *args.router_host),
+            install_dir=args.install_dir, template=args.template,
+        )
+    except (ValueError, FileExistsError, OSError) as exc:
+        raise CliError(f"site init: {exc}") from None
+    d = plan.install_dir
+    if args.template:
+        print(f"site template in {args.dir} (configs refer to {d}; no keys, placeholder passwords)")
+        return 0
+    print(f"site {plan.site} / drones {', '.join(plan.drones)} in {args.dir} (configs refer to {d})")
+    print(f"  CA:          {d}/ca.crt  (ca.key signs new members: keep it offline once the site is set up)")
+    print(f"  router:      asfm site router --zenoh-config {d}/router.json5   (listens on "
+          f"{plan.listen or plan.endpoint}; holds the access control; credentials.txt is its password list)")
+    for m in plan.members:
+        if m.role == "daemon":
+            print(f"  daemon       {plan.drone_of(m)}: asfm run --zenoh-config {d}/{m.name}.json5 "
+                  f"(its config's drone = \"{plan.drone_of(m)}\")")
+        elif m.role != "router":
+            print(f"  {m.role:<11}  {m.name}: {d}/{m.name}.json5")
+    print("  private (0600): *.key, credentials.txt, *.json5; give each machine only its member's files")
+    return 0
+
+
 def _router(args) -> int:
     import os
     import signal
@@ -122,6 +180,7 @@ def _router(args) -> int:
     import threading
 
     from asfm.drivers.zenoh_io import ZenohConfigError, make_config, open_session
+    from asfm.drivers.zenoh_log import start_refusal_log
 
     from .common import setup_logging, wait_until_stopped
 
@@ -134,6 +193,8 @@ def _router(args) -> int:
         mode = conf.get_json("mode").strip('"')
         if mode != "router":
             raise CliError(f"{args.zenoh_config}: mode is {mode!r}; a router config has mode \"router\"")
+        # what its access control and authentication refuse, with the peer's identity (as the daemon's)
+        start_refusal_log(conf)
         session = open_session(conf, what="asfm site router")
     except ZenohConfigError as exc:
         raise CliError(str(exc)) from None

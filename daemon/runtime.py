@@ -640,6 +640,8 @@ class Daemon:
             setpoint_rate_hz=self._rate(self._sent_times, now),
             latency_ms=latency, mocap_age_ms=age, guards=guards, counters=counters,
             nearest_drone_m=tr.nearest_drone_m(), drones=tr.neighbour_report,
+            # who sent it, for the other daemons' check (tracker); alone: the earlier release's bytes
+            source=self.cfg.drone if any(n != self.cfg.drone for n in self.cfg.drones.names) else "",
         )
         self._seq += 1
         self._pub_tel.put(encode(tel))

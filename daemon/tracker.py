@@ -78,7 +78,12 @@ in the sorted site names, the same on every daemon. Each tick, for drone k:
   berth; 0 where k shares or stands on the ground.
 
 A neighbour's telemetry is checked before it is used: a drone not in ``site_drones`` is counted
-(``neighbour_foreign``) and logged, never used; an undecodable message or one with an implausible
+(``neighbour_foreign``) and logged, never used; one whose ``source`` is not the drone its key
+names is counted (``neighbour_impostor``) and logged, never used: another drone's telemetry
+republished on this key (a replay, a relay mapping keys wrongly), or a daemon too old to say. A
+deliberate forger can write any ``source``; on a hardened site the router's access control, which
+lets only that drone's daemon publish on the key (``drivers/zenoh_site_drones.py``), is the
+guarantee. An undecodable message or one with an implausible
 setpoint (non-finite, faster than ``max_speed_mps``) is counted (``neighbour_bad``); a sequence
 not after its drone's last is counted (``neighbour_old``) unless that drone has been silent for
 ``telemetry_timeout_s`` (a restarted daemon counts from 0 again). Its age is measured on this
@@ -151,6 +156,7 @@ class Counters:
     neighbour_bad: int = 0  # … undecodable, or an implausible setpoint
     neighbour_old: int = 0  # … a sequence not after its drone's last (repeat, replay, reordering)
     neighbour_foreign: int = 0  # … of a drone not in site_drones
+    neighbour_impostor: int = 0  # … whose ``source`` is not the drone of its key
     neighbour_vanished: int = 0  # episodes of a neighbour gone from the mocap while flying
 
     def as_dict(self) -> dict[str, int]:
@@ -716,6 +722,12 @@ class Tracker:
             return False
         if tel is None:
             return self._bad_telemetry(drone, error, recv_s)
+        if tel.source != drone:  # says it is another drone's, or nobody's: not this drone's daemon
+            self.counters.neighbour_impostor += 1
+            self._log(f"impostor:{drone}", recv_s,
+                      f"telemetry on the key of drone {drone!r} not used: its source is {tel.source!r}, not "
+                      f"{drone!r} (another drone's telemetry on this key, or a daemon too old to say)")
+            return False
         if tel.seq <= nb.tel_seq and recv_s - nb.tel_recv_s <= self.telemetry_timeout_s:
             self.counters.neighbour_old += 1
             self._log(f"old:{drone}", recv_s,

@@ -79,6 +79,7 @@ COUNTERS: tuple[Counter, ...] = (
     Counter("neighbour_bad", TRACKER, FAULT, "other drones' telemetry undecodable or implausible (setpoint)"),
     Counter("neighbour_old", TRACKER, FAULT, "other drones' telemetry not after its last (repeat, replay)"),
     Counter("neighbour_foreign", TRACKER, FAULT, "telemetry of a drone not in drones.names (ignored)"),
+    Counter("neighbour_impostor", TRACKER, FAULT, "telemetry whose source is not its key's drone (ignored)"),
     Counter("neighbour_vanished", TRACKER, FAULT, "other drones gone from the mocap while flying (held)"),
 )
 

@@ -174,6 +174,9 @@ class Telemetry(_Msg, frozen=True, kw_only=True):
     counters: dict[str, int] = {}
     nearest_drone_m: float | None = None  # centre distance to the nearest present other drone [m]
     drones: list[Neighbour] = []  # the other drones of the site (none: alone)
+    # the drone whose daemon sent this, with other drones on the site ("" alone): a daemon uses a
+    # neighbour's telemetry only when this names the drone of the key it came on (daemon/tracker.py)
+    source: Annotated[str, Meta(max_length=64)] = ""
 
 
 class VehicleState(_Msg, frozen=True, kw_only=True):
@@ -272,7 +275,7 @@ class ControlReply(_Msg, frozen=True, kw_only=True):
 # forbids unknown fields, still decodes every message that does not use them (a daemon without
 # other drones sends what it sent before they came).
 ADDED_FIELDS: dict[str, tuple[str, ...]] = {
-    "Telemetry": ("nearest_drone_m", "drones"),
+    "Telemetry": ("nearest_drone_m", "drones", "source"),
     "DaemonStatus": ("nearest_drone_m", "drone_guards", "drones"),
 }
 

@@ -58,8 +58,9 @@ def _frame(seq: int, t: float, others: dict[str, tuple] | None = None, kind: str
     return MocapFrame(seq=seq, stamp_s=t, source="test", bodies=bodies)
 
 
-def _tel(seq: int, state: str = "FOLLOW", velocity=SP) -> Telemetry:
-    return Telemetry(seq=seq, state=state, setpoint=None if velocity is None else Setpoint(velocity=velocity))
+def _tel(seq: int, state: str = "FOLLOW", velocity=SP, source: str = "bravo") -> Telemetry:
+    return Telemetry(seq=seq, state=state, setpoint=None if velocity is None else Setpoint(velocity=velocity),
+                     source=source)
 
 
 def _report(tr: Tracker, name: str):
@@ -213,7 +214,8 @@ def test_a_neighbour_held_by_its_person_floor_does_not_share():
     taking its half of the pair's correction, so this drone takes the whole; the next message
     without it: sharing again."""
     tr = _tracker()
-    held = Telemetry(seq=1, state="FOLLOW", setpoint=Setpoint(velocity=SP), guards=["separation_floor"])
+    held = Telemetry(seq=1, state="FOLLOW", setpoint=Setpoint(velocity=SP), guards=["separation_floor"],
+                     source="bravo")
     assert tr.neighbour_telemetry("bravo", held, 1.0)
     assert tr.ingest(_frame(1, 1.05, {"bravo": (3.0, 0.0, 1.5)}), 1.05)
     s = tr.scene(1.05)

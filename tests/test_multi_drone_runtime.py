@@ -120,8 +120,9 @@ class NeighbourTelemetry(threading.Thread):
         self.pub.undeclare()
 
 
-def _telemetry(seq: int, velocity=SP) -> Telemetry:
-    return Telemetry(seq=seq, stamp_s=time.monotonic(), state="FOLLOW", setpoint=Setpoint(velocity=velocity))
+def _telemetry(seq: int, velocity=SP, source: str = "bravo") -> Telemetry:
+    return Telemetry(seq=seq, stamp_s=time.monotonic(), state="FOLLOW", setpoint=Setpoint(velocity=velocity),
+                     source=source)
 
 
 class Rig(DaemonRig):
