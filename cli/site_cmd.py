@@ -85,7 +85,8 @@ several drones:
                      "open until SIGINT/SIGTERM: the hub that members on other machines connect to (on a "
                      "site with several drones, every session, the daemons included; start it first). "
                      "What its access control refuses is logged with the peer's identity. "
-                     "zenohd with the same file does the same job (it is not on PyPI).")
+                     "zenohd with the same file does the same job (it is not on PyPI). Under systemd: "
+                     "deploy/asfm-router.service (it reports ready once it listens).")
     r.epilog = "examples:\n" + "".join(f"  {x}\n" for x in (
         'asfm site router site/router.json5',
     ))
@@ -179,6 +180,7 @@ def _router(args) -> int:
     import sys
     import threading
 
+    from asfm.daemon.notify import Notifier
     from asfm.drivers.zenoh_io import ZenohConfigError, make_config, open_session
     from asfm.drivers.zenoh_log import start_refusal_log
 
@@ -199,9 +201,14 @@ def _router(args) -> int:
     except ZenohConfigError as exc:
         raise CliError(str(exc)) from None
     print(f"asfm site router: up ({session.zid()})", flush=True)
+    # Under systemd (deploy/asfm-router.service, Type=notify): ready once listening, so the drone
+    # daemons ordered after it start only then (their configs fail fast when no router answers).
+    notifier = Notifier()
+    notifier.ready(f"routing for site members ({session.zid()})")
     try:
         wait_until_stopped(stop, args.duration)
     finally:
+        notifier.stopping()
         # A router's close waits on its links; seen once here to hang past 10 s with the daemon
         # still connected. Bound it: a router holds no state worth a hung shutdown.
         closer = threading.Thread(target=session.close, daemon=True)

@@ -7,7 +7,8 @@ Channels (``<drone>`` is the telemetry key's drone chunk):
 
 =============================  =============================================================
 ``/asfm/scene``                ``foxglove.SceneUpdate`` (protobuf): entities below
-``/asfm/<drone>/distances``    companion error, distance to the human, nearest person, floor [m]
+``/asfm/<drone>/distances``    companion error, distance to the human, nearest person, floor,
+                               nearest other drone (centres; none alone) [m]
 ``/asfm/<drone>/forces``       each force component {x, y, z, norm} [m/s²]
 ``/asfm/<drone>/setpoint``     velocity before (``raw``) and after (``shaped``) shaping, and
                                the shaping limits [m/s]
@@ -41,6 +42,7 @@ import math
 import socket
 import threading
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import foxglove
@@ -67,8 +69,8 @@ def _obj(props: dict[str, Any], title: str) -> dict[str, Any]:
 
 
 PLOT_SCHEMAS: dict[str, dict[str, Any]] = {
-    "distances": _obj({"companion_m": _NUM, "human_m": _NUM, "nearest_person_m": _NUM, "floor_m": _NUM},
-                      "asfm.Distances"),
+    "distances": _obj({"companion_m": _NUM, "human_m": _NUM, "nearest_person_m": _NUM, "floor_m": _NUM,
+                       "nearest_drone_m": _NUM}, "asfm.Distances"),
     "forces": _obj({c: _VEC for c in vs.FORCE_COMPONENTS}, "asfm.ForceComponents"),
     "setpoint": _obj({"raw": _VEC, "shaped": _VEC, "raw_h_mps": _NUM, "shaped_h_mps": _NUM,
                       "max_speed_h_mps": _NUM, "max_speed_v_mps": _NUM}, "asfm.SetpointShaping"),
@@ -126,7 +128,8 @@ def plot_messages(tel: Telemetry, *, floor_m: float, max_speed_h_mps: float,
 
     return {
         "distances": {"companion_m": tel.distance_companion_m, "human_m": tel.distance_human_m,
-                      "nearest_person_m": tel.nearest_person_m, "floor_m": floor_m},
+                      "nearest_person_m": tel.nearest_person_m, "floor_m": floor_m,
+                      "nearest_drone_m": tel.nearest_drone_m},
         "forces": {c: _vec_json(getattr(f, c) if f else None) for c in vs.FORCE_COMPONENTS},
         "setpoint": {"raw": _vec_json(raw), "shaped": _vec_json(sp), "raw_h_mps": h(raw),
                      "shaped_h_mps": h(sp), "max_speed_h_mps": _finite(max_speed_h_mps),
@@ -467,11 +470,11 @@ class FoxgloveView:
     a 20 Hz scene runs at 20 Hz (spacings of 40 and 60 ms), not at 16.7 Hz (every third
     message) as it did when each update restarted the period at its own arrival.
 
-    Create the view with the ``drones`` you expect and before ``serve``:
-    foxglove-sdk 0.30 advertises a channel created while a client is connected before it can
-    take subscriptions to it (the client's immediate subscribe is refused, "Unknown channel
-    ID", seen here about one time in six), so channels of a drone first heard later may
-    need the client to reconnect.
+    Create the view with every drone of the site in ``drones`` and before ``serve`` (``asfm
+    foxglove --drones``/``--config``): foxglove-sdk 0.30 advertises a channel created while a
+    client is connected before it can take subscriptions to it (the client's immediate
+    subscribe is refused, "Unknown channel ID", seen here about one time in six), so the
+    channels of a drone first heard later may need the client to reconnect.
     """
 
     def __init__(self, *, scene_rate_hz: float = 20.0, personal_space_m: float = 0.5,
@@ -565,21 +568,60 @@ class FoxgloveView:
             self.server = None
 
 
-def build_layout(drone: str = defaults.DRONE):
+def _drone_list(drones) -> list[str]:
+    names = [drones] if isinstance(drones, str) else list(drones)
+    if not names:
+        raise ValueError("a layout needs at least one drone")
+    return names
+
+
+def build_layout(drones: str | Sequence[str] = defaults.DRONE):
     """The Foxglove layout of ``deploy/foxglove-layout.json`` (``foxglove.layouts``): the 3D
-    scene on the left; on the right the distance, force, setpoint and latency/rate plots and
-    the state timeline of ``drone``'s plain channels."""
+    scene on the left (every drone is in it); on the right the distance, force, setpoint and
+    latency/rate plots and the state timeline of a drone's plain channels. One drone (a name):
+    that column. Several: one tab per drone, each that column for its drone (one plot per
+    quantity and drone keeps each legend readable and the tabs cost nothing while hidden),
+    with the distance to the nearest other drone in its distances plot."""
     import foxglove.layouts as fl
 
-    def series(path: str, label: str, rgba=None, style=None) -> fl.PlotSeries:
-        return fl.PlotSeries(value=f"/asfm/{drone}/{path}", label=label, enabled=True,
-                             timestamp_method="receiveTime", color=vs.hex_colour(rgba) if rgba else None,
-                             line_style=style)
+    names = _drone_list(drones)
+    several = len(names) > 1
+    red, grey, people = (1.0, 0.0, 0.0, 1.0), (0.6, 0.6, 0.6, 1.0), vs.FORCE_STYLE["people"][1]
 
-    def plot(title: str, paths: list[fl.PlotSeries], y_label: str) -> fl.SplitItem:
-        return fl.SplitItem(content=fl.PlotPanel(title=title, config=fl.PlotConfig(
-            paths=paths, show_legend=True, legend_display="floating", is_synced=True, x_axis_val="timestamp",
-            time_window_mode="sliding", following_view_width=30.0, y_axis_label=y_label)))
+    def column(drone: str) -> fl.SplitContainer:
+        def series(path: str, label: str, rgba=None, style=None) -> fl.PlotSeries:
+            return fl.PlotSeries(value=f"/asfm/{drone}/{path}", label=label, enabled=True,
+                                 timestamp_method="receiveTime", color=vs.hex_colour(rgba) if rgba else None,
+                                 line_style=style)
+
+        def plot(title: str, paths: list[fl.PlotSeries], y_label: str) -> fl.SplitItem:
+            return fl.SplitItem(content=fl.PlotPanel(title=f"{drone}: {title}" if several else title,
+                                                     config=fl.PlotConfig(
+                paths=paths, show_legend=True, legend_display="floating", is_synced=True,
+                x_axis_val="timestamp", time_window_mode="sliding", following_view_width=30.0,
+                y_axis_label=y_label)))
+
+        distances = [series("distances.companion_m", "companion error", vs.COMPANION_RGBA),
+                     series("distances.nearest_person_m", "nearest person", people),
+                     series("distances.floor_m", "separation floor", red, "dashed")]
+        if several:
+            distances.append(series("distances.nearest_drone_m", "nearest drone", vs.DRONE_RGBA))
+        return fl.SplitContainer(direction="column", items=[
+            plot("distances", distances, "m"),
+            plot("forces |f|", [series(f"forces.{c}.norm", label, rgba)
+                                for c, (label, rgba) in vs.FORCE_STYLE.items()], "m/s²"),
+            plot("setpoint, horizontal", [series("setpoint.raw_h_mps", "before shaping", grey),
+                                          series("setpoint.shaped_h_mps", "sent", vs.DRONE_RGBA),
+                                          series("setpoint.max_speed_h_mps", "limit", red, "dashed")], "m/s"),
+            plot("latency and rates", [series("latency.latency_ms", "frame → setpoint [ms]"),
+                                       series("latency.mocap_age_ms", "mocap age [ms]"),
+                                       series("rates.setpoint_hz", "setpoints [Hz]")], ""),
+            fl.SplitItem(proportion=0.6, content=fl.StateTransitionsPanel(
+                title=f"{drone}: state" if several else "state", config=fl.StateTransitionsConfig(
+                    paths=[fl.StateTransitionsSeries(value=f"/asfm/{drone}/state.state", label="supervisor",
+                                                     timestamp_method="receiveTime")],
+                    is_synced=True, time_window_mode="sliding"))),
+        ])
 
     scene = fl.ThreeDeePanel(title="asfm scene", config=fl.ThreeDeeConfig(
         follow_tf=FRAME_ID, follow_mode="follow-none",
@@ -588,31 +630,14 @@ def build_layout(drone: str = defaults.DRONE):
                                             target=(0.0, 0.0, 0.0), target_offset=(0.0, 0.0, 0.0),
                                             target_orientation=(0.0, 0.0, 0.0, 1.0), fovy=45.0, near=0.05,
                                             far=500.0)))
-    red, grey, people = (1.0, 0.0, 0.0, 1.0), (0.6, 0.6, 0.6, 1.0), vs.FORCE_STYLE["people"][1]
-    plots = fl.SplitContainer(direction="column", items=[
-        plot("distances", [series("distances.companion_m", "companion error", vs.COMPANION_RGBA),
-                           series("distances.nearest_person_m", "nearest person", people),
-                           series("distances.floor_m", "separation floor", red, "dashed")], "m"),
-        plot("forces |f|", [series(f"forces.{c}.norm", label, rgba)
-                            for c, (label, rgba) in vs.FORCE_STYLE.items()], "m/s²"),
-        plot("setpoint, horizontal", [series("setpoint.raw_h_mps", "before shaping", grey),
-                                      series("setpoint.shaped_h_mps", "sent", vs.DRONE_RGBA),
-                                      series("setpoint.max_speed_h_mps", "limit", red, "dashed")], "m/s"),
-        plot("latency and rates", [series("latency.latency_ms", "frame → setpoint [ms]"),
-                                   series("latency.mocap_age_ms", "mocap age [ms]"),
-                                   series("rates.setpoint_hz", "setpoints [Hz]")], ""),
-        fl.SplitItem(proportion=0.6, content=fl.StateTransitionsPanel(
-            title="state", config=fl.StateTransitionsConfig(
-                paths=[fl.StateTransitionsSeries(value=f"/asfm/{drone}/state.state", label="supervisor",
-                                                 timestamp_method="receiveTime")],
-                is_synced=True, time_window_mode="sliding"))),
-    ])
+    right = (fl.TabContainer(tabs=[fl.TabItem(title=d, content=column(d)) for d in names]) if several
+             else column(names[0]))
     return fl.Layout(content=fl.SplitContainer(direction="row", items=[
-        fl.SplitItem(proportion=3, content=scene), fl.SplitItem(proportion=2, content=plots)]))
+        fl.SplitItem(proportion=3, content=scene), fl.SplitItem(proportion=2, content=right)]))
 
 
-def layout_json(drone: str = defaults.DRONE) -> str:
-    """:func:`build_layout` as the indented JSON that ships in ``deploy/``."""
+def layout_json(drones: str | Sequence[str] = defaults.DRONE) -> str:
+    """:func:`build_layout` as the indented JSON that ships in ``deploy/`` (drone1's)."""
     import json as _json
 
-    return _json.dumps(_json.loads(build_layout(drone).to_json()), indent=2) + "\n"
+    return _json.dumps(_json.loads(build_layout(drones).to_json()), indent=2) + "\n"
