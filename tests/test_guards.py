@@ -233,6 +233,24 @@ def test_a_walker_closing_in_makes_the_drone_give_way():
     assert not active and np.allclose(v, [0.0, 0.1, 0.0])
 
 
+def test_a_receding_walkers_speed_counts_as_room_only_by_its_credit():
+    import dataclasses
+
+    # a walker 1.5 m east going away at 1.0 m/s; the drone chases at 2.5 m/s
+    u_max = math.sqrt(2 * 1.5 * (1.5 - 0.5 - 0.2))
+    v, _ = _approach([3.0, 0.0, 0.0], (1.5, 0.0), (1.0, 0.0, 0.0))  # full credit: relative speed
+    np.testing.assert_allclose(v, [u_max + 1.0, 0.0, 0.0])
+    for c in (0.0, 0.5):
+        v, active = _approach([2.5, 0.0, 0.0], (1.5, 0.0), (1.0, 0.0, 0.0),
+                              params=dataclasses.replace(A, approach_receding_credit=c))
+        assert active
+        np.testing.assert_allclose(v, [u_max + c * 1.0, 0.0, 0.0])
+    # a walker coming at the drone counts whole whatever the credit
+    v, _ = _approach([0.0, 0.0, 0.0], (1.2, 0.0), (-1.3, 0.0, 0.0),
+                     params=dataclasses.replace(A, approach_receding_credit=0.0))
+    np.testing.assert_allclose(v[0], -(1.3 - math.sqrt(2 * 1.5 * (1.2 - 0.5 - 0.2))), atol=1e-12)
+
+
 # ----------------------------------------------------------------------------------- give way
 def test_give_way_side_follows_the_drones_motion_round_the_person():
     n = np.array([[0.0, -1.0, 0.0]])  # the person is north of the drone

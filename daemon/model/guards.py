@@ -98,8 +98,10 @@ def approach_limit(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Limit the closing speed towards each person j to the stopping speed
     u_j ≤ −a_b T + √((a_b T)² + 2·a_b·max(0, r_j − r_floor − buffer)) [m/s] (:func:`_stopping_speed`;
-    T = ``approach_reaction_s``, 0: u_j ≤ √(2·a_b·(r_j − r_floor − buffer))), u_j = −(v − v_j)·n̂_j,
-    a_b ``approach_brake_mps2``, v_j the person's velocity (0 when unknown): near someone walking
+    T = ``approach_reaction_s``, 0: u_j ≤ √(2·a_b·(r_j − r_floor − buffer))), u_j = −(v − v_j)·n̂_j
+    − (1 − c)·min(0, v_j·n̂_j), a_b ``approach_brake_mps2``, v_j the person's velocity (0 when
+    unknown), c ``approach_receding_credit`` (the share of a walker's speed away from the drone
+    that counts as room: 1 all, 0 none, a walker who may stop at once): near someone walking
     at the drone, the drone gives way before the hard floor has to act; T is the time a lagging
     vehicle keeps its speed before it brakes: ``approach_reaction_s``, and for the person outside
     ``give_way_mask`` (the accompanied human) the larger of it and ``approach_reaction_human_s``.
@@ -122,6 +124,11 @@ def approach_limit(
     u_max = _stopping_speed(room, params.approach_brake_mps2, reaction)
     rel = vel_cmd[..., None, :] if people_vel is None else vel_cmd[..., None, :] - people_vel
     u = -(n_hat * rel).sum(axis=-1)
+    c = params.approach_receding_credit
+    if people_vel is not None and c < 1.0:
+        # a walker going away (w < 0) may stop at once: only the share c of w counts as room
+        w = (n_hat * people_vel).sum(axis=-1)
+        u = u - (1.0 - c) * np.minimum(w, 0.0)
     excess = np.where(mask, np.maximum(0.0, u - u_max), 0.0)
     hit = excess > 1e-12
     active = hit.any(axis=-1)

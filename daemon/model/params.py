@@ -174,7 +174,10 @@ class GuardParams:
     √(2·approach_brake_mps2·max(0, r − floor − approach_buffer_m)) (with approach_reaction_s, the
     stopping speed after that reaction time; towards the accompanied human after the larger of it
     and approach_reaction_human_s), so the drone can stop (the buffer covers the vehicle's lag)
-    and goes round people instead of through them.
+    and goes round people instead of through them. The closing speed is relative to the person;
+    of a person's speed away from the drone only the share approach_receding_credit counts (1:
+    all, the person keeps walking; 0: none, they may stop at once): safety bought with ρ
+    (bench/RESULTS.md, "The contacts with the drone's own human").
     With escape_from_all the escape leaves everyone inside the floor's reach, each weighted by
     how deep they are in (straight away from the nearest when they are alone there); without it,
     straight away from the nearest whoever else is close.
@@ -226,6 +229,9 @@ class GuardParams:
                                  "before the vehicle brakes (0: none) [s]", ge=0, le=5) = 0.0
     approach_reaction_human_s: tunable(float, "the approach braking towards the accompanied human allows "
                                        "for this long (the larger of the two) [s]", ge=0, le=5) = 0.65
+    approach_receding_credit: tunable(float, "share of a person's speed away from the drone the approach "
+                                      "braking counts as room (1: all; 0: none, a walker may stop at "
+                                      "once) [-]", ge=0, le=1) = 1.0
     escape_from_all: tunable(bool, "the escape leaves everyone inside the floor's reach (false: the "
                              "nearest only)") = True
     give_way_gain: tunable(float, "the cut closing speed, added back sideways (0: brake only)",
