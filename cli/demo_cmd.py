@@ -65,6 +65,7 @@ EXAMPLES = """examples:
   asfm demo                                   60 s on the promenade with a simulated PX4
   asfm demo --scenario plaza --duration 30    shorter, another scene
   asfm demo --autopilot ardupilot --report r.json
+  asfm demo --drones 3 --scenario plaza       three daemons, three drones, three people
   asfm watch --zenoh-endpoint EP              (another terminal) the live telemetry; the demo prints EP
 """
 
@@ -87,6 +88,16 @@ def _port(text: str) -> int:
         raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
     if not 0 <= v <= 65535:
         raise argparse.ArgumentTypeError(f"must be 0 (pick a free one) or 1-65535, got {v}")
+    return v
+
+
+def _drones(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number of drones: {text!r}") from None
+    if not 1 <= v <= 8:
+        raise argparse.ArgumentTypeError(f"must be 1 to 8 drones, got {v}")
     return v
 
 
@@ -128,6 +139,10 @@ def register(sub) -> None:
                    help="record the flight (mocap, telemetry, vehicle, events) into this MCAP file")
     p.add_argument("--log-dir", default=None, metavar="DIR",
                    help="keep the daemon's and the world's logs here (default: a new temporary folder)")
+    p.add_argument("--drones", type=_drones, default=1, metavar="N",
+                   help="fly N drones on one site: N daemons (each its own config, MAVLink port and human), "
+                   "the world with N vehicles; a verdict line per drone and one for the drones together "
+                   "(asfm.cli.demo_drones)")
     p.add_argument("--secure", action="store_true",
                    help="a hardened site: generate one (asfm site init) in the log folder and run every "
                    "process with its role's config (mutual TLS, user/password, access control)")
@@ -186,6 +201,10 @@ class _Recorder:
         self.mocap_frames = 0  # received: without them no breach can be named
         self.bad = 0
 
+    def _view(self, frame: MocapFrame) -> MocapFrame:
+        """The frame as this drone's breaches are named from (one drone: as it is)."""
+        return frame
+
     def on_mocap(self, s) -> None:
         # 120 Hz: keep the bytes, decode only when needed (one tuple assignment: a consistent pair)
         self.prev_frame, self.frame = self.frame, s.payload.to_bytes()
@@ -199,11 +218,11 @@ class _Recorder:
         if data is None:
             return None
         try:
-            frame = decode(MocapFrame, data)
+            frame = self._view(decode(MocapFrame, data))
             near = nearest_in_frame(frame.bodies)
             closer = None
             if first and near is not None and prev is not None:
-                closer = gap_closer(decode(MocapFrame, prev), frame, near[0])
+                closer = gap_closer(self._view(decode(MocapFrame, prev)), frame, near[0])
         except SchemaError:
             return None
         if near is None or abs(near[2] - t.nearest_person_m) > NAME_MATCH_M:
@@ -403,6 +422,10 @@ def _wait(pred, timeout_s: float, kids: _Children, what: str) -> None:
 def _demo(args) -> int:
     import tempfile
 
+    if args.drones > 1:
+        from .demo_drones import demo_drones
+
+        return demo_drones(args)
     t_start = time.monotonic()
     quiet = args.quiet
 

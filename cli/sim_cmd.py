@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import logging
+
 from asfm.schemas import defaults
 
 from .common import CliError, add_key_args, mocap_source_name
+
+log = logging.getLogger("asfm.sim")
 
 
 def register(sub) -> None:
@@ -17,11 +21,21 @@ def register(sub) -> None:
                      epilog="""examples:
   asfm run &  asfm sim world                       the demo's two processes by hand (default ports)
   asfm sim world --scenario crowd --autopilot ardupilot --duration 120
+  asfm sim world --scenario plaza --drones 3       drone1..3 on UDP 14550..14552, humans human1..3
 """)
     w.add_argument("--scenario", default="promenade", metavar="NAME|FILE",
                    help="shipped scenario (promenade, plaza, crowd, empty) or a TOML file")
     w.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4", help="simulated autopilot")
-    w.add_argument("--mavlink-url", default=defaults.SIM_MAVLINK_URL, help="where the daemon listens")
+    w.add_argument("--mavlink-url", action="append", default=None, metavar="URL",
+                   help=f"where the daemon listens (default {defaults.SIM_MAVLINK_URL}); with --drones N: "
+                   "once (drone k, counted from 0, on its port + k) or N times, one per drone in order")
+    w.add_argument("--drones", type=int, default=None, metavar="N",
+                   help="simulated vehicles, each with its accompanied human (default 1, or as many as "
+                   "--drone-names); N > 1 needs a scenario with routes for N (random waypoints, crossing, "
+                   "or one looped route the humans share, spaced evenly along it)")
+    w.add_argument("--drone-names", default=None, metavar="A,B,...",
+                   help="the drones' names (key chunks and mocap bodies) with --drones N > 1 (default "
+                   "drone1..droneN); drone k's human is the body human<k> (human1, human2, ...)")
     w.add_argument("--vehicle", default="sim", metavar="sim|none|URL",
                    help="sim: the simulated vehicle on --mavlink-url; URL: a real vehicle (SITL) whose own "
                         "pose is read over MAVLink (e.g. tcp:127.0.0.1:5762) and published as the drone; "
@@ -34,9 +48,11 @@ def register(sub) -> None:
     w.add_argument("--noise", type=float, default=0.002, help="mocap position noise σ [m]")
     w.add_argument("--duration", type=float, default=0.0, help="seconds to run (0 = until stopped)")
     w.add_argument("--start-height", type=float, default=0.0,
-                   help="people wait until the drone is this high [m] (0 = walk from the start)")
+                   help="people wait until the drone (every drone) is this high [m] (0 = walk from the "
+                   "start)")
     w.add_argument("--wait-for-follow", action="store_true",
-                   help="people wait until the daemon's telemetry reports FOLLOW (what the demo uses)")
+                   help="people wait until the daemon's (every drone's) telemetry reports FOLLOW (what the "
+                   "demo uses)")
     w.add_argument("--zenoh-endpoint", default=None, metavar="EP",
                    help="the daemon's Zenoh endpoint "
                    f"(default: ASFM_ZENOH_ENDPOINT or {defaults.ZENOH_ENDPOINT})")
@@ -99,6 +115,9 @@ def _world(args) -> int:
         faults = [Fault.parse(f) for f in args.fault]
     except FaultError as exc:
         raise CliError(str(exc)) from None
+    drones = drone_plan(args)
+    if drones is not None:
+        return _world_drones(args, scenario, faults, *drones)
     start = scenario.drone_start or (0.0, 0.0, 0.0)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -139,6 +158,109 @@ def _world(args) -> int:
     return 0
 
 
+def drone_names(n: int) -> list[str]:
+    """The default names of ``n`` simulated drones: drone1 … drone<n>."""
+    return [f"drone{k + 1}" for k in range(n)]
+
+
+def human_names(n: int) -> list[str]:
+    """The mocap bodies of the ``n`` drones' accompanied humans, in the drones' order: human1 …"""
+    return [f"human{k + 1}" for k in range(n)]
+
+
+def mavlink_urls(urls: list[str] | None, n: int) -> list[str]:
+    """One MAVLink URL per drone: ``urls`` given n times as they are, or once (default
+    ``defaults.SIM_MAVLINK_URL``) with drone k on its port + k (port 0, a free one, stays 0)."""
+    urls = list(urls or [defaults.SIM_MAVLINK_URL])
+    if len(urls) == n:
+        return urls
+    if len(urls) != 1:
+        raise CliError(f"--mavlink-url: given {len(urls)} times for {n} drone{'s' if n > 1 else ''}: give it "
+                       f"once (drone k on its port + k) or {n} times")
+    head, sep, port = urls[0].rpartition(":")
+    if not sep or not port.isdigit():
+        raise CliError(f"--mavlink-url {urls[0]}: with --drones {n} it needs a port (SCHEME:HOST:PORT) to "
+                       "count from, or give it once per drone")
+    base = int(port)
+    if base and base + n - 1 > 65535:
+        raise CliError(f"--mavlink-url {urls[0]}: ports {base}..{base + n - 1} pass 65535")
+    return [f"{head}:{base + k if base else 0}" for k in range(n)]
+
+
+def drone_plan(args) -> tuple[list[str], list[str], list[str]] | None:
+    """(drone names, human names, MAVLink URLs) of a world of several drones, None for one drone
+    (today's world: ``--drone``, ``human``, one ``--mavlink-url``); CliError on a bad combination."""
+    from asfm.schemas import Keys
+
+    names = None
+    if args.drone_names is not None:
+        names = [n.strip() for n in args.drone_names.split(",")]
+        for n in names:
+            try:
+                Keys(drone=n)
+            except ValueError as exc:
+                raise CliError(f"--drone-names: {n!r}: {exc}") from None
+        if len(set(names)) != len(names):
+            raise CliError(f"--drone-names: a name is given twice ({args.drone_names})")
+    n = args.drones if args.drones is not None else (len(names) if names else 1)
+    if n < 1:
+        raise CliError(f"--drones must be >= 1, got {n}")
+    if names is not None and len(names) != n:
+        raise CliError(f"--drone-names: {len(names)} names for --drones {n}")
+    if n == 1 and names is None:
+        if args.mavlink_url is not None and len(args.mavlink_url) > 1:
+            raise CliError("--mavlink-url: given more than once for one drone")
+        return None
+    if args.drone != defaults.DRONE:
+        raise CliError("--drone names one drone: with several, name them with --drone-names")
+    if args.vehicle != "sim":
+        raise CliError(f"--vehicle {args.vehicle}: several drones are simulated vehicles only "
+                       "(--vehicle sim)")
+    if args.mocap != "zenoh":
+        raise CliError("--mocap natnet: several drones publish over Zenoh only (--mocap zenoh)")
+    names = names or drone_names(n)
+    return names, human_names(n), mavlink_urls(args.mavlink_url, n)
+
+
+def _world_drones(args, scenario, faults, names: list[str], humans: list[str], urls: list[str]) -> int:
+    """``asfm sim world --drones N``: N simulated vehicles on their own MAVLink URLs, each on its
+    human's post (1.2 m beside them, on the floor), one mocap feed publishing all of them."""
+    import contextlib
+    import signal
+    import threading
+
+    from asfm.schemas import Keys
+    from asfm.sim.feed import MocapFeed
+    from asfm.sim.vehicle import SimVehicle
+    from asfm.sim.world import World
+
+    from .common import connect, wait_until_stopped
+
+    try:
+        world = World(scenario, experiments=1, drone="external", dt_s=1.0 / args.rate, drones=len(names),
+                      shared_route=True)
+    except ValueError as exc:
+        raise CliError(f"--drones {len(names)}: {exc}") from None
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    homes = [(float(p[0]), float(p[1]), 0.0) for p in world.drone_pos]  # on the floor under their posts
+    with contextlib.ExitStack() as stack:
+        vehicles = [stack.enter_context(SimVehicle(url, autopilot=args.autopilot, home_enu=home,
+                                                   system_id=k + 1))
+                    for k, (url, home) in enumerate(zip(urls, homes, strict=True))]
+        session = stack.enter_context(connect(args, wait_s=10.0, what="asfm sim world"))
+        feed = MocapFeed(scenario, session, Keys(args.site, names[0]), vehicles, rate_hz=args.rate,
+                         noise_m=args.noise, drone_name=names, human_name=humans,
+                         start_height_m=args.start_height, wait_for_follow=args.wait_for_follow,
+                         faults=faults, source=mocap_source_name(args, "sim"), world=world).start()
+        for d, u, h, (x, y, _) in zip(names, urls, humans, homes, strict=True):
+            log.info("%s: MAVLink %s, accompanies %s, home (%.2f, %.2f)", d, u, h, x, y)
+        wait_until_stopped(stop, args.duration)
+        feed.stop()
+    return 0
+
+
 def _drone_source(args, home):
     """The world's drone: the simulated vehicle, a real one over MAVLink, or none (a null context)."""
     import contextlib
@@ -146,7 +268,8 @@ def _drone_source(args, home):
     if args.vehicle == "sim":
         from asfm.sim.vehicle import SimVehicle
 
-        return SimVehicle(args.mavlink_url, autopilot=args.autopilot, home_enu=home)
+        url = args.mavlink_url[0] if args.mavlink_url else defaults.SIM_MAVLINK_URL
+        return SimVehicle(url, autopilot=args.autopilot, home_enu=home)
     if args.vehicle == "none":
         return contextlib.nullcontext()
     from asfm.drivers.mavlink.vehicle import LocalFrame

@@ -8,6 +8,13 @@ person's marker is at the top of the vertical segment the model sees, z = the wo
 ``person_height_m`` (default ``ControllerParams.person_height_m``). With
 ``start_height_m`` > 0 the people stand still until the drone is that high (the accompanied
 person waits for the drone to take off).
+
+Several drones: ``vehicle`` a sequence of N vehicles, ``drone_name`` and ``human_name`` the N
+drones' and their humans' body names (drone k accompanies human k), the world
+``World(drones=N, drone="external", shared_route=True)``; every frame carries every human, every
+pedestrian, every drone and the obstacles. The world waits until every drone is up (and, with
+``wait_for_follow``, until every drone's telemetry has reported FOLLOW). Injected faults name
+the first drone and its human.
 """
 
 from __future__ import annotations
@@ -16,7 +23,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -60,23 +67,46 @@ def _yaw_quat(yaw: float) -> tuple[float, float, float, float]:
 
 
 class MocapFeed:
-    """Steps the world and publishes frames at ``rate_hz`` until stopped (own thread)."""
+    """Steps the world and publishes frames at ``rate_hz`` until stopped (own thread).
+
+    ``vehicle``: the drone (anything with ``true_state()``), or a sequence of them (several
+    drones; then ``drone_name`` and ``human_name`` are sequences of as many names). ``world``: the
+    world to step instead of a new one (external, one experiment, as many drones, dt 1/``rate_hz``;
+    e.g. built first to place the vehicles on its drones' posts, :attr:`World.drone_pos`)."""
 
     def __init__(self, scenario: Scenario, session, keys: Keys, vehicle, *, rate_hz: float = 120.0,
-                 noise_m: float = 0.002, seed: int | None = None, human_name: str = "human",
-                 drone_name: str = DRONE, start_height_m: float = 0.0,
+                 noise_m: float = 0.002, seed: int | None = None, human_name: str | Sequence[str] = "human",
+                 drone_name: str | Sequence[str] = DRONE, start_height_m: float = 0.0,
                  wait_for_follow: bool = False, faults: list[Fault] | None = None,
-                 sink: Callable[[MocapFrame], None] | None = None, source: str = "sim") -> None:
+                 sink: Callable[[MocapFrame], None] | None = None, source: str = "sim",
+                 world: World | None = None) -> None:
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        several = not hasattr(vehicle, "true_state")
+        self.vehicles = list(vehicle) if several else [vehicle]
+        self.drone_names = list(drone_name) if several else [drone_name]
+        self.human_names = list(human_name) if several else [human_name]
+        n = len(self.vehicles)
+        if several and not (n >= 1 and len(self.drone_names) == n == len(self.human_names)):
+            raise ValueError(f"{n} vehicles need as many drone and human names, got "
+                             f"{len(self.drone_names)} and {len(self.human_names)}")
         self.scenario = scenario
-        self.world = World(scenario, experiments=1, drone="external", dt_s=1.0 / rate_hz)
-        self.vehicle = vehicle
+        if world is not None:
+            if (world.drone_mode, world.E, world.F) != ("external", 1, n):
+                raise ValueError(f"world: expected an external world of 1 experiment and {n} drones, got "
+                                 f"{world.drone_mode}, {world.E}, {world.F}")
+            self.world = world
+        elif several:
+            self.world = World(scenario, experiments=1, drone="external", dt_s=1.0 / rate_hz, drones=n,
+                               shared_route=True)
+        else:
+            self.world = World(scenario, experiments=1, drone="external", dt_s=1.0 / rate_hz)
+        self.vehicle = self.vehicles[0]
         self.rate_hz = rate_hz
         self.noise_m = noise_m
         self.rng = np.random.default_rng(scenario.seed if seed is None else seed)
         self.keys = keys
-        self.human_name, self.drone_name = human_name, drone_name
+        self.human_name, self.drone_name = self.human_names[0], self.drone_names[0]
         # sink: frames go there (e.g. a simulated NatNet server, asfm.sim.natnet_feed) instead of Zenoh
         # (Zenoh: on the source's own key, asfm/<site>/mocap/<source>/frame, with source info)
         self.source = source
@@ -88,58 +118,68 @@ class MocapFeed:
         # daemon reports FOLLOW): the person waits for their drone.
         self.start_height_m = start_height_m
         self.started = start_height_m <= 0 and not wait_for_follow
-        self._follow_seen = threading.Event()
+        self._follow_seen = threading.Event()  # set once every drone has reported FOLLOW
+        self._following: set[str] = set()
         self._wait_for_follow = wait_for_follow
         if wait_for_follow:
-            self._tel_sub = session.declare_subscriber(keys.telemetry, self._on_telemetry)
+            tel = ([Keys(keys.site, d).telemetry for d in self.drone_names] if several else [keys.telemetry])
+            self._tel_keys = dict(zip(tel, self.drone_names, strict=True))
+            self._tel_subs = [session.declare_subscriber(k, self._on_telemetry) for k in tel]
         self.seq = 0
         self.overruns = 0
         # Injected mocap faults (asfm.sim.faults), timed from the moment the world starts walking.
-        self.faults = FaultInjector(list(faults), human_name, drone_name) if faults else None
+        self.faults = FaultInjector(list(faults), self.human_name, self.drone_name) if faults else None
         self._walk_t0: float | None = None
 
     def frame(self, stamp_s: float) -> MocapFrame:
         w = self.world
         n = self.noise_m
-        truth = self.vehicle.true_state()
-        hp = w.human_pos[0] + self.rng.normal(0.0, n, 3)
-        hv = w.human_vel[0]
+        truths = [v.true_state() for v in self.vehicles]
         z = float(w.crowd_params.person_height_m)  # a person's marker: the top of their segment [m]
-        bodies = [Body(name=self.human_name, kind="human", position=(float(hp[0]), float(hp[1]), z),
-                       orientation=_yaw_quat(math.atan2(hv[1], hv[0])))]
+        bodies = []
+        for k, name in enumerate(self.human_names):  # human k: world row k (experiment 0)
+            hp = w.human_pos[k] + self.rng.normal(0.0, n, 3)
+            hv = w.human_vel[k]
+            bodies.append(Body(name=name, kind="human", position=(float(hp[0]), float(hp[1]), z),
+                               orientation=_yaw_quat(math.atan2(hv[1], hv[0]))))
         ped = w.ped_pos[0][w.ped_mask[0]]
         ped = ped + self.rng.normal(0.0, n, ped.shape)
         bodies += [Body(name=f"ped{i}", kind="pedestrian", position=(float(p[0]), float(p[1]), z))
                    for i, p in enumerate(ped)]
-        # A real vehicle's drone (asfm.sim.external_vehicle) may be unseen yet, or not ours to publish.
-        if truth is not None and getattr(self.vehicle, "publish_as_mocap", True):
-            dp = np.asarray(truth.position) + self.rng.normal(0.0, n, 3)
-            bodies.append(Body(name=self.drone_name, kind="drone", position=(float(dp[0]), float(dp[1]),
-                                                                             float(dp[2])),
-                               orientation=tuple(truth.orientation)))
+        for vehicle, truth, name in zip(self.vehicles, truths, self.drone_names, strict=True):
+            # A real vehicle's drone (asfm.sim.external_vehicle) may be unseen yet, or not ours to publish.
+            if truth is not None and getattr(vehicle, "publish_as_mocap", True):
+                dp = np.asarray(truth.position) + self.rng.normal(0.0, n, 3)
+                bodies.append(Body(name=name, kind="drone",
+                                   position=(float(dp[0]), float(dp[1]), float(dp[2])),
+                                   orientation=tuple(truth.orientation)))
         bodies += self._obstacles
         return MocapFrame(seq=self.seq, stamp_s=stamp_s, source=self.source, bodies=bodies)
 
-    def _on_telemetry(self, sample) -> None:  # Zenoh thread: only sets an Event
+    def _on_telemetry(self, sample) -> None:  # Zenoh thread: a set and an Event
         try:
             if decode(Telemetry, sample.payload.to_bytes()).state == "FOLLOW":
-                self._follow_seen.set()
+                self._following.add(self._tel_keys.get(str(sample.key_expr), ""))
+                if self._following >= set(self.drone_names):
+                    self._follow_seen.set()
         except SchemaError:
             pass
 
     def tick(self, dt: float) -> None:
-        truth = self.vehicle.true_state()
+        truths = [v.true_state() for v in self.vehicles]
         ready = self._follow_seen.is_set() if self._wait_for_follow else True
-        if not self.started and ready and truth is not None and truth.position[2] >= self.start_height_m:
+        if (not self.started and ready and all(t is not None for t in truths)
+                and all(t.position[2] >= self.start_height_m for t in truths)):
             self.started = True
-            log.info("drone at %.2f m%s: the world starts walking", truth.position[2],
+            log.info("drone%s at %s m%s: the world starts walking", "s" if len(truths) > 1 else "",
+                     ", ".join(f"{t.position[2]:.2f}" for t in truths),
                      " and following" if self._wait_for_follow else "")
         if self.started:
-            if truth is None:  # the real vehicle's drone lost: nobody reacts to it
-                pos, vel = np.full((1, 3), _FAR_M), np.zeros((1, 3))
-            else:
-                pos = np.asarray(truth.position, dtype=float)[None]
-                vel = np.asarray(truth.velocity, dtype=float)[None]
+            pos, vel = np.full((len(truths), 3), _FAR_M), np.zeros((len(truths), 3))
+            for k, truth in enumerate(truths):
+                if truth is not None:  # else the real vehicle's drone lost: nobody reacts to it
+                    pos[k] = truth.position
+                    vel[k] = truth.velocity
             self.world.step(dt, drone_pos=pos, drone_vel=vel)
         self.seq += 1
         now = time.monotonic()

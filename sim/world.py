@@ -14,11 +14,13 @@ The drone is either
 - ``drone="external"``: the caller (a simulated MAVLink vehicle) passes the drone's true position
   and velocity to every :meth:`World.step`.
 
-Several drones (``drones=H``, internal only): H accompanied humans, crowd agents 0 … H − 1, each
-on its own route (the scenario's ``pairs``; the ``crossing`` layouts of :func:`crossing_routes`
-make the drones meet head-on and at right angles), each with its drone, all flown by the one
-controller step in one batch of R = E·F rows (:class:`World`). One drone (the default) is the
-single-drone world, bit for bit.
+Several drones (``drones=H``): H accompanied humans, crowd agents 0 … H − 1, each on its own
+route (the scenario's ``pairs``; the ``crossing`` layouts of :func:`crossing_routes` make the
+drones meet head-on and at right angles; with ``shared_route`` a scenario's fixed looped route
+is walked by all H, spaced evenly along it: :func:`shared_route_starts`), each with its drone:
+internal, all flown by the one controller step in one batch of R = E·F rows (:class:`World`);
+external, the caller passes the F drones' true states (R rows) to every step. One drone (the
+default) is the single-drone world, bit for bit.
 
 Array layout (ENU m, m/s; people stand on the floor, their arrays have z = 0); R = E with one
 drone, else E·F, row e·F + k the drone ``fly[k]`` of experiment e:
@@ -263,21 +265,49 @@ def crossing_kind(scenario: Scenario, drones: int, seed: int) -> str:
     return kind
 
 
-def check_drones(scenario: Scenario, drones: int) -> None:
-    """ValueError unless the scenario has routes for ``drones`` accompanied humans."""
+def check_drones(scenario: Scenario, drones: int, shared_route: bool = False) -> None:
+    """ValueError unless the scenario has routes for ``drones`` accompanied humans (with
+    ``shared_route``, a fixed looped route does: :func:`shared_route_starts`)."""
     if drones < 1:
         raise ValueError(f"drones must be >= 1, got {drones}")
     if scenario.pairs.layout == "crossing":
         if drones > 4:
             raise ValueError(f"a crossing layout takes 1 to 4 drones, got {drones}")
     elif drones > 1 and scenario.random_waypoints == 0:
+        if shared_route and scenario.loop and len(scenario.waypoints) > 1:
+            return
+        if shared_route:
+            raise ValueError(f"scenario {scenario.name!r} has one fixed route that does not loop "
+                             "(human.loop = false): several drones need a looped route to share, "
+                             "pairs.layout = \"crossing\" or human.random_waypoints > 0")
         raise ValueError(f"scenario {scenario.name!r} has one fixed route (human.waypoints): several drones "
                          "need pairs.layout = \"crossing\" or human.random_waypoints > 0")
 
 
+def shared_route_starts(waypoints: np.ndarray, drones: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where each of ``drones`` humans sharing one closed route starts: human k at arc length
+    k·L/``drones`` along it (L its length, waypoints (W, 2) [m], walked in their order, the last
+    back to the first), so they walk it spaced evenly, in step. Returns the start points
+    (drones, 2) [m] and the index of each one's first goal, the waypoint after its start
+    (drones,); human 0 starts at waypoint 0 with waypoint 1 next, as one human alone does."""
+    w = np.asarray(waypoints, dtype=float)
+    seg = np.roll(w, -1, axis=0) - w
+    length = np.hypot(seg[:, 0], seg[:, 1])
+    ends = np.cumsum(length)
+    starts, first = np.zeros((drones, 2)), np.zeros(drones, dtype=np.intp)
+    for k in range(drones):
+        s = k * ends[-1] / drones
+        j = int(np.searchsorted(ends, s, side="right"))  # the segment s lies on (its end beyond s)
+        u = (s - (ends[j] - length[j])) / length[j] if length[j] > 0 else 0.0
+        starts[k] = w[j] + u * seg[j]
+        first[k] = (j + 1) % len(w)
+    return starts, first
+
+
 def _routes(rng: np.random.Generator, scenario: Scenario, drones: int, seed: int, person_height: float,
-            companion: CompanionParams) -> np.ndarray:
-    """(drones, W, 2) every accompanied human's route (the first draws of the experiment)."""
+            companion: CompanionParams, shared_route: bool = False) -> np.ndarray:
+    """(drones, W, 2) every accompanied human's route (the first draws of the experiment); with
+    ``shared_route`` a fixed looped route is every human's (:func:`shared_route_starts`)."""
     if scenario.pairs.layout == "crossing":
         pr = scenario.pairs
         angle = rng.uniform(0.0, 2.0 * math.pi) if pr.rotate else 0.0
@@ -294,22 +324,28 @@ def _routes(rng: np.random.Generator, scenario: Scenario, drones: int, seed: int
         # Keep the route 1.5 m inside the area so the companion point stays inside the fence.
         return np.stack([_free_points(rng, (scenario.random_waypoints,), scenario, 1.5, 1.0, person_height)
                          for _ in range(drones)])
-    check_drones(scenario, drones)
-    return np.array(scenario.waypoints, dtype=float)[None]
+    check_drones(scenario, drones, shared_route)
+    return np.repeat(np.array(scenario.waypoints, dtype=float)[None], drones, axis=0)
 
 
 def _draw_experiment(
     scenario: Scenario, seed: int, n_dest: int, person_height: float, companion: CompanionParams,
-    drones: int = 1,
+    drones: int = 1, shared_route: bool = False,
 ) -> dict[str, np.ndarray]:
     """Everything random about one experiment, from its own generator (batch-independent).
     ``drones`` accompanied humans (their routes drawn first, human 0's first of all: one drone
-    on a random-waypoint scenario draws exactly as before several existed)."""
+    on a random-waypoint scenario draws exactly as before several existed). Each human starts at
+    its route's first point with the second as its first goal (``first``), or, sharing one fixed
+    route (several drones, ``shared_route``), spaced along it (:func:`shared_route_starts`)."""
     rng = np.random.default_rng(seed)
     N = scenario.pedestrians
-    routes = _routes(rng, scenario, drones, seed, person_height, companion)  # (H, W, 2)
-    start = routes[:, 0]
-    nxt = routes[:, 1] if routes.shape[1] > 1 else routes[:, 0]
+    routes = _routes(rng, scenario, drones, seed, person_height, companion, shared_route)  # (H, W, 2)
+    W = routes.shape[1]
+    if drones > 1 and shared_route and scenario.pairs.layout != "crossing" and scenario.random_waypoints == 0:
+        start, first = shared_route_starts(routes[0], drones)
+    else:
+        start, first = routes[:, 0], np.full(drones, 1 if W > 1 else 0, dtype=np.intp)
+    nxt = routes[np.arange(drones), first]
     heading = np.array([math.atan2(b[1] - a[1], b[0] - a[0]) if routes.shape[1] > 1 else 0.0
                         for a, b in zip(start, nxt, strict=True)])
     # the drones start on their posts
@@ -325,6 +361,8 @@ def _draw_experiment(
     speed = np.clip(rng.normal(scenario.pedestrian_speed_mps, scenario.pedestrian_speed_sd_mps, N), 0.3, 1.8)
     return {
         "route": routes,
+        "start": start,
+        "first": first,
         "heading": heading,
         "drone_xy": drone_xy,
         "ped": ped,
@@ -403,8 +441,10 @@ class World:
     ``vehicle`` the internal vehicle's velocity response (default the ArduCopter preset the
     simulated vehicle flies); ``destinations`` pre-drawn destinations per pedestrian (cycled).
 
-    Several drones (internal only): ``drones`` H accompanied humans, crowd agents 0 … H−1, each
-    on its own route (the scenario's ``pairs``: :class:`~asfm.sim.scenario.Pairs`), and a drone
+    Several drones: ``drones`` H accompanied humans, crowd agents 0 … H−1, each on its own
+    route (the scenario's ``pairs``: :class:`~asfm.sim.scenario.Pairs`; with ``shared_route`` a
+    scenario's one fixed looped route, which the H humans walk spaced evenly along it, and its
+    ``drone.start`` ignored: every drone starts on its post), and a drone
     for each of ``fly`` (default all H; a subset leaves the others' humans walking their routes
     alone: the paired reference of a drone without the others). Every drone is flown by the
     same controller step, batched over R = E·F rows (F = len(fly); row e·F + k is drone
@@ -412,7 +452,8 @@ class World:
     (true positions and velocities, their previous tick's commands as ``drones_setpoint``, all
     sharing, ranks = their indices) and every other person (the other humans included) as
     people. Each human reacts to its own drone with ``CrowdParams.human_drone`` and to the
-    others as the pedestrians do. ``drones=1`` is the single-drone world, to the bit.
+    others as the pedestrians do. ``drones=1`` is the single-drone world, to the bit. External
+    drones (``drone="external"``): the same rows, each step given the F drones' true states.
     """
 
     def __init__(
@@ -433,6 +474,7 @@ class World:
         arrive_radius_m: float = 0.5,
         drones: int = 1,
         fly: Sequence[int] | None = None,
+        shared_route: bool = False,
     ) -> None:
         if not isinstance(scenario, Scenario):
             scenario = load_scenario(scenario)
@@ -443,13 +485,11 @@ class World:
         if not dt_s > 0:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
         H = int(drones)
-        check_drones(scenario, H)
+        check_drones(scenario, H, shared_route)
         fly = tuple(range(H)) if fly is None else tuple(sorted({int(k) for k in fly}))
         if not fly or fly[0] < 0 or fly[-1] >= H:
             raise ValueError(f"fly must name some of the drones 0..{H - 1}, got {fly}")
-        if H > 1 and drone == "external":
-            raise ValueError("several drones fly internal only (drone='internal')")
-        if H > 1 and scenario.drone_start is not None:
+        if H > 1 and scenario.drone_start is not None and not shared_route:
             raise ValueError("several drones start on their posts: the scenario's drone.start is for one")
         self.scenario = scenario
         self.E = E = int(experiments)
@@ -485,20 +525,20 @@ class World:
         cp = self.params.companion
         h = self.crowd_params.person_height_m
         draws = [
-            _draw_experiment(scenario, int(s), destinations, h, cp, H)
+            _draw_experiment(scenario, int(s), destinations, h, cp, H, shared_route)
             for s in self.seeds
         ]
         self.layout = [d["layout"] for d in draws]  # per experiment (crossing_kind)
         N = scenario.pedestrians
         self.N = N
         self.route = np.stack([d["route"] for d in draws])  # (E, H, W, 2)
-        self.route_idx = np.full((E, H), 1 if self.route.shape[2] > 1 else 0, dtype=np.intp)
+        self.route_idx = np.stack([d["first"] for d in draws]).astype(np.intp)  # (E, H)
         self.dest = np.stack([d["dest"] for d in draws]).reshape(E, N, destinations, 2)
         self.dest_idx = np.zeros((E, N), dtype=np.intp)
 
         A = N + H
         pos = np.zeros((E, A, 3))
-        pos[:, :H, :2] = self.route[:, :, 0]
+        pos[:, :H, :2] = np.stack([d["start"] for d in draws])
         pos[:, H:, :2] = np.stack([d["ped"] for d in draws]).reshape(E, N, 2)
         goal = np.zeros((E, A, 3))
         goal[:, :H, :2] = np.take_along_axis(self.route, self.route_idx[:, :, None, None], axis=2)[:, :, 0]
@@ -543,8 +583,8 @@ class World:
             self._rows_cyl, self._rows_cyl_mask = self.cylinders, self.cylinders_mask
             self._rows_box, self._rows_box_mask = self.boxes, self.boxes_mask
 
-        self._heading = np.array([d["heading"][0] for d in draws], dtype=float)  # external drone only
-        if scenario.drone_start is not None:
+        self._heading = np.concatenate([d["heading"][fl] for d in draws]).astype(float)  # (R,) external only
+        if scenario.drone_start is not None and H == 1:
             self.drone_pos = np.tile(np.asarray(scenario.drone_start, dtype=float), (E, 1))
         else:
             self.drone_pos = np.zeros((R, 3))
@@ -703,8 +743,9 @@ class World:
         """Advance every experiment by ``dt`` s (default ``dt_s``; not below it, the history ring
         is sized for it). Internal drone: runs the controller step first and returns its
         :class:`~asfm.daemon.controller.StepOutput` (one row per drone). External drone:
-        ``drone_pos`` (E, 3) or (3,) is required (``drone_vel`` defaults to zero) and the return
-        value is None."""
+        ``drone_pos`` [m] is required (``drone_vel`` [m/s] defaults to zero), (E, 3) or (3,) with
+        one flying drone, else (R, 3) or (E, F, 3) (row e·F + k: drone ``fly[k]`` of experiment
+        e); the crowd feels every one. The return value is None."""
         dt = self.dt_s if dt is None else float(dt)
         if not dt >= self.dt_s * (1 - 1e-9):
             raise ValueError(f"dt must be >= the world's dt_s ({self.dt_s} s), got {dt}")
@@ -712,11 +753,9 @@ class World:
         if self.drone_mode == "external":
             if drone_pos is None:
                 raise ValueError("drone='external': step() needs drone_pos (the vehicle's true position)")
-            self.drone_pos = np.broadcast_to(np.asarray(drone_pos, dtype=float), (self.E, 3)).copy()
+            self.drone_pos = self._external_rows(drone_pos, "drone_pos")
             self.drone_vel = (
-                np.zeros((self.E, 3))
-                if drone_vel is None
-                else np.broadcast_to(np.asarray(drone_vel, dtype=float), (self.E, 3)).copy()
+                np.zeros((self.R, 3)) if drone_vel is None else self._external_rows(drone_vel, "drone_vel")
             )
         else:
             if drone_pos is not None or drone_vel is not None:
@@ -758,6 +797,19 @@ class World:
         self._ring_xy[:, k] = self._ring_xy[:, k + R] = self.human_pos[:, :2]
         self._ring_k = k
         return out
+
+    def _external_rows(self, a, what: str) -> np.ndarray:
+        """(R, 3) from an external drone state: one flying drone broadcasts as before, several
+        must give every row."""
+        a = np.asarray(a, dtype=float)
+        if self.F == 1:
+            return np.broadcast_to(a, (self.E, 3)).copy()
+        if a.shape == (self.E, self.F, 3):
+            a = a.reshape(self.R, 3)
+        if a.shape != (self.R, 3):
+            raise ValueError(f"{what}: {self.F} drones fly: expected ({self.R}, 3) or "
+                             f"({self.E}, {self.F}, 3), got {a.shape}")
+        return a.copy()
 
     def _update_goals(self) -> None:
         """Next goal for every agent that arrived (within ``arrive_radius_m``) or overran its
