@@ -59,14 +59,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from asfm.daemon import controller as ctl
-from asfm.daemon.model import forces as fm
 from asfm.daemon.model.companion import companion_point, update_heading
 from asfm.daemon.model.params import CompanionParams, ControllerParams
 from asfm.daemon.model.predictor import ConstantVelocity
 from asfm.daemon.model.response import ARDUCOPTER_RESPONSE, ResponseModel, VehicleResponse, model_step
 from asfm.daemon.model.scene import build_scene, history_span_s, resample_history
 
-from .crowd import Crowd, CrowdParams, crowd_accel
+from .crowd import Crowd, CrowdParams
 from .scenario import Scenario, load_scenario
 
 METHODS = ("asfm_pred", "asfm", "apf")
@@ -372,59 +371,6 @@ def _draw_experiment(
     }
 
 
-class _CrowdWithDrones(Crowd):
-    """The crowd feeling several drones: drone k accompanies agent ``owners[k]``, who reacts to it
-    with ``params.human_drone``; everyone else (the other accompanied humans included) reacts to
-    it as the pedestrians do (``params.drone``), each within its own cutoff. Otherwise
-    :meth:`Crowd.step`'s numpy path (speed–density relation, Verlet list, semi-implicit Euler),
-    the goal, person and obstacle forces from :func:`~asfm.sim.crowd.crowd_accel`.
-
-    A stopgap until :mod:`asfm.sim.crowd` takes ``drone_pos`` (E, D, 3): with one drone
-    accompanying agent 0 the world uses :class:`Crowd` itself."""
-
-    def __init__(self, *args, owners: Sequence[int], **kw) -> None:
-        super().__init__(*args, **kw)
-        self.owners = np.asarray(owners, dtype=np.intp)
-
-    def drones_accel(self, drones_pos: np.ndarray) -> np.ndarray:
-        """(E, A, 3) the drones' forces on every agent, drones_pos (E, D, 3); terms summed in
-        drone order per agent (batch-independent)."""
-        p, pos, mask = self.params, self.pos, self.mask
-        E, A = mask.shape
-        D = drones_pos.shape[1]
-        d = pos[:, :, None, :2] - drones_pos[:, None, :, :2]
-        d2 = d[..., 0] ** 2 + d[..., 1] ** 2  # (E, A, D)
-        own = np.arange(A)[:, None] == self.owners[None, :]  # (A, D)
-        P, V = pos.reshape(E * A, 3), self.vel.reshape(E * A, 3)
-        fx, fy = np.zeros(E * A), np.zeros(E * A)
-        for sp, rc, who in ((p.drone, p.drone_cutoff_m, ~own), (p.human_drone, p.human_drone_cutoff_m, own)):
-            if sp is None:
-                continue
-            nz = np.flatnonzero((d2 < rc * rc) & mask[:, :, None] & who[None])
-            if nz.size == 0:
-                continue
-            agent, k = nz // D, nz % D
-            f = fm.interaction_forces(
-                np.take(P, agent, axis=0)[:, None, :], np.take(V, agent, axis=0)[:, None, :],
-                drones_pos[agent // A, k][:, None, :], sp, agent_height=p.person_height_m, other_height=0.0,
-                still_speed=p.still_speed_mps,
-            )[:, 0, 0, :]
-            fx += np.bincount(agent, weights=f[:, 0], minlength=E * A)
-            fy += np.bincount(agent, weights=f[:, 1], minlength=E * A)
-        out = np.zeros((E, A, 3))
-        out[..., 0], out[..., 1] = fx.reshape(E, A), fy.reshape(E, A)
-        return out
-
-    def step(self, dt: float, jit: bool | None = None, *, drones_pos: np.ndarray, **env) -> np.ndarray:
-        self._refresh_neighbours()
-        v0, scale = self._speed_terms(dt)
-        acc = crowd_accel(self.pos, self.vel, self.goal, v0, self.mask, self.nb_idx, self.nb_valid,
-                          self.params, person_scale=scale, jit=jit, **env)
-        acc = acc + np.where(self.mask[..., None], self.drones_accel(drones_pos), 0.0)
-        self._advance(acc, dt)
-        return acc
-
-
 # -- the world ----------------------------------------------------------------------------------
 
 
@@ -553,11 +499,9 @@ class World:
         )
         # one drone beside agent 0: the crowd's own drone term; else the drones of every human
         self._simple = fly == (0,)
-        if self._simple:
-            self.crowd = Crowd(pos, vel, goal, v0, np.ones((E, A), dtype=bool), self.crowd_params)
-        else:
-            self.crowd = _CrowdWithDrones(pos, vel, goal, v0, np.ones((E, A), dtype=bool), self.crowd_params,
-                                          owners=fly)
+        # drone k of the flying ones accompanies agent fly[k], who reacts to it as its own human
+        self._owners = np.asarray(fly, dtype=np.int64)
+        self.crowd = Crowd(pos, vel, goal, v0, np.ones((E, A), dtype=bool), self.crowd_params)
         self.leg_deadline_s = 2.0 * dist / np.maximum(v0, 0.1) + 5.0
 
         self.cylinders = np.broadcast_to(scenario.cylinder_array(), (E, len(scenario.cylinders), 4)).copy()
@@ -770,7 +714,7 @@ class World:
         if self._simple:
             self.crowd.step(dt, drone_pos=self.drone_pos, **env)
         else:
-            self.crowd.step(dt, drones_pos=self.drones_pos, **env)
+            self.crowd.step(dt, drone_pos=self.drones_pos, drone_owner=self._owners, **env)
         self.t += dt
         self.steps += 1
         self._update_goals()

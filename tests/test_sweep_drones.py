@@ -17,7 +17,7 @@ from asfm.sim.crowd import Crowd, CrowdParams, crowd_accel, find_neighbours
 from asfm.sim.metrics import DroneMetricAccumulator, MetricParams
 from asfm.sim.scenario import load_scenario
 from asfm.sim.sweep import DRONE_RESULT_FIELDS, RESULT_FIELDS, BatchSpec, run_batch, run_sweep
-from asfm.sim.world import World, _CrowdWithDrones, crossing_routes
+from asfm.sim.world import World, crossing_routes
 
 PARAMS = ControllerParams()
 SEP = PARAMS.guards.drone_separation_m
@@ -71,37 +71,41 @@ def _crowd(E=3, A=7, seed=0):
     return pos, vel, goal, np.full((E, A), 1.3), np.ones((E, A), bool)
 
 
-def test_the_crowd_feels_every_drone_with_its_own_human_reacting_as_a_companion():
-    """One drone beside agent 0: the stopgap's drone term is crowd_accel's own (to rounding), and
-    a step equals Crowd.step's. A drone beside agent 1 acts on agent 1 with human_drone and on
-    agent 0 as on a pedestrian; two drones add up."""
+@pytest.mark.parametrize("jit", [False, True])
+def test_the_crowd_feels_every_drone_with_its_own_human_reacting_as_a_companion(jit):
+    """A drone owned by agent 0 is the one-drone term; owned by agent 1 it acts on agent 1 with
+    human_drone and on agent 0 as on a pedestrian; two drones add up; a step with one drone as
+    (E, 1, 3) is the step with (E, 3)."""
     p = CrowdParams.for_reaction("weak")  # pedestrians and humans on different sets
     pos, vel, goal, v0, mask = _crowd()
     E = pos.shape[0]
     nb = find_neighbours(pos[..., :2], mask, p)
     rng = np.random.default_rng(1)
     drones = np.concatenate([pos[:, :2, :2] + rng.uniform(-0.8, 0.8, (E, 2, 2)), np.full((E, 2, 1), 1.2)], -1)
-    base = crowd_accel(pos, vel, goal, v0, mask, *nb, p, jit=False)
-    ref = crowd_accel(pos, vel, goal, v0, mask, *nb, p, drone_pos=drones[:, 0], jit=False) - base
-    mine = _CrowdWithDrones(pos, vel, goal, v0, mask, p, owners=(0,)).drones_accel(drones[:, :1])
+
+    def acc(params=p, **kw):
+        return crowd_accel(pos, vel, goal, v0, mask, *nb, params, jit=jit, **kw)
+
+    base = acc()
+    ref = acc(drone_pos=drones[:, 0]) - base
+    mine = acc(drone_pos=drones[:, :1], drone_owner=[0]) - base
     np.testing.assert_allclose(mine, ref, atol=1e-12)
     assert np.abs(ref[:, 0]).max() > 0.05 and np.abs(ref[:, 1:]).max() > 0.05  # it did act
     # owned by agent 1: the sets swap between agents 0 and 1
-    one = _CrowdWithDrones(pos, vel, goal, v0, mask, p, owners=(1,)).drones_accel(drones[:, :1])
+    one = acc(drone_pos=drones[:, :1], drone_owner=[1]) - base
     swapped = dataclasses.replace(p, drone=p.human_drone, human_drone=p.drone)
-    ref_sw = crowd_accel(pos, vel, goal, v0, mask, *nb, swapped, drone_pos=drones[:, 0], jit=False) - base
+    ref_sw = acc(swapped, drone_pos=drones[:, 0]) - acc(swapped)
     np.testing.assert_allclose(one[:, :2], ref_sw[:, :2], atol=1e-12)
     np.testing.assert_allclose(one[:, 2:], ref[:, 2:], atol=1e-12)
-    both = _CrowdWithDrones(pos, vel, goal, v0, mask, p, owners=(0, 1)).drones_accel(drones)
-    second = _CrowdWithDrones(pos, vel, goal, v0, mask, p, owners=(1,)).drones_accel(drones[:, 1:])
+    both = acc(drone_pos=drones, drone_owner=[0, 1]) - base
+    second = acc(drone_pos=drones[:, 1:], drone_owner=[1]) - base
     np.testing.assert_allclose(both, mine + second, atol=1e-12)
-    # a whole step against the crowd's own (compiled or not) with one drone beside agent 0
-    a, b = Crowd(pos, vel, goal, v0, mask, p), _CrowdWithDrones(pos, vel, goal, v0, mask, p, owners=(0,))
+    a, b = Crowd(pos, vel, goal, v0, mask, p), Crowd(pos, vel, goal, v0, mask, p)
     for _ in range(10):
-        a.step(0.05, drone_pos=drones[:, 0])
-        b.step(0.05, drones_pos=drones[:, :1])
-    np.testing.assert_allclose(b.pos, a.pos, atol=1e-10)
-    np.testing.assert_allclose(b.vel, a.vel, atol=1e-9)
+        a.step(0.05, jit=jit, drone_pos=drones[:, 0])
+        b.step(0.05, jit=jit, drone_pos=drones[:, :1], drone_owner=[0])
+    np.testing.assert_array_equal(b.pos, a.pos)
+    np.testing.assert_array_equal(b.vel, a.vel)
 
 
 # --------------------------------------------------------------------------- the crossing layouts
