@@ -78,7 +78,6 @@ class SitePublisher(L.Publisher):
 
         self.n = n
         self.rng = np.random.default_rng(1)
-        self.frame_bytes: list[int] = []
         self.tel_pubs = {d: session.declare_publisher(Keys(keys.site, d).telemetry) for d in names(n)[1:]}
         self.tel_bytes: list[int] = []
         self._tel = threading.Thread(target=self._telemetry, daemon=True)
@@ -87,35 +86,18 @@ class SitePublisher(L.Publisher):
         super().start()
         self._tel.start()
 
-    def run(self) -> None:
+    def build(self, seq: int):
+        """latency.Publisher's frame with the other drones and their people added."""
         from asfm.schemas import Body
 
-        period = 1.0 / L.RATE_HZ
-        nxt = time.monotonic()
-        seq = 0
-        while not self.stop.is_set():
-            seq += 1
-            self.scene.step(period)
-            p, q = self.drone_state()
-            frame = L.make_frame(self.scene, seq, p, q)
-            extra = []
-            for k, (name, pos, _v) in enumerate(others(self.n, self.scene.t)):
-                pos = pos + self.rng.normal(0, 0.002, 3)
-                extra.append(Body(name=name, kind="drone", position=tuple(map(float, pos))))
-                extra.append(Body(name=f"human{k + 2}", kind="pedestrian",
-                                  position=(float(pos[0]) + 1.0, float(pos[1]), 1.7)))
-            frame = msgspec.structs.replace(frame, bodies=list(frame.bodies) + extra)
-            data = self.encode(frame)
-            t = time.time()
-            self.pub.put(data)
-            self.sent[seq] = t
-            self.frame_bytes.append(len(data))
-            nxt += period
-            d = nxt - time.monotonic()
-            if d > 0:
-                time.sleep(d)
-            else:
-                nxt = time.monotonic()
+        frame = super().build(seq)
+        extra = []
+        for k, (name, pos, _v) in enumerate(others(self.n, self.scene.t)):
+            pos = pos + self.rng.normal(0, 0.002, 3)
+            extra.append(Body(name=name, kind="drone", position=tuple(map(float, pos))))
+            extra.append(Body(name=f"human{k + 2}", kind="pedestrian",
+                              position=(float(pos[0]) + 1.0, float(pos[1]), 1.7)))
+        return msgspec.structs.replace(frame, bodies=list(frame.bodies) + extra)
 
     def _telemetry(self) -> None:
         from asfm.schemas import Setpoint, Telemetry
@@ -222,7 +204,7 @@ def measure(n: int, seconds: float) -> dict:
         "cpu_pct": 100.0 * (c1 - c0) / (w1 - w0),
         "follow_fraction": sum(t.state == "FOLLOW" for t in window) / max(len(window), 1),
         "neighbours_seen": int(np.median(seen)) if seen else 0,
-        "frame_bytes": float(np.median(pub.frame_bytes)),
+        "frame_bytes": float(pub.sent_bytes),  # the last frame's (the same bodies in every one)
         "neighbour_telemetry_bytes": float(np.median(pub.tel_bytes)) if pub.tel_bytes else 0.0,
         "own_telemetry_bytes": float(np.median(tel_size[n0:])) if tel_size[n0:] else 0.0,
         "telemetry_hz": len(window) / (w1 - w0),

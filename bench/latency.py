@@ -139,6 +139,11 @@ class Publisher(threading.Thread):
         self.sent: dict[int, float] = {}
         self.stop = threading.Event()
 
+    def build(self, seq: int):
+        """The frame of sequence number ``seq`` (the scene has just stepped)."""
+        p, q = self.drone_state()
+        return make_frame(self.scene, seq, p, q)
+
     def run(self) -> None:
         period = 1.0 / RATE_HZ
         nxt = time.monotonic()
@@ -146,12 +151,11 @@ class Publisher(threading.Thread):
         while not self.stop.is_set():
             seq += 1
             self.scene.step(period)
-            p, q = self.drone_state()
-            frame = make_frame(self.scene, seq, p, q)
-            data = self.encode(frame)
+            data = self.encode(self.build(seq))
             t = time.time()  # CLOCK_REALTIME, the clock of the kernel's receive stamps
             self.pub.put(data)
             self.sent[seq] = t
+            self.sent_bytes = len(data)
             nxt += period
             d = nxt - time.monotonic()
             if d > 0:

@@ -95,6 +95,23 @@ several drones:
     r.set_defaults(func=_router)
 
 
+def _write(args, write, header: str):
+    """Run ``write()`` (a site writer) → its plan, or None after the template's one line; a refusal
+    is one CliError line. ``header``: the first words of a real site's summary (printed with the
+    CA's line)."""
+    try:
+        plan = write()
+    except (ValueError, FileExistsError, OSError) as exc:
+        raise CliError(f"site init: {exc}") from None
+    d = plan.install_dir
+    if args.template:
+        print(f"site template in {args.dir} (configs refer to {d}; no keys, placeholder passwords)")
+        return None
+    print(f"{header} in {args.dir} (configs refer to {d})")
+    print(f"  CA:          {d}/ca.crt  (ca.key signs new members: keep it offline once the site is set up)")
+    return plan
+
+
 def _init(args) -> int:
     from asfm.drivers.zenoh_site import write_site
     from asfm.schemas import Keys
@@ -107,23 +124,20 @@ def _init(args) -> int:
         return _init_drones(args, drones)
     try:
         keys = Keys(args.site, drones[0])
-        plan = write_site(
-            args.dir, keys, daemon_endpoint=args.daemon_endpoint or f"tls/127.0.0.1:{defaults.ZENOH_PORT}",
-            daemon_listen=args.daemon_listen,
-            operators=tuple(args.operator or ["operator"]), viewers=tuple(args.viewer or ["viewer"]),
-            mocaps=tuple(args.mocap or ["mocap"]), daemon_hosts=("localhost", "127.0.0.1", *args.host),
-            router_endpoint=args.router_endpoint, router_listen=args.router_listen,
-            router_hosts=("localhost", "127.0.0.1", *args.router_host) if args.router_endpoint else (),
-            install_dir=args.install_dir, template=args.template,
-        )
-    except (ValueError, FileExistsError, OSError) as exc:
+    except ValueError as exc:
         raise CliError(f"site init: {exc}") from None
-    d = plan.install_dir
-    if args.template:
-        print(f"site template in {args.dir} (configs refer to {d}; no keys, placeholder passwords)")
+    plan = _write(args, lambda: write_site(
+        args.dir, keys, daemon_endpoint=args.daemon_endpoint or f"tls/127.0.0.1:{defaults.ZENOH_PORT}",
+        daemon_listen=args.daemon_listen,
+        operators=tuple(args.operator or ["operator"]), viewers=tuple(args.viewer or ["viewer"]),
+        mocaps=tuple(args.mocap or ["mocap"]), daemon_hosts=("localhost", "127.0.0.1", *args.host),
+        router_endpoint=args.router_endpoint, router_listen=args.router_listen,
+        router_hosts=("localhost", "127.0.0.1", *args.router_host) if args.router_endpoint else (),
+        install_dir=args.install_dir, template=args.template,
+    ), f"site {keys.site} / drone {keys.drone}")
+    if plan is None:
         return 0
-    print(f"site {keys.site} / drone {keys.drone} in {args.dir} (configs refer to {d})")
-    print(f"  CA:          {d}/ca.crt  (ca.key signs new members: keep it offline once the site is set up)")
+    d = plan.install_dir
     print(f"  daemon:      asfm run --zenoh-config {d}/daemon.json5   (listens on "
           f"{plan.daemon_listen or plan.daemon_endpoint}; credentials.txt is its password list)")
     for m in plan.members:
@@ -146,22 +160,16 @@ def _init_drones(args, drones: list[str]) -> int:
         raise CliError("site init: with several drones no daemon listens (each connects to the site router): "
                        "give --router-endpoint/--router-listen, not --daemon-endpoint/--daemon-listen")
     endpoint = args.router_endpoint or f"tls/127.0.0.1:{defaults.ZENOH_PORT}"
-    try:
-        plan = write_drone_site(
-            args.dir, args.site, tuple(drones), endpoint=endpoint, listen=args.router_listen,
-            operators=tuple(args.operator or ["operator"]), viewers=tuple(args.viewer or ["viewer"]),
-            mocaps=tuple(args.mocap or ["mocap"]),
-            hosts=("localhost", "127.0.0.1", *args.host, *args.router_host),
-            install_dir=args.install_dir, template=args.template,
-        )
-    except (ValueError, FileExistsError, OSError) as exc:
-        raise CliError(f"site init: {exc}") from None
-    d = plan.install_dir
-    if args.template:
-        print(f"site template in {args.dir} (configs refer to {d}; no keys, placeholder passwords)")
+    plan = _write(args, lambda: write_drone_site(
+        args.dir, args.site, tuple(drones), endpoint=endpoint, listen=args.router_listen,
+        operators=tuple(args.operator or ["operator"]), viewers=tuple(args.viewer or ["viewer"]),
+        mocaps=tuple(args.mocap or ["mocap"]),
+        hosts=("localhost", "127.0.0.1", *args.host, *args.router_host),
+        install_dir=args.install_dir, template=args.template,
+    ), f"site {args.site} / drones {', '.join(drones)}")
+    if plan is None:
         return 0
-    print(f"site {plan.site} / drones {', '.join(plan.drones)} in {args.dir} (configs refer to {d})")
-    print(f"  CA:          {d}/ca.crt  (ca.key signs new members: keep it offline once the site is set up)")
+    d = plan.install_dir
     print(f"  router:      asfm site router --zenoh-config {d}/router.json5   (listens on "
           f"{plan.listen or plan.endpoint}; holds the access control; credentials.txt is its password list)")
     for m in plan.members:
