@@ -216,7 +216,11 @@ def test_one_default_site_and_drone_everywhere():
     for argv in (["ctl", "status"], ["watch"], ["sim", "world"], ["demo"]):
         args = parser.parse_args(argv)
         assert (args.site, args.drone) == (defaults.SITE, defaults.DRONE), argv
-    assert parser.parse_args(["sim", "world"]).mavlink_url.endswith(f":{defaults.MAVLINK_PORT}")
+    from asfm.cli.sim_cmd import mavlink_urls
+
+    # --mavlink-url is repeatable (one per drone): unset, the one vehicle is on the default port
+    url = mavlink_urls(parser.parse_args(["sim", "world"]).mavlink_url, 1)[0]
+    assert url.endswith(f":{defaults.MAVLINK_PORT}")
     if "ASFM_ZENOH_ENDPOINT" not in os.environ:
         assert default_endpoint() == defaults.ZENOH_ENDPOINT
 
