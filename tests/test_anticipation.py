@@ -159,6 +159,7 @@ def test_a_drone_given_way_towards_a_wall_stays_inside_the_fence():
     assert rows[0]["geofence_exits"] == 0
 
 
+@pytest.mark.slow
 def test_anticipation_follows_a_lagging_vehicle_closer():
     """The promenade on the ArduCopter response, 4 seeds, 40 s: companion error with and without
     the lead (8 seeds, 60 s, in bench/RESULTS.md: the median and the p90 fall; on these 4 seeds

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 BENCH = Path(__file__).resolve().parents[1] / "bench"
 
 
@@ -18,6 +20,7 @@ def run(argv: list[str], timeout: float = 300):
     return p
 
 
+@pytest.mark.slow
 def test_latency_bench_matches_setpoints_to_frames(tmp_path):
     out = tmp_path / "latency.json"
     run([str(BENCH / "latency.py"), "--seconds", "2", "--json", str(out)])
@@ -42,6 +45,7 @@ def test_tick_bench_reports_every_piece():
         assert hot > 0
 
 
+@pytest.mark.slow
 def test_latency_breakdown_times_every_piece_of_the_live_daemon():
     res = run([str(BENCH / "latency_breakdown.py"), "--seconds", "2"])
     lines = res.stdout.splitlines()

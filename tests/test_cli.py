@@ -111,6 +111,7 @@ def free_port() -> int:
 
 
 @pytest.mark.parametrize("argv", [["ctl", "status"], ["ctl", "land"], ["watch", "--duration", "1"]])
+@pytest.mark.slow
 def test_no_daemon_is_one_line_in_the_users_words(argv):
     ep = f"tcp/127.0.0.1:{free_port()}"  # nobody listens there
     p = asfm(*argv, "--zenoh-endpoint", ep)
@@ -150,6 +151,7 @@ def test_doctor_checks_the_installation():
     assert p.stdout.strip().splitlines()[-1].startswith("installation ok")
 
 
+@pytest.mark.slow
 def test_sweep_default_out_rounding_and_progress(tmp_path):
     """No --out: writes ./sweep-results; 20 experiments are 36 (2 seeds in each of 18 cells),
     and it says so before starting; progress with an ETA on stderr."""
@@ -184,6 +186,7 @@ def without(tmp_path, module: str) -> dict:
     return {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
 
 
+@pytest.mark.slow
 def test_a_missing_optional_package_breaks_only_its_commands(tmp_path):
     """mcap missing: the MCAP commands are listed as unavailable and say so in one line (with any
     arguments); every other command still parses and runs."""

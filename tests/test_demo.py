@@ -241,6 +241,7 @@ def test_verdict_line_wording():
     assert none == "FAIL  did NOT take off, did NOT land" and VERDICT_RE.match(none)
 
 
+@pytest.mark.slow
 def test_demo_stops_at_once_when_its_daemon_dies(tmp_path):
     """SIGKILL the demo's daemon in flight: the demo ends within seconds, exit 2, one line with
     the cause and the log folder (not a time-out a minute later)."""

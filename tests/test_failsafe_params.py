@@ -178,6 +178,7 @@ def test_a_sixteen_character_name_has_no_terminating_nul():
 # ----------------------------------------------------------------------------- what the sims do
 
 
+@pytest.mark.slow
 def test_ardupilot_guided_flies_one_velocity_command_for_guid_timeout_then_stops():
     """The drift, reproduced: GUIDED given one velocity command and then silence flies it for
     GUID_TIMEOUT (3 s by default), then stops (ArduCopter's own response: the sim's preset)."""
@@ -198,6 +199,7 @@ def test_ardupilot_guided_flies_one_velocity_command_for_guid_timeout_then_stops
 
 
 @pytest.mark.parametrize(("response", "timeout_s"), [("arducopter", 0.5), ("fast", 1.0)])
+@pytest.mark.slow
 def test_enforced_guid_timeout_bounds_the_drift_after_a_silent_link(response, timeout_s):
     """With enforce_failsafe the driver sets GUID_TIMEOUT to link_loss_timeout_s and checks it back;
     at 1.1 m/s a silent link then moves the drone ≤ 1.5 m (the largest excursion, braking included),
@@ -231,6 +233,7 @@ def test_enforced_guid_timeout_bounds_the_drift_after_a_silent_link(response, ti
     run(body())
 
 
+@pytest.mark.slow
 def test_px4_leaves_offboard_after_com_of_loss_t_into_the_enforced_action():
     """COM_OF_LOSS_T is honoured (5 s: still OFFBOARD a second after the stream stopped); enforced
     to link_loss_timeout_s with COM_OBL_RC_ACT 4 the stream's silence lands the drone. PX4 1.15 has
@@ -323,6 +326,7 @@ class Flight(DaemonRig):
         return st
 
 
+@pytest.mark.slow
 def test_status_and_ctl_show_the_failsafe_and_a_parameter_that_cannot_be_set_blocks_take_off(
         capsys, monkeypatch):
     """enforce_failsafe with COM_OF_LOSS_T refusing writes: the status names it, `asfm ctl status`
@@ -401,6 +405,7 @@ def test_doctor_says_where_the_failsafe_is_reported_without_a_daemon(monkeypatch
 
 
 @pytest.mark.parametrize("autopilot", AUTOPILOTS)
+@pytest.mark.slow
 def test_a_silent_link_in_flight_ends_in_the_enforced_landing_within_a_short_drift(autopilot):
     """The field case: the link stays open but silent while following. With the shipped
     enforce_failsafe (link_loss_timeout_s 1 s, land) the autopilot stops the drift (≤ 1.5 m at

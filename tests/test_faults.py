@@ -110,6 +110,7 @@ def test_injector_delays_in_bursts_and_keeps_every_frame():
     assert len(bursts) == 5 and min(bursts[:-1]) >= 19  # every 200 ms, ~20 frames at once
 
 
+@pytest.mark.slow
 def test_mocap_faults_that_must_not_interrupt_following():
     """Garbage, repeats, reorderings, forged stamps and sequences, a restarted source, bad
     values for a tenth of a second and 200 ms delivery bursts: the drone keeps following."""
@@ -148,6 +149,7 @@ def test_mocap_faults_that_must_not_interrupt_following():
     run(scenario(), 120.0)
 
 
+@pytest.mark.slow
 def test_mocap_faults_that_must_hold_then_recover_and_then_land():
     faults = ["drone_missing@1+0.3", "drone_missing@3+1.0", "human_missing@6+1.5", "frozen@10+1.5",
               "drone_missing@15+6"]
@@ -180,6 +182,7 @@ def test_mocap_faults_that_must_hold_then_recover_and_then_land():
     run(scenario(), 120.0)
 
 
+@pytest.mark.slow
 def test_the_human_lost_for_good_lands():
     async def scenario():
         async with Flight(["human_missing@1+30"]) as fl:
@@ -194,6 +197,7 @@ def test_the_human_lost_for_good_lands():
     run(scenario(), 120.0)
 
 
+@pytest.mark.slow
 def test_a_tick_that_raises_holds_and_the_loop_goes_on(monkeypatch):
     """A bug in the controller step must not stop the tick loop nor leave the vehicle unattended."""
     import asfm.daemon.runtime as runtime
@@ -266,6 +270,7 @@ start = [-2.0, -4.8, 1.5]
     assert math.isfinite(worst_out)
 
 
+@pytest.mark.slow
 def test_a_control_loop_starved_for_a_while_skips_its_missed_ticks_and_does_not_burst():
     """The event loop blocked for 0.4 s (a starved CPU, a swapped-out process): the missed
     deadlines are counted as overruns and skipped; no burst of catch-up setpoints follows."""
@@ -291,6 +296,7 @@ def test_a_control_loop_starved_for_a_while_skips_its_missed_ticks_and_does_not_
     run(scenario(), 120.0)
 
 
+@pytest.mark.slow
 def test_the_daemon_killed_in_flight_and_restarted_does_not_rearm_and_says_the_vehicle_is_up(tmp_path):
     """SIGKILL in FOLLOW; PX4 fails safe out of OFFBOARD (COM_OF_LOSS_T) and loiters. The new
     daemon starts IDLE, says at start that a vehicle is airborne, sends nothing until an
@@ -396,6 +402,7 @@ fence_max = {list(hi)}
         sim.stop()
 
 
+@pytest.mark.slow
 def test_drone_pose_from_the_vehicle_flies_and_mocap_drone_bodies_are_ignored():
     """mavlink.drone_pose = "vehicle": the drone's track is the autopilot's own estimate (here
     the simulated PX4's own position estimate); the feed's drone body is published 3 m off
@@ -424,6 +431,7 @@ def test_drone_pose_from_the_vehicle_flies_and_mocap_drone_bodies_are_ignored():
     run(scenario(), 120.0)
 
 
+@pytest.mark.slow
 def test_a_world_without_a_vehicle_sees_the_drone_where_the_daemon_says():
     """`asfm sim world --vehicle none` beside a daemon whose drone pose comes from its vehicle
     (a real autopilot in SITL): the feed publishes the crowd and the human only, and the drone its
@@ -476,6 +484,7 @@ def test_arming_denied_or_never_acknowledged_ends_the_takeoff_with_the_reason(fa
     run(scenario(), 120.0)
 
 
+@pytest.mark.slow
 def test_heartbeats_lost_and_back_land_the_vehicle_still_in_the_air_and_say_what_it_did():
     """A failsafe that wanted the vehicle down keeps wanting it: the land command cannot get
     through during the outage, so it goes out when the link is back (link_back_action = land)."""
@@ -502,6 +511,7 @@ def test_heartbeats_lost_and_back_land_the_vehicle_still_in_the_air_and_say_what
     run(scenario(), 120.0)
 
 
+@pytest.mark.slow
 def test_heartbeats_lost_and_back_with_link_back_hold_hold_until_the_operator_says_follow():
     async def scenario():
         async with Flight([], supervisor={"link_back_action": "hold"}) as fl:
@@ -520,6 +530,7 @@ def test_heartbeats_lost_and_back_with_link_back_hold_hold_until_the_operator_sa
     run(scenario(), 120.0)
 
 
+@pytest.mark.slow
 def test_ctl_takeoff_wait_reports_the_outcome(capsys):
     """`asfm ctl takeoff --wait`: the reply says a take-off started; the outcome follows — a
     refused arming is reported as a failure with its reason (exit 1), a good one as done."""

@@ -321,6 +321,7 @@ def test_d_is_fixed_from_the_body_geometry():
         F.MetricEvaluator(("A", "d"), _tuning())
 
 
+@pytest.mark.slow
 def test_metric_fit_on_a_dask_cluster_gives_the_same_results(tmp_path):
     pytest.importorskip("distributed")
     args = ["fit", "--metric", "--popsize", "3", "--generations", "2", "--experiments", "2", "--stages", "2",

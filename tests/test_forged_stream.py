@@ -58,6 +58,7 @@ class Forger(threading.Thread):
 
 
 @pytest.mark.parametrize("copy_publisher_id", [False, True], ids=["second-publisher", "copied-publisher-id"])
+@pytest.mark.slow
 def test_a_forged_stream_on_the_real_source_is_an_alarm_and_never_followed(copy_publisher_id):
     async def scenario():
         async with Flight([]) as fl:

@@ -392,6 +392,7 @@ def test_shipped_layout_is_the_generated_one_and_names_real_fields(tmp_path):
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_daemon_serves_foxglove_and_records_itself(tmp_path):
     """``asfm run`` with ``[foxglove]`` and ``[record]``: its own server streams the scene of the
     simulated world's mocap (to a client offering only ``foxglove.websocket.v1``), and its

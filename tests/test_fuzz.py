@@ -4,6 +4,7 @@ target; ``bench/fuzz.py`` runs 10⁵ each."""
 
 import os
 
+import pytest
 from fuzz_targets import (
     check_config_file,
     check_config_overrides,
@@ -36,6 +37,7 @@ def test_any_bytes_decode_to_a_message_or_one_schema_error(data):
 @example({"model_file": "\n"})  # a control character in a path once broke the one-line rule
 @example({"model_file": "a\x00b"})  # and a NUL byte raised ValueError out of the loader
 @example({"model_file": "~no-such-user-asfm/p.toml"})
+@pytest.mark.slow
 def test_any_config_table_loads_or_names_its_key(over):
     check_config_overrides(over)
 

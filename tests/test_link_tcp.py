@@ -238,6 +238,7 @@ async def udp_pair(autopilot: str = "ardupilot", sim_kw: dict | None = None,
 
 
 @pytest.mark.parametrize("downtime_s", [2.0, 0.1], ids=["slower-than-timeout", "quicker-than-timeout"])
+@pytest.mark.slow
 def test_reboot_in_flight_is_reported_and_landed_state_renewed(downtime_s):
     """After a reboot ArduCopter streams nothing until asked again: the landed state must not stay
     'in_air' (the take-off would be refused as 'already in the air')."""

@@ -264,6 +264,7 @@ async def _fly_axis(
 
 
 @pytest.mark.parametrize("autopilot", AUTOPILOTS)
+@pytest.mark.slow
 def test_flight_takeoff_guided_velocity_yaw_land(autopilot):
     async def body():
         events: list[VehicleEvent] = []

@@ -11,6 +11,7 @@ BENCH = Path(__file__).resolve().parents[1] / "bench"
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_mocap_bench_short_run(tmp_path):
     out = tmp_path / "r.json"
     cmd = [sys.executable, str(BENCH / "bench_mocap.py"), "--seconds", "2.5", "--json", str(out)]

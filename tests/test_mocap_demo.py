@@ -63,6 +63,7 @@ class MocapTap:
             sub.undeclare()
 
 
+@pytest.mark.slow
 def test_demo_through_natnet(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     report_path = tmp_path / "report.json"

@@ -483,6 +483,7 @@ def test_restarted_counter_without_silence_is_accepted():
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_print_mode_shows_enu_axes_without_zenoh(tmp_path):
     """The lab's axis check: --no-zenoh --print shows the converted pose and yaw, no daemon needed."""
     bm = tmp_path / "bodies.toml"

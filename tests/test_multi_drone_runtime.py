@@ -265,6 +265,7 @@ def _router(endpoint: str):
     return open_session(conf, what="test router")
 
 
+@pytest.mark.slow
 def test_two_daemons_rank_alike_see_each_other_and_ctl_drone_commands_each(capsys, caplog):
     """alpha and bravo, each its own daemon and simulated vehicle, on one site through a router:
     each daemon sees the other with the rank the other gives itself; `asfm ctl status --drone`

@@ -141,6 +141,7 @@ async def _watch(url: str, feed: threading.Event, progress: dict):
         return scene, plots
 
 
+@pytest.mark.slow
 def test_foxglove_view_advertises_every_drone_before_telemetry_and_streams_both():
     pytest.importorskip("websockets")
     view = FoxgloveView(scene_rate_hz=0, drones=DRONES)

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import pytest
+
 from asfm.daemon.model.params import ControllerParams
 from asfm.sim.scenario import load_scenario
 from asfm.sim.sweep import BatchSpec, run_batch
@@ -31,6 +33,7 @@ def _fly(radius_m: float, reaction_s: float = 0.0) -> dict:
         "close": sum(r["min_separation_m"] < 0.3 for r in rows)}
 
 
+@pytest.mark.slow
 def test_the_two_levers_halve_the_contacts_with_the_human():
     # 128 seeds, 60 s each (breaches, the drone closing, contacts): neither lever 108, 78, 44; the
     # shipped defaults 72, 42, 21 (bench/RESULTS.md has each lever alone)

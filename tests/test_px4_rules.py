@@ -220,6 +220,7 @@ async def streaming(v: Vehicle) -> AsyncIterator[None]:
             await task
 
 
+@pytest.mark.slow
 def test_px4_after_landing_is_back_in_offboard_and_arms_only_once_out_of_it():
     """The SITL: "Disarmed by landing", OFFBOARD again, and 19 refusals in 120 s. The simulated
     PX4 does the same; out of OFFBOARD (accepted while disarmed) it arms and flies again."""
@@ -378,6 +379,7 @@ def test_px4_preset_sends_the_drag_feedforward_the_controller_decided():
     run(scenario(), 60.0)
 
 
+@pytest.mark.slow
 def test_three_flights_in_a_row_from_one_boot_of_px4():
     """Take off, follow, land, three times, the simulated PX4 never restarted: after each landing
     it is back in OFFBOARD, disarmed, and the daemon leaves that mode before arming again."""

@@ -61,6 +61,7 @@ def test_ci_runs_exactly_the_readme_test_line():
     assert line in ci.splitlines(), f"{line!r} is not a line of .ci/run"
 
 
+@pytest.mark.slow
 def test_every_command_the_readme_shows_exists_and_explains_itself():
     for argv in readme_asfm_commands():
         p = subprocess.run([sys.executable, "-m", "asfm.cli", *argv, "--help"], capture_output=True,

@@ -116,6 +116,7 @@ def _by_key(rows):
     return out
 
 
+@pytest.mark.slow
 def test_recording_holds_every_published_message(flight):
     import jsonschema
 
@@ -156,6 +157,7 @@ def test_recording_holds_every_published_message(flight):
         assert "$ref" not in str(schema) and schema["type"] == "object"
 
 
+@pytest.mark.slow
 def test_export_rows_and_columns(flight, tmp_path):
     path, _ = flight
     out = tmp_path / "csv"
@@ -191,6 +193,7 @@ def test_export_rows_and_columns(flight, tmp_path):
             assert float(rows[-1]["bodies_human_position_x"]) == human.position[0]
 
 
+@pytest.mark.slow
 def test_replay_keeps_order_and_timing(flight):
     path, _ = flight
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -214,6 +217,7 @@ def test_replay_keeps_order_and_timing(flight):
     assert 0.9 < t_got[-1] / t_rec[-1] < 1.2
 
 
+@pytest.mark.slow
 def test_sigkill_recording_opens_with_its_flushed_messages(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     path = tmp_path / "killed.mcap"
@@ -295,6 +299,7 @@ def _png_size(path: Path) -> tuple[int, int]:
     return struct.unpack(">II", data[16:24])
 
 
+@pytest.mark.slow
 def test_plot_writes_its_figures(flight, tmp_path):
     path, _ = flight
     out = tmp_path / "plots"
@@ -307,6 +312,7 @@ def test_plot_writes_its_figures(flight, tmp_path):
         assert f.stat().st_size > 20_000, f"{name} looks empty"
 
 
+@pytest.mark.slow
 def test_replayed_mocap_feeds_a_fresh_daemon(flight, tmp_path):
     """The recorded flight's mocap, replayed (re-stamped with this host's clock), is taken by a
     new daemon as live mocap: it sees the human and the drone and drops no frame for its stamps."""

@@ -303,6 +303,7 @@ class FakeSystemd(threading.Thread):
         os.rmdir(self.dir)
 
 
+@pytest.mark.slow
 def test_systemd_notify_tick_rate_and_a_stalled_loop(monkeypatch):
     systemd = FakeSystemd()
     systemd.start()
@@ -387,6 +388,7 @@ def test_systemd_notify_tick_rate_and_a_stalled_loop(monkeypatch):
 # ====================================================================== flights
 
 
+@pytest.mark.slow
 def test_operator_flight_and_losing_the_human():
     async def scenario():
         async with Rig() as rig:
@@ -460,6 +462,7 @@ def test_operator_flight_and_losing_the_human():
     run(scenario())
 
 
+@pytest.mark.slow
 def test_link_loss_pilot_takeover_and_low_battery():
     async def scenario():
         async with Rig(supervisor={"link_back_action": "wait"}) as rig:
@@ -521,6 +524,7 @@ def test_link_loss_pilot_takeover_and_low_battery():
     run(scenario())
 
 
+@pytest.mark.slow
 def test_stopping_in_flight_with_frames_still_coming_is_clean(caplog):
     """SIGTERM while following, the mocap feed still running: the daemon exits 0 and logs no
     error (no tick may run against a closing session or vehicle link)."""

@@ -236,6 +236,7 @@ def test_site_init_files_and_modes(site):
     assert again.returncode == 2 and "already holds a site" in again.stderr
 
 
+@pytest.mark.slow
 def test_refused_sessions(site, daemon, tmp_path):
     """Wrong password, unknown user, no client certificate, a foreign CA's certificate."""
     d = site["dir"]
@@ -390,6 +391,7 @@ def test_ctl_uses_certificate_name(site, daemon):
     assert r.returncode != 0 and "no reply" in r.stderr
 
 
+@pytest.mark.slow
 def test_demo_secure(tmp_path):
     """The closed-loop demo with every process on its hardened role config."""
     log_dir = tmp_path / "demo"

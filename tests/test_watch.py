@@ -154,6 +154,7 @@ class Feed:
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_watch_command_once_then_stale(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     feed = Feed(endpoint, for_s=2.5)
