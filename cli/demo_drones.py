@@ -46,19 +46,6 @@ from . import demo_cmd as one
 from .common import CliError, connect, query_status, send_control
 
 
-def drone_names(n: int) -> list[str]:
-    """The demo's drones: drone1 … drone<n> (the sim world's default names)."""
-    from .sim_cmd import drone_names as names
-
-    return names(n)
-
-
-def human_names(n: int) -> list[str]:
-    from .sim_cmd import human_names as names
-
-    return names(n)
-
-
 class DroneRecorder(one._Recorder):
     """One drone's telemetry and events (:class:`asfm.cli.demo_cmd._Recorder`), its breaches
     named from the frames seen as this drone sees them: the other drones left out, the other
@@ -326,6 +313,8 @@ def demo_drones(args) -> int:
             raise CliError(f"--zenoh-endpoint {endpoint}: that port is already in use (another asfm "
                            "daemon?); leave the option out and the demo picks a free one")
     args.zenoh_endpoint = endpoint
+    from .sim_cmd import drone_names, human_names  # the sim world's default names
+
     names, humans = drone_names(n), human_names(n)
     ports = _free_udp_ports(n, args.mavlink_port)
     keys = {d: Keys(args.site, d) for d in names}
