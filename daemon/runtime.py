@@ -113,6 +113,9 @@ class Daemon:
 
     def __init__(self, cfg: DaemonConfig, *, predictor=None, vehicle=None, zenoh_config=None) -> None:
         self.cfg = cfg
+        # Telemetry.source: who sent it, for the other daemons' check (tracker); alone, "" keeps the
+        # earlier release's bytes. A constant of the config, not worked out every tick.
+        self._tel_source = cfg.drone if any(n != cfg.drone for n in cfg.drones.names) else ""
         self.keys = Keys(cfg.site, cfg.drone)
         if predictor is None:
             from .model.predictor import load_predictor
@@ -640,8 +643,7 @@ class Daemon:
             setpoint_rate_hz=self._rate(self._sent_times, now),
             latency_ms=latency, mocap_age_ms=age, guards=guards, counters=counters,
             nearest_drone_m=tr.nearest_drone_m(), drones=tr.neighbour_report,
-            # who sent it, for the other daemons' check (tracker); alone: the earlier release's bytes
-            source=self.cfg.drone if any(n != self.cfg.drone for n in self.cfg.drones.names) else "",
+            source=self._tel_source,
         )
         self._seq += 1
         self._pub_tel.put(encode(tel))
