@@ -145,6 +145,12 @@ class ControlSection(_Section, frozen=True):
     in_air_height_m: tunable(float, "landed state unknown (no EXTENDED_SYS_STATE): an armed drone higher "
                              "than this is in the air; below takeoff_height_m [m]", gt=0, le=100) = 0.3
     land_timeout_s: tunable(float, "a landing not done by then is reported [s]", **_TIMEOUT_S) = 30.0
+    # The autopilot's own land descends blind; under the daemon's velocity control the descent keeps
+    # the separation floor, the approach envelope, the other drones' separation and downwash.
+    land_descent_mps: tunable(float, "LANDING in the air with a fresh pose: descend under the guards at "
+                              "this speed to the fence's lowest usable height (model.guards fence_min z + "
+                              "fence_margin_m), then the autopilot lands; 0: the autopilot's land at once "
+                              "[m/s]", ge=0, le=3) = 0.7
     telemetry: tunable(bool, "publish telemetry on Zenoh every tick") = True
     cpu_latency_us: tunable(int, "≥ 0: hold a PM QoS request for at most this CPU wake-up latency while "
                             "running (asfm.daemon.cpu_latency; needs deploy/99-asfm-cpu-latency.rules); "

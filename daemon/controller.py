@@ -364,18 +364,20 @@ def fence_reaction_s(r: VehicleResponse, lead_gain: float, a_b: float) -> np.nda
 
 
 def hold_step(
-    scene: Scene, state: ControllerState, params: ControllerParams
+    scene: Scene, state: ControllerState, params: ControllerParams, target: np.ndarray | None = None,
 ) -> tuple[Guarded, ControllerState]:
     """HOLD (pure): a zero-velocity target through :func:`shape_and_guard` — the drone brakes
     within the acceleration and jerk limits, and still gives way to walkers and other drones,
     keeps the separation floor, the drones' separation and downwash, and the geofence. The held
-    heading and force low-pass carry over."""
+    heading and force low-pass carry over. ``target`` (..., 3) [m/s] instead of zero: the guarded
+    descent of a landing, (0, 0, −v), through the same guards (the fence's floor stops it)."""
     r = scene.drone_pos
     people, people_mask = people_with_human(scene)
     n_people, d_people = fm.pair_geometry(r[..., None, :], 0.0, people, params.person_height_m,
                                           state.shaping.vel[..., None, :])
     n_people, d_people = n_people[..., 0, :, :], d_people[..., 0, :]
-    g = shape_and_guard(np.zeros_like(r), scene, state.shaping, params, people, n_people, d_people,
+    v_target = np.zeros_like(r) if target is None else np.broadcast_to(target, r.shape).astype(float)
+    g = shape_and_guard(v_target, scene, state.shaping, params, people, n_people, d_people,
                         people_mask, lead=params.anticipation.lead_gain * state.vehicle.lead)
     return g, state.after(g, params)
 

@@ -161,6 +161,8 @@ class Daemon:
         self._tick_times: deque[float] = deque(maxlen=64)
         self._sent_times: deque[float] = deque(maxlen=256)
         self._stream_in_takeoff = False
+        self._descending = False  # LANDING's guarded descent streams (_land_sequence)
+        self._descent_target = np.zeros(3)
         self._vehicle_seq = 0
         self._tasks: set[asyncio.Task] = set()
         self._guided_task: asyncio.Task | None = None
@@ -446,14 +448,19 @@ class Daemon:
         a = None if self._ctrl is None else self._ctrl.accel_ff
         return None if a is None else _t3(a)
 
+    def _in_air(self, vs: VehicleState, drone: np.ndarray | None) -> bool:
+        """The vehicle's landed state, or without one (no EXTENDED_SYS_STATE) armed and above
+        ``control.in_air_height_m`` in the mocap."""
+        return vs.landed_state in ("in_air", "takeoff", "landing") or (
+            vs.landed_state == "unknown" and vs.armed and drone is not None
+            and drone[2] > self.cfg.control.in_air_height_m
+        )
+
     def _facts(self, now: float, vs: VehicleState | None = None) -> Facts:
         vs = vs or self.vehicle.state()
         tr, bodies, sc = self.tracker, self.cfg.bodies, self.cfg.supervisor
         drone = tr.position_of(bodies.drone)
-        in_air = vs.landed_state in ("in_air", "takeoff", "landing") or (
-            vs.landed_state == "unknown" and vs.armed and drone is not None
-            and drone[2] > self.cfg.control.in_air_height_m
-        )
+        in_air = self._in_air(vs, drone)
         human_age, drone_age = tr.age_s(bodies.human, now), tr.age_s(bodies.drone, now)
         drone_cause = human_cause = ""
         frozen_after = self.cfg.tracker.frozen_after_s
@@ -506,7 +513,8 @@ class Daemon:
         setpoint = None
         guards: list[str] = []
         # Nothing commands a disarmed vehicle (the supervisor leaves FOLLOW/HOLD for it too).
-        stream = (sup.streaming and facts.vehicle_connected and vs.armed
+        descending = self._descending and state == "LANDING"
+        stream = ((sup.streaming or descending) and facts.vehicle_connected and vs.armed
                   and (state != "TAKEOFF" or self._stream_in_takeoff))
         if stream:
             if state == "FOLLOW" and scene is not None:
@@ -527,7 +535,9 @@ class Daemon:
                 if scene is not None:  # HOLD: brake to zero through the same guards as FOLLOW
                     if self._ctrl is None:
                         self._ctrl = ControllerState.initial(scene, self.cfg.model)
-                    held, self._ctrl = hold_step(scene, self._ctrl, self.cfg.model)
+                    # LANDING's guarded descent: straight down, through HOLD's guards
+                    target = self._descent_target if descending else None
+                    held, self._ctrl = hold_step(scene, self._ctrl, self.cfg.model, target)
                     v, held_nearest = held.velocity, held.nearest_person_m
                     guards = [name for name, on in (("approach", held.approach_limited),
                                                     ("separation_floor", held.floor_active),
@@ -725,9 +735,55 @@ class Daemon:
         raise TimeoutError(f"did not climb {climb_m:.2f} m above {base_z:.2f} m (its height when armed) "
                            f"within {c.takeoff_timeout_s:g} s")
 
+    def _descent_floor_m(self) -> float:
+        """The lowest height the guards let the drone fly: the fence's floor plus its margin [m]."""
+        g = self.cfg.model.guards
+        return float(g.fence_min[2] + g.fence_margin_m)
+
+    def _may_descend(self) -> bool:
+        """The guarded descent needs the vehicle connected, armed, in the air and taking velocity
+        setpoints (OFFBOARD/GUIDED), and a fresh pose of the drone (its own guards need it)."""
+        vs, now = self.vehicle.state(), time.monotonic()
+        drone = self.tracker.position_of(self.cfg.bodies.drone)
+        fresh = self.tracker.age_s(self.cfg.bodies.drone, now) < self.cfg.supervisor.drone_timeout_s
+        return (vs.connected and vs.armed and vs.guided and fresh and drone is not None
+                and self._in_air(vs, drone) and self.tracker.scene(now) is not None)
+
+    async def _guarded_descent(self) -> None:
+        """Descend at ``control.land_descent_mps`` under the guards (the tick streams HOLD's path
+        with a downward target) until within 0.15 m of the fence's floor, or the time that takes
+        plus 5 s (a descent the guards hold up: a person or a drone below), or until a condition
+        of :meth:`_may_descend` fails; then the autopilot's land takes over."""
+        rate, sup = self.cfg.control.land_descent_mps, self.supervisor
+        d = self.tracker.position_of(self.cfg.bodies.drone)
+        if rate <= 0 or d is None or not self._may_descend():
+            return
+        floor = self._descent_floor_m()
+        budget = max(0.0, float(d[2]) - floor) / rate + 5.0
+        self._descent_target = np.array([0.0, 0.0, -rate])
+        self._descending = True
+        t0 = time.monotonic()
+        why = "timed out"
+        try:
+            while sup.state == "LANDING":
+                d = self.tracker.position_of(self.cfg.bodies.drone)
+                if d is not None and d[2] <= floor + 0.15:
+                    why = f"at {d[2]:.2f} m"
+                    break
+                if not self._may_descend():
+                    why = "its preconditions lost (link, mode or pose)"
+                    break
+                if time.monotonic() - t0 > budget:
+                    break
+                await asyncio.sleep(0.05)
+        finally:
+            self._descending = False
+        log.info("guarded descent ended after %.1f s (%s): the autopilot lands", time.monotonic() - t0, why)
+
     async def _land_sequence(self) -> None:
         sup = self.supervisor
         deadline = time.monotonic() + self.cfg.control.land_timeout_s
+        await self._guarded_descent()
         sent = False
         while sup.state == "LANDING" and time.monotonic() < deadline:
             if not sent:

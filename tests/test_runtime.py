@@ -65,6 +65,7 @@ class Feed(threading.Thread):
         self.pub = MocapPublisher(session, key)
         self.sim = sim
         self.human: tuple[float, float, float] | None = HUMAN  # None: the human is not seen
+        self.pedestrian: tuple[float, float, float] = PEDESTRIAN
         self.seq = 0
         self.last_good_seq = 0
         self.published_seqs: dict[str, list[int]] = {}
@@ -75,7 +76,7 @@ class Feed(threading.Thread):
         ts = self.sim.true_state()
         human = self.human if human is ... else human
         bodies = [Body(name="drone1", kind="drone", position=ts.position, orientation=ts.orientation),
-                  Body(name="ped1", kind="pedestrian", position=PEDESTRIAN)]
+                  Body(name="ped1", kind="pedestrian", position=self.pedestrian)]
         if human is not None:
             bodies.append(Body(name="human", kind="human", position=human))
         return MocapFrame(schema=schema, seq=seq, stamp_s=time.monotonic(), source="test", bodies=bodies)
@@ -458,6 +459,67 @@ def test_operator_flight_and_losing_the_human():
             assert sim.true_state().on_ground and not sim.armed
             st = await rig.status()
             assert st.state == "LANDED"
+
+    run(scenario())
+
+
+def test_landing_descends_under_the_guards_then_the_autopilot_lands():
+    """LANDING in the air: the daemon descends at control.land_descent_mps through HOLD's guards
+    (a person stepping next to the descending drone is escaped from), and only near the fence's
+    floor hands over to the autopilot's land, which disarms on the ground."""
+    async def scenario():
+        async with Rig() as rig:
+            sim, cfg = rig.sim, rig.daemon.cfg
+            await rig.take_off()
+            await rig.settle(0.5)
+            start = time.monotonic()
+            r = await rig.control("land")
+            assert r.ok, r.message
+
+            def descending():
+                return [t for t in rig.since(start) if t.state == "LANDING" and t.setpoint is not None]
+
+            # from whatever it was doing (here still climbing to the companion height) to
+            # straight down, within the shaper's limits
+            await rig.wait(lambda: (ds := descending()) and ds[-1].setpoint.velocity[2] < -0.3, 5.0,
+                           "a descending setpoint")
+            assert sim.mode == "OFFBOARD"  # still under the daemon's velocity control
+            vz = [t.setpoint.velocity[2] for t in descending()]
+            assert all(b <= a + 1e-9 for a, b in zip(vz, vz[1:], strict=False)), vz
+            # A person steps beside the descending drone, inside the floor's reach: it escapes.
+            d = sim.true_state().position
+            rig.feed.pedestrian = (d[0] + 0.65, d[1], 0.0)
+            stepped = time.monotonic()
+            await rig.wait(lambda: any("separation_floor" in t.guards for t in rig.since(stepped)
+                                       if t.state == "LANDING"), 3.0, "the floor in the descent")
+            away = [t for t in rig.since(stepped) if t.state == "LANDING" and "separation_floor" in t.guards]
+            assert away[-1].setpoint.velocity[0] < -0.05, away[-1].setpoint  # away from the person (−x)
+            floor = cfg.model.guards.fence_min[2] + cfg.model.guards.fence_margin_m
+            landing_z = None
+            while rig.daemon.supervisor.state == "LANDING" and time.monotonic() - start < 15.0:
+                if landing_z is None and sim.mode != "OFFBOARD":
+                    landing_z = sim.true_state().position[2]
+                await asyncio.sleep(0.02)
+            await rig.wait_state("LANDED", 10.0)
+            assert landing_z is not None and landing_z <= floor + 0.25, (landing_z, sim.mode)
+            assert sim.true_state().on_ground and not sim.armed
+            streamed = descending()
+            assert min(t.drone_position[2] for t in streamed if t.drone_position) <= floor + 0.2
+
+    run(scenario())
+
+
+def test_landing_without_a_fresh_drone_pose_is_the_autopilots_at_once():
+    """No guarded descent without a pose to guard it (nor with land_descent_mps 0): the land
+    command goes out with no LANDING setpoint before it."""
+    async def scenario():
+        async with Rig(control={"land_descent_mps": 0.0}) as rig:
+            await rig.take_off()
+            start = time.monotonic()
+            r = await rig.control("land")
+            assert r.ok, r.message
+            await rig.wait_state("LANDED", 10.0)
+            assert not [t for t in rig.since(start) if t.state == "LANDING" and t.setpoint is not None]
 
     run(scenario())
 
