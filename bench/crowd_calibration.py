@@ -89,6 +89,7 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ethucy"
 CALIBRATION_SEED_BASE = 7_900_000_000
 FIT_LO, FIT_HI = 0.03, 0.60  # the bins the fitness covers [1/m²]
 RATE_TOL, SPEED_TOL = 0.30, 0.15  # the goals: ±30 % encounters, ±15 % moving speed
+ACCEL_TOL = 0.30  # stage 4: ±30 % on the moving accelerations' p90 and p99
 D_FIXED = PER_PER_ZANLUNGO.d
 LAM_FIXED = 0.986
 # log10 F0.5 [m/s²], B [m], k [1/s], ρ0 [1/m²], g_min [-], v0 [m/s]
@@ -119,6 +120,7 @@ class Walkers(msgspec.Struct, frozen=True):
     v0: float = PEDESTRIAN_FREE_SPEED_MPS
     speed_density: bool = True
     exponent: float = 1.0  # CrowdParams.repulsion_speed_exponent
+    desired_accel: float = 0.0  # CrowdParams.desired_accel_mps2 (0: the classic walker)
 
     def crowd_params(self) -> CrowdParams:
         # room in the neighbour list for every other within 2 m up to where g reaches its floor
@@ -126,6 +128,7 @@ class Walkers(msgspec.Struct, frozen=True):
         return CrowdParams.for_reaction("oblivious", person=self.person, speed_density=self.speed_density,
                                         speed_rho0_per_m2=self.rho0, speed_floor=self.g_min,
                                         repulsion_speed_exponent=self.exponent,
+                                        desired_accel_mps2=self.desired_accel,
                                         max_neighbours=max(12, math.ceil(sat)))
 
     def scenario(self):
@@ -152,17 +155,22 @@ def sim_rows(w: Walkers, seed_base: int = CALIBRATION_SEED_BASE, agent_experimen
     return cs.summarize(cs.pool(levels.values(), "sim"))
 
 
-def compare(sim: list[dict], real: list[dict]) -> dict:
-    """Per fitted bin: the rate and moving-speed ratios sim / real, the fitness, the worst bin in
-    tolerance units (≤ 1: both goals met everywhere) and the pass flags."""
+def compare(sim: list[dict], real: list[dict], accel: bool = False) -> dict:
+    """Per fitted bin: the rate and moving-speed ratios sim / real (and with ``accel`` the moving
+    acceleration's p90 and p99 ratios), the fitness, the worst bin in tolerance units (≤ 1: every
+    goal met everywhere) and the pass flags."""
     sel = [i for i, r in enumerate(real)
            if r["density_lo"] >= FIT_LO - 1e-9 and r["density_hi"] <= FIT_HI + 1e-9]
-    rate = np.array([sim[i]["rate_per_person_min"] / real[i]["rate_per_person_min"] for i in sel])
-    v = np.array([sim[i]["speed_moving_median_mps"] / real[i]["speed_moving_median_mps"] for i in sel])
-    # no encounter at all in a bin: ln 0 → a large finite penalty, so the search can climb out
-    lr = np.log(np.maximum(np.nan_to_num(rate, nan=1e-3), 1e-3)) / math.log(1.0 + RATE_TOL)
-    lv = np.log(np.maximum(np.nan_to_num(v, nan=1e-3), 1e-3)) / math.log(1.0 + SPEED_TOL)
-    return {
+
+    def ratio(key):
+        return np.array([sim[i][key] / real[i][key] for i in sel])
+
+    def units(x, tol):  # no encounter in a bin: ln 0 → a large finite penalty the search can climb out of
+        return np.log(np.maximum(np.nan_to_num(x, nan=1e-3), 1e-3)) / math.log(1.0 + tol)
+
+    rate, v = ratio("rate_per_person_min"), ratio("speed_moving_median_mps")
+    lr, lv = units(rate, RATE_TOL), units(v, SPEED_TOL)
+    out = {
         "bins": [(real[i]["density_lo"], real[i]["density_hi"]) for i in sel],
         "rate_ratio": rate,
         "speed_ratio": v,
@@ -171,6 +179,15 @@ def compare(sim: list[dict], real: list[dict]) -> dict:
         "rate_ok": bool(np.all(np.abs(rate - 1.0) <= RATE_TOL)),
         "speed_ok": bool(np.all(np.abs(v - 1.0) <= SPEED_TOL)),
     }
+    if accel:  # the tail of the paths' bends: one goal, its two quantiles weighed half each
+        a90, a99 = ratio("accel_moving_p90_mps2"), ratio("accel_moving_p99_mps2")
+        l90, l99 = units(a90, ACCEL_TOL), units(a99, ACCEL_TOL)
+        out.update(accel90_ratio=a90, accel99_ratio=a99,
+                   fitness=out["fitness"] + 0.5 * float(np.mean(l90**2) + np.mean(l99**2)),
+                   worst=max(out["worst"], float(np.max(np.abs(l90))), float(np.max(np.abs(l99)))),
+                   accel_ok=bool(np.all(np.abs(a90 - 1.0) <= ACCEL_TOL)
+                                 and np.all(np.abs(a99 - 1.0) <= ACCEL_TOL)))
+    return out
 
 
 def with_f05(p: SocialParams, B: float, f05: float) -> SocialParams:
@@ -181,8 +198,9 @@ def with_f05(p: SocialParams, B: float, f05: float) -> SocialParams:
 def describe(w: Walkers) -> str:
     p = w.person
     rel = f"ρ0={w.rho0:.3g} g_min={w.g_min:.3g}" if w.speed_density else "no speed relation"
+    aw = f", a_w={w.desired_accel:.3g}" if w.desired_accel > 0 else ""
     return (f"k={p.k:.3g} A={p.A:.4g} B={p.B:.3g} d={p.d:.3g} lam={p.lam:.3g} "
-            f"(F0.5={force_at_half_metre(p):.3g} m/s²), {rel}, v0={w.v0:.3g}")
+            f"(F0.5={force_at_half_metre(p):.3g} m/s²), {rel}, v0={w.v0:.3g}, p={w.exponent:g}{aw}")
 
 
 def report(name: str, c: dict, cpu_s: float | None = None) -> None:
@@ -192,6 +210,10 @@ def report(name: str, c: dict, cpu_s: float | None = None) -> None:
     print("   bin          " + " ".join(f"{lo:.2f}-{hi:.2f}" for lo, hi in c["bins"]))
     print("   rate ratio   " + " ".join(f"{x:9.2f}" for x in c["rate_ratio"]))
     print("   speed ratio  " + " ".join(f"{x:9.2f}" for x in c["speed_ratio"]), flush=True)
+    if "accel90_ratio" in c:
+        print(f"   accel ±30 % {'PASS' if c['accel_ok'] else 'fail'}")
+        print("   accel p90    " + " ".join(f"{x:9.2f}" for x in c["accel90_ratio"]))
+        print("   accel p99    " + " ".join(f"{x:9.2f}" for x in c["accel99_ratio"]), flush=True)
 
 
 def main(argv=None) -> int:
@@ -205,6 +227,9 @@ def main(argv=None) -> int:
                     help="only the thesis set, the previous proposal and the default")
     ap.add_argument("--stage2-only", action="store_true", help="only the grids, from STAGE1_BEST")
     ap.add_argument("--stage3-only", action="store_true", help="only the exponent grid, from STAGE1_BEST")
+    ap.add_argument("--accel", action="store_true",
+                    help="stage 4: the search with the desired-velocity limit and the acceleration goal")
+    ap.add_argument("--workers", type=int, default=1, help="stage 4: candidates evaluated in parallel")
     args = ap.parse_args(argv)
     if not args.data.is_dir():
         print(f"ETH/UCY data not found at {args.data}", file=sys.stderr)
@@ -229,6 +254,9 @@ def main(argv=None) -> int:
         return 0
     if args.stage3_only:
         stage3(args, real, Walkers(*STAGE1_BEST))
+        return 0
+    if args.accel:
+        stage4(args, real)
         return 0
     w1 = Walkers(*STAGE1_BEST) if args.stage2_only else stage1(args, real)
     stage3(args, real, stage2(args, real, w1))
@@ -305,6 +333,56 @@ def stage3(args, real, w2: Walkers) -> Walkers:
             report(f"  p {p:g} F0.5 ×{m:g} " + describe(w), c)
     _, _, w, c = min(scored, key=lambda s: (round(s[0], 2), s[1]))
     report(f"best, p {w.exponent:g} " + describe(w), c)
+    return w
+
+
+# Stage 4: log10 F0.5 [m/s²], B [m], k [1/s], λ [-], a_w [m/s²], ρ0 [1/m²], g_min [-], v0 [m/s];
+# the speed exponent p held at stage 3's 2.
+BOUNDS4 = [(math.log10(0.5), math.log10(8.0)), (0.25, 1.2), (1.5, 6.0), (0.1, 1.0), (0.3, 1.5),
+           (0.1, 0.6), (0.3, 0.75), (1.25, 1.7)]
+
+
+def walkers4_from_x(x) -> Walkers:
+    f05, B, k, lam = 10.0 ** x[0], float(x[1]), float(x[2]), float(x[3])
+    person = SocialParams(k=k, A=f05 * math.exp((0.5 - D_FIXED) / B), B=B, d=D_FIXED, lam=lam)
+    return Walkers(person, rho0=float(x[5]), g_min=float(x[6]), v0=float(x[7]), exponent=2.0,
+                   desired_accel=float(x[4]))
+
+
+def _fitness4(x, real, n):
+    return compare(sim_rows(walkers4_from_x(x), agent_experiments=n), real, accel=True)["fitness"]
+
+
+def stage4(args, real) -> Walkers:
+    """Differential evolution over BOUNDS4 with the acceleration goal (:func:`compare`, accel):
+    the walkers' desired velocity limited to a_w (CrowdParams.desired_accel_mps2), from the
+    default set with a_w 0.6 in the initial population."""
+    import functools
+
+    from scipy.optimize import differential_evolution
+
+    d = CrowdParams()
+    x0 = [math.log10(force_at_half_metre(d.person)), d.person.B, d.person.k, d.person.lam, 0.6,
+          d.speed_rho0_per_m2, d.speed_floor, PEDESTRIAN_FREE_SPEED_MPS]
+    t0 = time.time()
+    gen = [0]
+
+    def callback(xk, convergence=None):
+        gen[0] += 1
+        w = walkers4_from_x(xk)
+        print(f"  generation {gen[0]}  {time.time() - t0:7.1f} s wall  best {describe(w)}", flush=True)
+
+    fit = functools.partial(_fitness4, real=real, n=args.agent_experiments)
+    res = differential_evolution(fit, BOUNDS4, maxiter=args.maxiter, popsize=args.popsize, seed=args.seed,
+                                 polish=False, tol=1e-3, init="sobol", x0=x0, callback=callback,
+                                 workers=args.workers,
+                                 updating="deferred" if args.workers > 1 else "immediate")
+    w = walkers4_from_x(res.x)
+    print(f"\nstage 4: {res.nfev} evaluations, {time.time() - t0:.0f} s wall, fitness {res.fun:.3f}, "
+          f"{res.message}")
+    for n in (args.agent_experiments, 2 * args.agent_experiments):
+        report(f"stage 4 best at {n} agent-experiments " + describe(w),
+               compare(sim_rows(w, agent_experiments=n), real, accel=True))
     return w
 
 

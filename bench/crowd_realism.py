@@ -52,7 +52,7 @@ from asfm.sim.sweep import DEFAULT_DENSITIES
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parents[1] / "shared" / "data" / "ethucy"
 THESIS_SPEED_MPS = 1.2  # the scenarios' pedestrian speed before the calibration [m/s]
-GOAL_LO, GOAL_HI, RATE_TOL, SPEED_TOL = 0.03, 0.60, 0.30, 0.15
+GOAL_LO, GOAL_HI, RATE_TOL, SPEED_TOL, ACCEL_TOL = 0.03, 0.60, 0.30, 0.15, 0.30
 
 
 def crowds(thesis: bool = True) -> dict:
@@ -95,6 +95,36 @@ def goal_table(real: list[dict], sims: dict[str, list[dict]]) -> str:
                      + f" {r['speed_moving_median_mps']:6.2f} " + " ".join(f"{v:>16}" for v in spd))
     lines.append("bins passing: " + ", ".join(f"{n} encounters {c[0]}/{nb}, speed {c[1]}/{nb}"
                                              for n, c in count.items()))
+    return "\n".join(lines)
+
+
+def accel_table(real: list[dict], sims: dict[str, list[dict]]) -> str:
+    """Per bin of the goals: the moving person-frames' acceleration p50 / p90 / p99 [m/s²], real
+    and each crowd; p90 and p99 within ±30 % PASS/fail (the tail: how hard people turn and stop);
+    a last line counts the passing bins."""
+    names = list(sims)
+    keys = ("accel_moving_p50_mps2", "accel_moving_p90_mps2", "accel_moving_p99_mps2")
+    head = (f"{'density /m²':<12} {'real p50/p90/p99':>17} "
+            + " ".join(f"{n[:10] + ' p50/p90/p99':>30}" for n in names))
+    lines = [head, "-" * len(head)]
+    count = {n: 0 for n in names}
+    nb = 0
+    for i, r in enumerate(real):
+        if not (r["density_lo"] >= GOAL_LO - 1e-9 and r["density_hi"] <= GOAL_HI + 1e-9):
+            continue
+        nb += 1
+        cells = []
+        for n in names:
+            x = sims[n][i]
+            ok = all(abs(x[k] / r[k] - 1.0) <= ACCEL_TOL for k in keys[1:])
+            count[n] += ok
+            cells.append(f"{'/'.join(_f(x[k], '.2f') for k in keys)} "
+                         f"({x[keys[1]] / r[keys[1]]:.2f}×, {x[keys[2]] / r[keys[2]]:.2f}×) "
+                         f"{'PASS' if ok else 'fail'}")
+        lines.append(f"{r['density_lo']:.2f}–{r['density_hi']:.2f}    "
+                     f"{'/'.join(_f(r[k], '.2f') for k in keys):>17} " + " ".join(f"{c:>30}" for c in cells))
+    lines.append("bins passing (p90 and p99 within ±30 %): "
+                 + ", ".join(f"{n} {c}/{nb}" for n, c in count.items()))
     return "\n".join(lines)
 
 
@@ -280,6 +310,9 @@ def main(argv=None) -> int:
           "and median speed of the moving [m/s],\neach crowd's value, its deviation from the real one "
           f"and PASS/fail (encounters ±{RATE_TOL:.0%}, speed ±{SPEED_TOL:.0%})\n")
     print(goal_table(real_bins, sim_bins))
+    print("\nTable 0b — the paths' accelerations by local density (moving person-frames, 0.4 s grid, "
+          "bench/crowd_calibration.py stage 4's goal on p90 and p99)\n")
+    print(accel_table(real_bins, sim_bins))
     print()
     print("Table 1 — by local density (person-minutes, close encounters per person-minute ± Poisson error "
           "on the distinct episodes,\ncontact fraction, nearest neighbour median / p10 [m], speed median and "

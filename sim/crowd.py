@@ -111,6 +111,19 @@ class CrowdParams:
     come closer, as the goal force k·v0·g that holds them against the repulsion shrinks by g
     (without it, slowed walkers are pushed apart into a lattice and stop meeting at all);
 
+    The desired velocity, limited where a_w > 0 (``desired_accel_mps2`` for the pedestrians,
+    ``human_desired_accel_mps2`` for the accompanied humans, :class:`Crowd`'s ``humans``): the
+    goal force pulls towards a desired velocity v_d,i (state of :class:`Crowd`, starting at the
+    walker's velocity) that moves towards the classic target v0,i·g(ρ̄_i)·s·ĝ_i by at most a_w·dt a step:
+
+        v_d,i ← v_d,i + clip_|·|(v0,i·g·s·ĝ_i − v_d,i, a_w·dt),      f_goal,i = k (v_d,i − v_i)
+
+    so where a goal jumps (a destination reached, a waypoint passed) the walker slows into the
+    turn and cuts its corner along the chord of its old and new velocity, changing its intention
+    at most a_w m/s² (a U-turn: stop and go back), where the classic walker turns at k·|Δv|, several
+    m/s². Real walkers' paths bend at 0.15 m/s² in the median and below 0.8 in 99 % of moving
+    person-frames (ETH/UCY, bench/crowd_realism.py).
+
     g_min = ``speed_floor`` and ρ0 = ``speed_rho0_per_m2``: g is bounded in [g_min, 1], flat
     near ρ = 0 (people walk alone at their own speed), steepest at ρ0/√2 and levelling off at the
     floor, the shape of ETH/UCY's moving speed against local density (1.35 m/s at 0.03–0.06 /m²,
@@ -140,8 +153,16 @@ class CrowdParams:
     density_radius_m: float = 2.0  # R: radius of the perceived density disk [m]
     density_tau_s: float = 2.0  # τ: low-pass of the perceived density [s] (a few steps of gait)
     repulsion_speed_exponent: float = 2.0  # p: f_ij on i × g(ρ̄_i)^p [-] (ETH/UCY fit: 1 meets too rarely)
+    # a_w (class docstring): 0 = the goal force pulls towards v0·s·ĝ at once (the classic walker)
+    desired_accel_mps2: float = 0.0  # a_w of the pedestrians [m/s²]
+    # a_w of the accompanied humans (Crowd's ``humans``) [m/s²]: their sharp turns peak as real
+    # walkers' do (bench/human_turns.py: median 0.73 against ETH/UCY's 0.70 m/s²; classic 1.57)
+    human_desired_accel_mps2: float = 0.5
 
     def __post_init__(self) -> None:
+        for name in ("desired_accel_mps2", "human_desired_accel_mps2"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"CrowdParams: {name} must be ≥ 0, got {getattr(self, name)}")
         if self.speed_density:
             if not (self.speed_rho0_per_m2 > 0 and 0 < self.speed_floor <= 1
                     and self.density_radius_m > 0 and self.density_tau_s >= 0):
@@ -305,12 +326,15 @@ def _scatter_add(acc: np.ndarray, flat: np.ndarray, f: np.ndarray) -> np.ndarray
 
 
 def _social_accel_numpy(pos, vel, goal, v0, mask, nb_idx, nb_valid, params: CrowdParams,
-                        person_scale, drone_pos, drone_live, drone_owner) -> np.ndarray:
+                        person_scale, drone_pos, drone_live, drone_owner, desired_vel=None) -> np.ndarray:
     """Goal, person–person and drone accelerations of :func:`crowd_accel`, numpy: (E, A, 3);
     the drones as :func:`_drones` gives them."""
     E, A = mask.shape
     h = params.person_height_m
-    acc = fm.goal_force(pos, vel, goal, params.person.k, v0[..., None], params.r_slow_m)
+    if desired_vel is None:
+        acc = fm.goal_force(pos, vel, goal, params.person.k, v0[..., None], params.r_slow_m)
+    else:
+        acc = params.person.k * (desired_vel - vel)
     P = pos.reshape(E * A, 3)
     V = vel.reshape(E * A, 3)
     X, Y = P[:, 0], P[:, 1]
@@ -430,6 +454,15 @@ def _kernel_env(E: int, drone_pos, drone_mask, drone_owner, cylinders, cylinders
             c(bm, dtype=bool))
 
 
+def _kernel_desired(E: int, A: int, desired_vel, mode: int, dvmax=None) -> tuple[np.ndarray, int, np.ndarray]:
+    """The kernels' desired-velocity array, mode and per-agent step limit (VD_CLASSIC with
+    zeros when ``desired_vel`` is None)."""
+    dv = np.zeros((E, A)) if dvmax is None else np.ascontiguousarray(dvmax, dtype=float)
+    if desired_vel is None:
+        return np.zeros((E, A, 3)), _kern.VD_CLASSIC, dv
+    return np.ascontiguousarray(desired_vel, dtype=float), mode, dv
+
+
 def crowd_accel(
     pos: np.ndarray,
     vel: np.ndarray,
@@ -448,9 +481,12 @@ def crowd_accel(
     cylinders_mask: np.ndarray | None = None,
     boxes: np.ndarray | None = None,
     boxes_mask: np.ndarray | None = None,
+    desired_vel: np.ndarray | None = None,
     jit: bool | None = None,
 ) -> np.ndarray:
     """Acceleration of every agent (module docstring), horizontal, zero for masked agents.
+    ``desired_vel`` (E, A, 3) [m/s]: the goal force pulls towards it, k (v_d − v), instead of
+    towards v0·s·ĝ (the limited desired velocity of :class:`Crowd`, ``CrowdParams.desired_accel_mps2``).
 
     pos, vel, goal (E, A, 3); v0 (E, A) the desired speeds in force [m/s] (:class:`Crowd` passes
     v0,i · g(ρ̄_i), the speed–density relation); mask (E, A); nb_idx, nb_valid
@@ -476,10 +512,11 @@ def crowd_accel(
             c(pos, dtype=float), c(vel, dtype=float), c(goal, dtype=float),
             c(np.broadcast_to(v0, (E, A)), dtype=float), c(scale, dtype=float), c(mask, dtype=bool),
             c(nb_idx, dtype=np.int64), c(nb_valid, dtype=bool), _kernel_params(params, 0.0),
-            *_kernel_env(E, drone_pos, drone_mask, drone_owner, cylinders, cylinders_mask, boxes, boxes_mask))
+            *_kernel_env(E, drone_pos, drone_mask, drone_owner, cylinders, cylinders_mask, boxes, boxes_mask),
+            *_kernel_desired(E, A, desired_vel, _kern.VD_GIVEN))
     P = pos.reshape(E * A, 3)
     acc = _social_accel_numpy(pos, vel, goal, v0, mask, nb_idx, nb_valid, params, person_scale,
-                              *_drones(E, drone_pos, drone_mask, drone_owner))
+                              *_drones(E, drone_pos, drone_mask, drone_owner), desired_vel)
     near = np.zeros((E, A), dtype=bool)
     rc = params.obstacle_cutoff_m
     if cylinders is not None and cylinders.shape[-2]:
@@ -561,9 +598,10 @@ class Crowd:
     """People of E experiments in one set of arrays, with their Verlet neighbour list.
 
     pos, vel, goal (E, A, 3) [z = 0], v0 (E, A) each walker's own (free) desired speed [m/s],
-    mask (E, A). Agent 0 of each experiment is the accompanied human (the world's choice): the
-    physics treats it as every other walker (speed–density relation included) except for its
-    reaction to the drone (``CrowdParams.human_drone``).
+    mask (E, A). Agents 0 … ``humans`` − 1 of each experiment are the accompanied humans (the
+    world's choice): the physics treats them as every other walker (speed–density relation
+    included) except for their reaction to the drones (``CrowdParams.human_drone``, by the drones'
+    owners) and their desired-velocity limit (``CrowdParams.human_desired_accel_mps2``).
 
     State besides the bodies: ``density`` (E, A) the low-passed perceived density ρ̄ [1/m²]
     (NaN until the first step, which starts it at the instantaneous ρ: a crowd placed dense does
@@ -578,6 +616,7 @@ class Crowd:
         v0: np.ndarray,
         mask: np.ndarray,
         params: CrowdParams | None = None,
+        humans: int = 1,
     ) -> None:
         self.params = params or CrowdParams()
         self.pos = np.array(pos, dtype=float)
@@ -599,6 +638,11 @@ class Crowd:
         self.nb_valid = np.zeros((E, A, 0), dtype=bool)
         self.rebuilds = 0
         self.density = np.full((E, A), np.nan)
+        # the limited desired velocity v_d (CrowdParams' a_w); NaN until the first step
+        self.desired_vel = np.full((E, A, 3), np.nan)
+        p = self.params
+        self.desired_accel = np.broadcast_to(  # a_w per agent [m/s²]: the first ``humans`` are accompanied
+            np.where(np.arange(A) < humans, p.human_desired_accel_mps2, p.desired_accel_mps2), (E, A))
         _warm_up()
 
     def desired_speed(self) -> np.ndarray:
@@ -613,6 +657,9 @@ class Crowd:
         the neighbour search in one compiled pass, :func:`asfm.sim.crowd_kernels.crowd_step_core`)."""
         p = self.params
         self._refresh_neighbours()
+        limited = bool((self.desired_accel > 0.0).any())
+        if limited and np.isnan(self.desired_vel).any():  # a walker starts intending what it does
+            self.desired_vel = np.where(np.isnan(self.desired_vel), self.vel, self.desired_vel)
         if _kern.ENABLED if jit is None else jit:
             first = bool(np.isnan(self.density).all())
             E = self.mask.shape[0]
@@ -624,16 +671,22 @@ class Crowd:
             # new arrays, as the numpy path makes: a caller may keep the last step's
             pos, vel, rho = (np.array(a, dtype=float, order="C") for a in (self.pos, self.vel, self.density))
             c = np.ascontiguousarray
+            vd, mode, dvmax = _kernel_desired(E, self.mask.shape[1],
+                                              np.array(self.desired_vel) if limited else None,
+                                              _kern.VD_LIMITED, self.desired_accel * dt)
             acc = _kern.crowd_step_core(
                 pos, vel, c(self.goal, dtype=float), c(self.v0, dtype=float), c(self.mask, dtype=bool),
                 c(self.nb_idx, dtype=np.int64), c(self.nb_valid, dtype=bool), rho, first,
-                _kernel_params(p, float(dt)), *_kernel_env(E, *ks))
+                _kernel_params(p, float(dt)), *_kernel_env(E, *ks), vd, mode, dvmax)
             self.pos, self.vel, self.density = pos, vel, rho
+            if limited:
+                self.desired_vel = vd
             self._since_rebuild_s += dt
             return acc
         v0, scale = self._speed_terms(dt)
+        desired = self._limit_desired(v0, dt) if limited else None
         acc = crowd_accel(self.pos, self.vel, self.goal, v0, self.mask, self.nb_idx, self.nb_valid, p,
-                          person_scale=scale, jit=False, **env)
+                          person_scale=scale, desired_vel=desired, jit=False, **env)
         self._advance(acc, dt)
         return acc
 
@@ -645,6 +698,23 @@ class Crowd:
             self.nb_idx, self.nb_valid = find_neighbours(self.pos[..., :2], self.mask, p)
             self._since_rebuild_s = 0.0
             self.rebuilds += 1
+
+    def _limit_desired(self, v0: np.ndarray, dt: float) -> np.ndarray:
+        """Move the desired velocity v_d of the limited agents (a_w > 0) towards v0·s·ĝ by at
+        most a_w·dt (:class:`CrowdParams`), masked agents' unchanged, and keep it; → the
+        velocities the goal force pulls towards (E, A, 3): v_d, or v0·s·ĝ for a classic walker."""
+        p = self.params
+        e, dist = fm.unit(self.goal - self.pos)
+        s = np.minimum(1.0, dist / p.r_slow_m) if p.r_slow_m > 0 else np.ones_like(dist)
+        target = (v0 * s)[..., None] * e
+        d = target - self.desired_vel
+        n = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
+        lim = self.desired_accel * dt
+        f = np.where(n > lim, lim / np.where(n > lim, n, 1.0), 1.0)
+        on = self.desired_accel > 0.0
+        new = self.desired_vel + d * f[..., None]
+        self.desired_vel = np.where((self.mask & on)[..., None], new, self.desired_vel)
+        return np.where(on[..., None], self.desired_vel, target)
 
     def _speed_terms(self, dt: float) -> tuple[np.ndarray, np.ndarray | None]:
         """Update the low-passed density ρ̄ over ``dt``; → (v0 · g(ρ̄) (E, A), the person-force

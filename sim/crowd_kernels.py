@@ -5,7 +5,9 @@ Per agent i (of E·A, masked agents skipped), in this order (the numpy path's su
 
     a_i = f_goal,i + Σ_{j ∈ nb(i), r_ij < r_c} s_i · f_ij + Σ_k f_drone,ik         [m/s²]
 
-- f_goal = k (v0_i · min(1, |g − r|/r_slow) · ê(g − r) − v)   (:func:`~asfm.daemon.model.forces.goal_force`);
+- f_goal = k (v0_i · min(1, |g − r|/r_slow) · ê(g − r) − v)   (:func:`~asfm.daemon.model.forces.goal_force`),
+  or with a limited desired velocity (``CrowdParams.desired_accel_mps2``, ``human_desired_accel_mps2``)
+  k (v_d,i − v), v_d,i moved towards that target by at most a_w,i·dt a step;
 - f_ij = A · exp(min((d − r_ij)/B, 50)) · w(φ) · n̂_ij, r_ij the body distance of two upright
   segments of one height (their horizontal distance), n̂ from j to i, w = λ + (1 − λ)(1 + cos φ)/2,
   cos φ = −n̂ · ê_i (1 below ``still_speed``) (:func:`~asfm.daemon.model.forces.interaction_forces`);
@@ -93,6 +95,9 @@ def _pair(ox, oy, oz, ex, ey, ez, speed, A, B, d, lam, still):
  O_A, O_B, O_D, O_CUT, RHO_R2, RHO_AREA, RHO_LP, SPEED_DENSITY, G_MIN, RHO0, P_EXP,
  MAX_SPEED, DT, N_PARAMS) = range(33)
 
+# How the goal force treats the desired velocity (``vmode`` of :func:`_agent_accel`).
+VD_CLASSIC, VD_GIVEN, VD_LIMITED = 0, 1, 2
+
 
 @_jit(inline="always")
 def _unpack(prm):
@@ -174,9 +179,12 @@ def _obstacles(px, py, pz, e, cyl, cyl_mask, box, box_mask, oA, oB, od, ocut):
 
 @_jit(inline="always")
 def _agent_accel(e, i, pos, vel, goal, v0i, sc, nb_idx, nb_valid, q,
-                 drone_pos, drone_live, owner, cyl, cyl_mask, box, box_mask):
+                 drone_pos, drone_live, owner, cyl, cyl_mask, box, box_mask, vdes, vmode, dvmax):
     """(a_x, a_y) of agent i of experiment e (module docstring) with desired speed v0i [m/s] and
-    person-force scale sc; the walkers' obstacle forces included."""
+    person-force scale sc; the walkers' obstacle forces included. ``vmode``: VD_CLASSIC the goal
+    force towards v0i·s·ĝ; VD_GIVEN towards the desired velocity ``vdes[e, i]``; VD_LIMITED
+    first moves ``vdes[e, i]`` (in place) towards v0i·s·ĝ by at most ``dvmax[e, i]`` m/s (≤ 0:
+    this agent is a classic walker)."""
     K = nb_idx.shape[2]
     px, py, pz = pos[e, i, 0], pos[e, i, 1], pos[e, i, 2]
     vx, vy, vz = vel[e, i, 0], vel[e, i, 1], vel[e, i, 2]
@@ -186,8 +194,22 @@ def _agent_accel(e, i, pos, vel, goal, v0i, sc, nb_idx, nb_valid, q,
     r_slow = q[R_SLOW]
     s = min(1.0, gd / r_slow) if r_slow > 0 else 1.0
     vs = v0i * s
-    ax = q[K_GOAL] * (vs * ux - vx)
-    ay = q[K_GOAL] * (vs * uy - vy)
+    if vmode == VD_CLASSIC or (vmode == VD_LIMITED and not dvmax[e, i] > 0.0):
+        ax = q[K_GOAL] * (vs * ux - vx)
+        ay = q[K_GOAL] * (vs * uy - vy)
+    else:
+        if vmode == VD_LIMITED:  # CrowdParams' desired-velocity limit: |Δv_d| ≤ a_w·dt per step
+            dx = vs * ux - vdes[e, i, 0]
+            dy = vs * uy - vdes[e, i, 1]
+            n = math.sqrt(dx * dx + dy * dy)
+            lim = dvmax[e, i]
+            if n > lim:
+                f = lim / n
+                dx, dy = dx * f, dy * f
+            vdes[e, i, 0] = vdes[e, i, 0] + dx
+            vdes[e, i, 1] = vdes[e, i, 1] + dy
+        ax = q[K_GOAL] * (vdes[e, i, 0] - vx)
+        ay = q[K_GOAL] * (vdes[e, i, 1] - vy)
     # person–person over the Verlet list
     sx, sy = 0.0, 0.0
     for kk in range(K):
@@ -226,9 +248,10 @@ def _agent_accel(e, i, pos, vel, goal, v0i, sc, nb_idx, nb_valid, q,
 
 @_jit
 def crowd_accel_core(pos, vel, goal, v0, scale, mask, nb_idx, nb_valid, prm,
-                     drone_pos, drone_live, owner, cyl, cyl_mask, box, box_mask):
+                     drone_pos, drone_live, owner, cyl, cyl_mask, box, box_mask, vdes, vmode, dvmax):
     """(E, A, 3) the accelerations of :func:`asfm.sim.crowd.crowd_accel` (desired speeds v0 and
-    person-force scales ``scale`` (E, A) given), 0 for masked agents."""
+    person-force scales ``scale`` (E, A) given; ``vmode`` VD_GIVEN: the desired velocities
+    ``vdes`` (E, A, 3)), 0 for masked agents."""
     q = _unpack(prm)
     E, NA = mask.shape
     acc = np.zeros((E, NA, 3))
@@ -236,7 +259,8 @@ def crowd_accel_core(pos, vel, goal, v0, scale, mask, nb_idx, nb_valid, prm,
         for i in range(NA):
             if mask[e, i]:
                 ax, ay = _agent_accel(e, i, pos, vel, goal, v0[e, i], scale[e, i], nb_idx, nb_valid,
-                                      q, drone_pos, drone_live, owner, cyl, cyl_mask, box, box_mask)
+                                      q, drone_pos, drone_live, owner, cyl, cyl_mask, box, box_mask,
+                                      vdes, vmode, dvmax)
                 acc[e, i, 0] = ax
                 acc[e, i, 1] = ay
     return acc
@@ -244,10 +268,12 @@ def crowd_accel_core(pos, vel, goal, v0, scale, mask, nb_idx, nb_valid, prm,
 
 @_jit
 def crowd_step_core(pos, vel, goal, v0, mask, nb_idx, nb_valid, density, first, prm,
-                    drone_pos, drone_live, owner, cyl, cyl_mask, box, box_mask):
+                    drone_pos, drone_live, owner, cyl, cyl_mask, box, box_mask, vdes, vmode, dvmax):
     """One :meth:`asfm.sim.crowd.Crowd.step` after the neighbour search, in place on pos, vel
-    (E, A, 3) and density (E, A); returns the accelerations (E, A, 3). ``first``: the density
-    starts at the instantaneous one. ``prm``: the packed parameters (the slot constants)."""
+    (E, A, 3), density (E, A) and, with ``vmode`` VD_LIMITED, the desired velocities ``vdes``
+    (E, A, 3) of the agents whose ``dvmax`` (E, A) [m/s per step] is > 0; returns the
+    accelerations (E, A, 3). ``first``: the density starts at the
+    instantaneous one. ``prm``: the packed parameters (the slot constants)."""
     q = _unpack(prm)
     E, NA = mask.shape
     K = nb_idx.shape[2]
@@ -285,7 +311,8 @@ def crowd_step_core(pos, vel, goal, v0, mask, nb_idx, nb_valid, density, first, 
                 elif q[P_EXP] != 0.0:
                     sc = g ** q[P_EXP]
             ax, ay = _agent_accel(e, i, pos, vel, goal, v0i, sc, nb_idx, nb_valid, q,
-                                  drone_pos, drone_live, owner, cyl, cyl_mask, box, box_mask)
+                                  drone_pos, drone_live, owner, cyl, cyl_mask, box, box_mask, vdes, vmode,
+                                  dvmax)
             acc[e, i, 0] = ax
             acc[e, i, 1] = ay
     # semi-implicit Euler (forces.integrate), horizontal speed ≤ MAX_SPEED, people stay on the floor

@@ -46,6 +46,13 @@ Definitions (units: m, s, m/s, 1/m², per person-minute):
   ``speed_moving_*``: over person-frames at or above ``MOVING_MPS`` (0.3 m/s): real scenes hold
   people standing (waiting, chatting: a quarter of the person-frames in hotel, zara2 and
   students001 are below 0.2 m/s), simulated walkers always walk to a destination.
+- **Sharp turns** (:func:`turn_peaks`): a heading change of ≥ 60° within 3.2 s while walking at
+  ≥ 0.5 m/s; per turn its peak acceleration. ETH/UCY's six test files hold 161 (median 75°,
+  peak p25 / p50 / p75 / p90 0.58 / 0.70 / 0.88 / 1.10 m/s²).
+- **Acceleration** [m/s²]: |v(t + dt) − v(t − dt)| / (2·dt) of those central-difference velocities
+  (five consecutive samples, 1.6 s), over the moving person-frames: how sharply people turn and
+  change pace. The real tracks are annotated at 2.5 Hz and interpolated in between, so this is
+  the acceleration of a walker's path at the scale of a stride or two, not of its gait.
 
 Sources: the data are the ETH/UCY leave-one-scene-out ``test`` files (Pellegrini et al., ICCV
 2009; Lerner et al., Computer Graphics Forum 2007), read in place (``read_ethucy``; the folder's
@@ -349,6 +356,67 @@ def speed(grid: Grid) -> np.ndarray:
     return out
 
 
+def acceleration(grid: Grid) -> np.ndarray:
+    """(F, N) acceleration magnitude [m/s²]: |v(f+1) − v(f−1)| / (2·dt), v the central-difference
+    velocity of :func:`speed`, so over f−2 … f+2 consecutive frames (1.6 s at 0.4 s: the same
+    smoothing for real and simulated tracks); NaN where undefined."""
+    p = grid.pos
+    c = _consecutive(grid)
+    v = np.full(p.shape, np.nan)
+    ok = c[1:-1, None] & c[2:, None]
+    v[1:-1] = np.where(ok[..., None], (p[2:] - p[:-2]) / (2.0 * grid.dt_s), np.nan)
+    out = np.full(grid.present.shape, np.nan)
+    out[1:-1] = np.linalg.norm(v[2:] - v[:-2], axis=-1) / (2.0 * grid.dt_s)
+    return out
+
+
+TURN_MIN_RAD = math.pi / 3  # a sharp turn: the heading changes by ≥ 60° …
+TURN_WINDOW_FRAMES = 8  # … within 8 frames (3.2 s at 0.4 s) …
+TURN_MIN_SPEED_MPS = 0.5  # … while walking at ≥ 0.5 m/s
+
+
+def turn_peaks(grid: Grid, min_turn_rad: float = TURN_MIN_RAD, window: int = TURN_WINDOW_FRAMES,
+               min_speed_mps: float = TURN_MIN_SPEED_MPS) -> np.ndarray:
+    """Sharp turns and how hard they are: (T, 2) rows (peak acceleration [m/s²], turn [rad]).
+
+    On each person's runs of consecutive frames walking at ≥ ``min_speed_mps`` (central-difference
+    velocity, as :func:`speed`), the heading θ (unwrapped); a frame f is turning where
+    |θ(f + window) − θ(f)| ≥ ``min_turn_rad``; each maximal stretch of turning frames is one turn,
+    its peak the largest :func:`acceleration` over f … f + window of the stretch, its size the
+    largest heading change in it. The statistic compares how sharply people turn, whatever how
+    often they must (a 12 m arena's random destinations make its walkers turn far more often than
+    people crossing a camera's view)."""
+    p = grid.pos
+    c = _consecutive(grid)
+    v = np.full(p.shape, np.nan)
+    ok = c[1:-1, None] & c[2:, None]
+    v[1:-1] = np.where(ok[..., None], (p[2:] - p[:-2]) / (2.0 * grid.dt_s), np.nan)
+    acc = acceleration(grid)
+    sp = np.linalg.norm(v, axis=-1)
+    theta = np.arctan2(v[..., 1], v[..., 0])
+    out = []
+    for j in range(p.shape[1]):
+        walking = np.flatnonzero(np.isfinite(theta[:, j]) & (sp[:, j] >= min_speed_mps))
+        if walking.size <= window:
+            continue
+        # runs of frames consecutive in the grid and in time
+        breaks = np.flatnonzero((np.diff(walking) > 1) | ~c[walking[1:]]) + 1
+        for run in np.split(walking, breaks):
+            if run.size <= window:
+                continue
+            th = np.unwrap(theta[run, j])
+            turn = np.abs(th[window:] - th[:-window])
+            hot = np.flatnonzero(turn >= min_turn_rad)
+            if hot.size == 0:
+                continue
+            for ev in np.split(hot, np.flatnonzero(np.diff(hot) > 1) + 1):
+                a = acc[run[ev[0]]:run[min(ev[-1] + window, run.size - 1)] + 1, j]
+                a = a[np.isfinite(a)]
+                if a.size:
+                    out.append((float(a.max()), float(turn[ev].max())))
+    return np.array(out, dtype=float).reshape(-1, 2)
+
+
 # -- close encounters ------------------------------------------------------------------------
 
 
@@ -401,7 +469,8 @@ def encounters(grid: Grid, r_in: float = ENCOUNTER_M, hysteresis: float = HYSTER
 @dataclass(frozen=True)
 class Samples:
     """Per person-frame figures of one or more trajectory sets (pooled with :func:`pool`):
-    density [1/m²], nn [m] (inf alone), speed [m/s] (NaN undefined); episode_density [1/m²] the
+    density [1/m²], nn [m] (inf alone), speed [m/s] and accel [m/s²] (NaN undefined,
+    :func:`acceleration`); episode_density [1/m²] the
     local density of each participant at each episode's start (two per episode); dt_s the
     person-time per person-frame; pair_frames / contact_pair_frames over all co-present pairs."""
 
@@ -413,6 +482,7 @@ class Samples:
     pair_frames: int
     contact_pair_frames: int
     name: str = ""
+    accel: np.ndarray | None = None  # None: not measured (all NaN in the figures)
 
 
 def measure(grid: Grid, walkable: Walkable | None = None, smooth_s: float = DENSITY_SMOOTH_S,
@@ -430,7 +500,8 @@ def measure(grid: Grid, walkable: Walkable | None = None, smooth_s: float = DENS
     pair_frames = int(np.sum(n_present * (n_present - 1) // 2))
     contact_pairs = int(np.sum(fp.pair_d < CONTACT_M))
     nn = fp.nn
-    return Samples(rho[ok], nn[ok], v[ok], ep_rho, grid.dt_s, pair_frames, contact_pairs, grid.name)
+    return Samples(rho[ok], nn[ok], v[ok], ep_rho, grid.dt_s, pair_frames, contact_pairs, grid.name,
+                   acceleration(grid)[ok])
 
 
 def pool(samples: Iterable[Samples], name: str = "") -> Samples:
@@ -448,7 +519,12 @@ def pool(samples: Iterable[Samples], name: str = "") -> Samples:
         sum(x.pair_frames for x in s),
         sum(x.contact_pair_frames for x in s),
         name or "+".join(x.name for x in s),
+        np.concatenate([_accel_of(x) for x in s]),
     )
+
+
+def _accel_of(s: Samples) -> np.ndarray:
+    return s.accel if s.accel is not None else np.full(s.speed.shape, np.nan)
 
 
 def _figures(s: Samples, sel: np.ndarray, ep_sel: np.ndarray) -> dict:
@@ -458,6 +534,8 @@ def _figures(s: Samples, sel: np.ndarray, ep_sel: np.ndarray) -> dict:
     v = s.speed[sel]
     v = v[np.isfinite(v)]
     vm = v[v >= MOVING_MPS]
+    a = _accel_of(s)[sel]
+    am = a[np.isfinite(a) & (s.speed[sel] >= MOVING_MPS)]  # moving person-frames, as the speed
 
     def q(a, p):
         return float(np.percentile(a, p)) if a.size else float("nan")
@@ -480,6 +558,9 @@ def _figures(s: Samples, sel: np.ndarray, ep_sel: np.ndarray) -> dict:
         "speed_q75_mps": q(v, 75),
         "speed_moving_median_mps": q(vm, 50),
         "moving_frac": float(vm.size / v.size) if v.size else float("nan"),
+        "accel_moving_p50_mps2": q(am, 50),
+        "accel_moving_p90_mps2": q(am, 90),
+        "accel_moving_p99_mps2": q(am, 99),
     }
 
 
@@ -490,7 +571,8 @@ def summarize(s: Samples, bins: Sequence[float] | None = DENSITY_BINS) -> list[d
     a lower bound), density_mean, contact_frac, close_frac (share of
     person-frames with a neighbour within 0.5 m: time spent close, where the rate counts
     entries), nn_median_m, nn_p10_m,
-    speed_median/q25/q75_mps, speed_moving_median_mps, moving_frac; the all-frames row also
+    speed_median/q25/q75_mps, speed_moving_median_mps, moving_frac, accel_moving_p50/p90/p99_mps2
+    (:func:`acceleration` of the moving person-frames, ≥ ``MOVING_MPS``); the all-frames row also
     contact_pair_frac (pair-frames < 0.3 m over all co-present pair-frames)."""
     finite = np.isfinite(s.density)
     if bins is None:

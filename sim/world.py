@@ -501,7 +501,7 @@ class World:
         self._simple = fly == (0,)
         # drone k of the flying ones accompanies agent fly[k], who reacts to it as its own human
         self._owners = np.asarray(fly, dtype=np.int64)
-        self.crowd = Crowd(pos, vel, goal, v0, np.ones((E, A), dtype=bool), self.crowd_params)
+        self.crowd = Crowd(pos, vel, goal, v0, np.ones((E, A), dtype=bool), self.crowd_params, humans=H)
         self.leg_deadline_s = 2.0 * dist / np.maximum(v0, 0.1) + 5.0
 
         self.cylinders = np.broadcast_to(scenario.cylinder_array(), (E, len(scenario.cylinders), 4)).copy()

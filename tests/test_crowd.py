@@ -468,3 +468,81 @@ def test_slowed_walkers_feel_the_person_forces_scaled_by_their_speed_factor():
     person_force = full[0, 0] - alone[0, 0]  # agent 0's push from agent 1
     assert np.linalg.norm(person_force) > 0.5 and no_drone[0, 0, 0] < 0  # pushed away from x = 0.8
     np.testing.assert_allclose(half[0, 0], alone[0, 0] + 0.5 * person_force, atol=1e-12)
+
+
+def _turner(desired_accel: float):
+    """One walker at 1.2 m/s along +x whose goal is suddenly straight behind it."""
+    params = CrowdParams(human_desired_accel_mps2=desired_accel)  # agent 0: the accompanied human
+    return Crowd(np.array([[[0.0, 0.0, 0.0]]]), np.array([[[1.2, 0.0, 0.0]]]),
+                 np.array([[[-8.0, 0.1, 0.0]]]), np.full((1, 1), 1.2), np.ones((1, 1), dtype=bool), params)
+
+
+def test_a_walker_with_a_limited_desired_velocity_turns_back_gently():
+    """CrowdParams' a_w (here the human's): the desired velocity moves at most a_w·dt a step, so a
+    goal jumping behind the walker is a stop and a walk back at about a_w, not the classic
+    walker's k·|Δv| (≈ 12 m/s² here)."""
+    dt, a_w = 0.05, 0.8
+    classic, gentle = _turner(0.0), _turner(a_w)
+    a_classic = max(float(np.linalg.norm(classic.step(dt)[0, 0])) for _ in range(40))
+    vd, acc = [], []
+    for _ in range(200):
+        acc.append(float(np.linalg.norm(gentle.step(dt)[0, 0])))
+        vd.append(gentle.desired_vel[0, 0].copy())
+    assert a_classic > 5.0
+    steps = [float(np.linalg.norm(b - a)) for a, b in zip(vd, vd[1:], strict=False)]
+    assert max(steps) <= a_w * dt + 1e-12
+    # the walker's own acceleration lags its intention (relaxation k) and never exceeds it by much
+    assert max(acc) <= 1.05 * a_w, max(acc)
+    assert gentle.pos[0, 0, 0] < -2.0  # and it got there: walking back towards its goal
+    assert gentle.vel[0, 0, 0] < -0.5
+
+
+def test_the_classic_walker_is_unchanged_to_the_bit_and_keeps_no_desired_velocity():
+    a = _turner(0.0)
+    # the pedestrians' limit does not touch the accompanied human (agent 0)
+    b = Crowd(a.pos, a.vel, a.goal, a.v0, a.mask,
+              CrowdParams(desired_accel_mps2=0.5, human_desired_accel_mps2=0.0))
+    c = Crowd(a.pos, a.vel, a.goal, a.v0, a.mask, CrowdParams(human_desired_accel_mps2=0.0))
+    for _ in range(20):
+        a.step(0.05)
+        b.step(0.05)
+        c.step(0.05)
+    np.testing.assert_array_equal(a.pos, c.pos)
+    np.testing.assert_array_equal(a.pos, b.pos)
+    assert np.isnan(a.desired_vel).all()
+
+
+def test_the_limited_desired_velocity_walks_the_same_on_both_paths():
+    from asfm.sim import crowd_kernels
+
+    if not crowd_kernels.ENABLED:
+        pytest.skip("numba absent or ASFM_NO_JIT set: one path only")
+    rng = np.random.default_rng(4)
+    E, A = 2, 30
+    pos = np.zeros((E, A, 3))
+    pos[..., :2] = rng.uniform(-5, 5, (E, A, 2))
+    vel = np.zeros((E, A, 3))
+    vel[..., :2] = rng.normal(0, 0.8, (E, A, 2))
+    goal = np.zeros((E, A, 3))
+    goal[..., :2] = rng.uniform(-6, 6, (E, A, 2))
+    mask = np.ones((E, A), dtype=bool)
+    mask[1, -3:] = False
+    p = CrowdParams(desired_accel_mps2=1.0, human_desired_accel_mps2=0.5)
+
+    def walk(use_jit, humans=2):
+        c = Crowd(pos, vel, goal, np.full((E, A), 1.3), mask, p, humans=humans)
+        for _ in range(40):
+            c.step(0.05, jit=use_jit)
+        return c
+
+    ref, other = walk(False), walk(True)
+    np.testing.assert_allclose(other.pos, ref.pos, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(other.desired_vel, ref.desired_vel, rtol=0, atol=1e-9)
+    assert np.abs(ref.pos - pos)[mask].max() > 1.0
+    # the pedestrians' and the humans' limits are their own: other humans, another walk
+    assert np.abs(walk(True, humans=0).pos - other.pos).max() > 1e-3
+    # and the forces alone (crowd_accel with the desired velocity given) agree too
+    idx, valid = ref.nb_idx, ref.nb_valid
+    args = (ref.pos, ref.vel, ref.goal, np.full((E, A), 1.3), mask, idx, valid, p)
+    np.testing.assert_allclose(crowd_accel(*args, desired_vel=ref.desired_vel, jit=True),
+                               crowd_accel(*args, desired_vel=ref.desired_vel, jit=False), rtol=0, atol=1e-12)

@@ -137,6 +137,33 @@ def test_speed_of_a_constant_velocity_track_is_its_speed_whatever_the_sampling()
         assert np.allclose(s[1:-1], 1.3)
 
 
+def _corner(radius_m: float, speed_mps: float = 1.2, dt: float = 0.05):
+    """A walker along +x that turns 90° left on an arc of ``radius_m`` and walks on along +y."""
+    s = np.arange(0.0, 20.0, speed_mps * dt)  # arc length: 8 m straight, the arc, then straight
+    arc = 0.5 * np.pi * radius_m
+    x = np.where(s < 8, s, np.where(s < 8 + arc, 8 + radius_m * np.sin((s - 8) / radius_m), 8 + radius_m))
+    y = np.where(s < 8, 0.0, np.where(s < 8 + arc, radius_m * (1 - np.cos((s - 8) / radius_m)),
+                                      radius_m + (s - 8 - arc)))
+    t = s / speed_mps
+    return cs.resample(cs.Trajectories(t, np.zeros(t.size, dtype=int), x, y))
+
+
+def test_a_sharp_turn_is_found_once_with_its_size_and_a_peak_that_grows_as_the_corner_tightens():
+    wide, tight = cs.turn_peaks(_corner(2.0)), cs.turn_peaks(_corner(0.8))
+    assert wide.shape == tight.shape == (1, 2)
+    assert np.isclose(tight[0, 1], np.pi / 2, atol=0.05) and np.isclose(wide[0, 1], np.pi / 2, atol=0.05)
+    # v²/R = 0.72 m/s² on the wide arc, read within 5 %; the 1.6 s differences blur the tight
+    # one (1.8 m/s²) but keep the order
+    assert abs(wide[0, 0] / 0.72 - 1) < 0.05 and tight[0, 0] > 1.5 * wide[0, 0]
+    # a corner too gentle for 60° within 3.2 s is no sharp turn
+    assert cs.turn_peaks(_corner(4.0)).shape == (0, 2)
+    straight = cs.resample(cs.Trajectories(np.arange(50) * 0.4, np.zeros(50, dtype=int),
+                                           np.arange(50) * 0.5, np.zeros(50)))
+    assert cs.turn_peaks(straight).shape == (0, 2)
+    a = cs.acceleration(straight)[:, 0]
+    assert np.allclose(a[np.isfinite(a)], 0.0) and np.isnan(a[:2]).all()
+
+
 def test_resampling_puts_every_track_on_multiples_of_the_step_by_linear_interpolation():
     t = 0.13 + np.arange(200) * 0.05  # 0.13 … 10.08 s
     x, y = np.sin(t), 0.5 * t
