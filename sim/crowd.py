@@ -454,6 +454,11 @@ def _kernel_env(E: int, drone_pos, drone_mask, drone_owner, cylinders, cylinders
             c(bm, dtype=bool))
 
 
+# The kernels' desired-velocity arguments of a classic crowd: never read (VD_CLASSIC), so any size
+_NO_DESIRED_VEL = np.zeros((0, 0, 3))
+_NO_DVMAX = np.zeros((0, 0))
+
+
 def _kernel_desired(E: int, A: int, desired_vel, mode: int, dvmax=None) -> tuple[np.ndarray, int, np.ndarray]:
     """The kernels' desired-velocity array, mode and per-agent step limit (VD_CLASSIC with
     zeros when ``desired_vel`` is None)."""
@@ -641,6 +646,7 @@ class Crowd:
         # the limited desired velocity v_d (CrowdParams' a_w); NaN until the first step
         self.desired_vel = np.full((E, A, 3), np.nan)
         p = self.params
+        self._dvmax, self._dvmax_dt = None, None
         self.desired_accel = np.broadcast_to(  # a_w per agent [m/s²]: the first ``humans`` are accompanied
             np.where(np.arange(A) < humans, p.human_desired_accel_mps2, p.desired_accel_mps2), (E, A))
         _warm_up()
@@ -671,16 +677,17 @@ class Crowd:
             # new arrays, as the numpy path makes: a caller may keep the last step's
             pos, vel, rho = (np.array(a, dtype=float, order="C") for a in (self.pos, self.vel, self.density))
             c = np.ascontiguousarray
-            vd, mode, dvmax = _kernel_desired(E, self.mask.shape[1],
-                                              np.array(self.desired_vel) if limited else None,
-                                              _kern.VD_LIMITED, self.desired_accel * dt)
+            if limited:  # v_d in place; the per-step limit a_w·dt built once per dt
+                if self._dvmax_dt != dt:
+                    self._dvmax, self._dvmax_dt = np.ascontiguousarray(self.desired_accel * dt), dt
+                vd, mode, dvmax = self.desired_vel, _kern.VD_LIMITED, self._dvmax
+            else:
+                vd, mode, dvmax = _NO_DESIRED_VEL, _kern.VD_CLASSIC, _NO_DVMAX
             acc = _kern.crowd_step_core(
                 pos, vel, c(self.goal, dtype=float), c(self.v0, dtype=float), c(self.mask, dtype=bool),
                 c(self.nb_idx, dtype=np.int64), c(self.nb_valid, dtype=bool), rho, first,
                 _kernel_params(p, float(dt)), *_kernel_env(E, *ks), vd, mode, dvmax)
             self.pos, self.vel, self.density = pos, vel, rho
-            if limited:
-                self.desired_vel = vd
             self._since_rebuild_s += dt
             return acc
         v0, scale = self._speed_terms(dt)
