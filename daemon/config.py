@@ -148,9 +148,11 @@ class ControlSection(_Section, frozen=True):
     # The autopilot's own land descends blind; under the daemon's velocity control the descent keeps
     # the separation floor, the approach envelope, the other drones' separation and downwash.
     land_descent_mps: tunable(float, "LANDING in the air with a fresh pose: descend under the guards at "
-                              "this speed to the fence's lowest usable height (model.guards fence_min z + "
-                              "fence_margin_m), then the autopilot lands; 0: the autopilot's land at once "
-                              "[m/s]", ge=0, le=3) = 0.7
+                              "this speed to land_handover_m, then the autopilot lands; 0: the autopilot's "
+                              "land at once [m/s]", ge=0, le=3) = 0.7
+    land_handover_m: tunable(float, "the guarded descent hands over to the autopilot's land at this "
+                             "height (the geofence's floor does not hold it up); below takeoff_height_m "
+                             "[m]", gt=0, le=100) = 0.2
     telemetry: tunable(bool, "publish telemetry on Zenoh every tick") = True
     cpu_latency_us: tunable(int, "≥ 0: hold a PM QoS request for at most this CPU wake-up latency while "
                             "running (asfm.daemon.cpu_latency; needs deploy/99-asfm-cpu-latency.rules); "
@@ -160,6 +162,9 @@ class ControlSection(_Section, frozen=True):
         if not self.frame_grace_s < 1.0 / self.rate_hz:
             raise ValueError(f"frame_grace_s: must be below one control period (1/rate_hz = "
                              f"{1000.0 / self.rate_hz:.1f} ms), got {self.frame_grace_s:g} s")
+        if not self.land_handover_m < self.takeoff_height_m:
+            raise ValueError(f"land_handover_m: must be below takeoff_height_m "
+                             f"({self.takeoff_height_m:g} m), got {self.land_handover_m:g}")
         if not self.in_air_height_m < self.takeoff_height_m:
             raise ValueError(f"in_air_height_m: must be below takeoff_height_m "
                              f"({self.takeoff_height_m:g} m), got {self.in_air_height_m:g}")

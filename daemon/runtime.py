@@ -20,6 +20,8 @@ setpoint stream never stalls.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
+import functools
 import logging
 import math
 import os
@@ -66,6 +68,8 @@ from .tracker import Tracker
 log = logging.getLogger("asfm.daemon")
 
 SWITCH_INTERVAL_S = 0.0005
+HANDOVER_TOLERANCE_M = 0.1  # the guarded descent hands over this close above land_handover_m [m]
+KEY_SOURCES_KEPT = 64  # mocap keys whose source is remembered (more are parsed frame by frame)
 LINK_TRAIL_TICKS = 512  # the drone's recent positions kept (> heartbeat_timeout_s at 50 Hz: 10 s)
 
 
@@ -176,6 +180,8 @@ class Daemon:
         self._drone_trail: deque[tuple[float, np.ndarray]] = deque(maxlen=LINK_TRAIL_TICKS)
         self._refusals = RateLimitedLog(log)
         self._drone_guards: list[str] = []  # the drone guards active on the last tick
+        # mocap key → the source it names ("" for none): parsed once per key, not once per frame
+        self._key_sources: dict[str, str] = {}
 
     # ================================================================ lifecycle
     async def run(self) -> int:
@@ -286,7 +292,7 @@ class Daemon:
         """(receive time, payload, key, publisher) of each mocap sample since the last batch."""
         newest = None
         newest_recv_s = items[-1][0]
-        source_of = self.keys.source_of
+        key_sources = self._key_sources
         for recv_s, data, key, publisher in items:
             try:
                 frame = decode(MocapFrame, data)
@@ -298,7 +304,11 @@ class Daemon:
                 if n <= 5 or n % 1000 == 0:  # every bad frame is counted; the log is rate-limited
                     log.warning("dropped mocap frame (%d so far): %s", n, exc)
                 continue
-            if self.tracker.ingest(frame, recv_s, publisher, source_of(key) or ""):
+            if (key_source := key_sources.get(key)) is None:
+                key_source = self.keys.source_of(key) or ""
+                if len(key_sources) < KEY_SOURCES_KEPT:
+                    key_sources[key] = key_source
+            if self.tracker.ingest(frame, recv_s, publisher, key_source):
                 newest = frame
         if self._armed and self.tracker.counters.accepted != self._last_tick_frames:
             self._fire()  # the tick first: it is what the frame's latency is measured to
@@ -536,8 +546,9 @@ class Daemon:
                     if self._ctrl is None:
                         self._ctrl = ControllerState.initial(scene, self.cfg.model)
                     # LANDING's guarded descent: straight down, through HOLD's guards
-                    target = self._descent_target if descending else None
-                    held, self._ctrl = hold_step(scene, self._ctrl, self.cfg.model, target)
+                    model, target = ((self._descent_model, self._descent_target) if descending
+                                     else (self.cfg.model, None))
+                    held, self._ctrl = hold_step(scene, self._ctrl, model, target)
                     v, held_nearest = held.velocity, held.nearest_person_m
                     guards = [name for name, on in (("approach", held.approach_limited),
                                                     ("separation_floor", held.floor_active),
@@ -735,10 +746,21 @@ class Daemon:
         raise TimeoutError(f"did not climb {climb_m:.2f} m above {base_z:.2f} m (its height when armed) "
                            f"within {c.takeoff_timeout_s:g} s")
 
+    @functools.cached_property
+    def _descent_model(self):
+        """The model the guarded descent flies: the configured one with the geofence's floor
+        lowered so that it stops the descent at ``control.land_handover_m`` (its walls as they are)."""
+        m = self.cfg.model
+        g = m.guards
+        z = min(g.fence_min[2], self.cfg.control.land_handover_m - g.fence_margin_m)
+        lo = (g.fence_min[0], g.fence_min[1], z)
+        return dataclasses.replace(m, guards=dataclasses.replace(g, fence_min=lo))
+
     def _descent_floor_m(self) -> float:
-        """The lowest height the guards let the drone fly: the fence's floor plus its margin [m]."""
+        """Where the guarded descent hands over: ``control.land_handover_m``, or the fence's
+        lowest usable height where that is lower [m]."""
         g = self.cfg.model.guards
-        return float(g.fence_min[2] + g.fence_margin_m)
+        return float(min(self.cfg.control.land_handover_m, g.fence_min[2] + g.fence_margin_m))
 
     def _may_descend(self) -> bool:
         """The guarded descent needs the vehicle connected, armed, in the air and taking velocity
@@ -751,9 +773,10 @@ class Daemon:
 
     async def _guarded_descent(self) -> None:
         """Descend at ``control.land_descent_mps`` under the guards (the tick streams HOLD's path
-        with a downward target) until within 0.15 m of the fence's floor, or the time that takes
-        plus 5 s (a descent the guards hold up: a person or a drone below), or until a condition
-        of :meth:`_may_descend` fails; then the autopilot's land takes over."""
+        with a downward target, on :attr:`_descent_model`) until within ``HANDOVER_TOLERANCE_M`` of
+        ``control.land_handover_m`` (the lowered fence floor brakes it to a stop there), or the
+        time that takes plus 5 s (a descent the guards hold up: a drone below), or until a
+        condition of :meth:`_may_descend` fails; then the autopilot's land takes over."""
         rate, sup = self.cfg.control.land_descent_mps, self.supervisor
         d = self.tracker.position_of(self.cfg.bodies.drone)
         if rate <= 0 or d is None or not self._may_descend():
@@ -767,7 +790,7 @@ class Daemon:
         try:
             while sup.state == "LANDING":
                 d = self.tracker.position_of(self.cfg.bodies.drone)
-                if d is not None and d[2] <= floor + 0.15:
+                if d is not None and d[2] <= floor + HANDOVER_TOLERANCE_M:
                     why = f"at {d[2]:.2f} m"
                     break
                 if not self._may_descend():

@@ -465,8 +465,9 @@ def test_operator_flight_and_losing_the_human():
 
 def test_landing_descends_under_the_guards_then_the_autopilot_lands():
     """LANDING in the air: the daemon descends at control.land_descent_mps through HOLD's guards
-    (a person stepping next to the descending drone is escaped from), and only near the fence's
-    floor hands over to the autopilot's land, which disarms on the ground."""
+    (a person stepping next to the descending drone is escaped from), below the fence's floor
+    (0.6 m usable), and only near control.land_handover_m (0.2 m) hands over to the autopilot's
+    land, which disarms on the ground."""
     async def scenario():
         async with Rig() as rig:
             sim, cfg = rig.sim, rig.daemon.cfg
@@ -494,7 +495,7 @@ def test_landing_descends_under_the_guards_then_the_autopilot_lands():
                                        if t.state == "LANDING"), 3.0, "the floor in the descent")
             away = [t for t in rig.since(stepped) if t.state == "LANDING" and "separation_floor" in t.guards]
             assert away[-1].setpoint.velocity[0] < -0.05, away[-1].setpoint  # away from the person (−x)
-            floor = cfg.model.guards.fence_min[2] + cfg.model.guards.fence_margin_m
+            floor = cfg.control.land_handover_m
             landing_z = None
             while rig.daemon.supervisor.state == "LANDING" and time.monotonic() - start < 15.0:
                 if landing_z is None and sim.mode != "OFFBOARD":
