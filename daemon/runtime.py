@@ -63,7 +63,7 @@ from .notify import Notifier
 from .ratelog import RateLimitedLog, without_figures
 from .sinks import TelemetrySinks
 from .supervisor import Facts, Supervisor
-from .tracker import Tracker
+from .tracker import DRONE_GUARDS, Tracker
 
 log = logging.getLogger("asfm.daemon")
 
@@ -78,7 +78,6 @@ def _t3(a) -> tuple[float, float, float]:
 
 
 DAEMON_QUERY_S = 1.0  # how long a starting daemon listens for another one's token [s]
-DRONE_GUARDS = ("drone_limit", "drone_escape")  # the names of the drone guards in Telemetry.guards
 
 
 def _drone_guards(g) -> list[str]:

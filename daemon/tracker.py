@@ -67,8 +67,10 @@ in the sorted site names, the same on every daemon. Each tick, for drone k:
   once and counted (``neighbour_vanished``) per episode; otherwise absent;
 - sharing while its telemetry (:meth:`Tracker.neighbour_telemetry`, its daemon's
   ``asfm/<site>/<name>/telemetry``) carried a setpoint within ``telemetry_timeout_s`` and the
-  latest one carried one and did not say the person floor held it (``separation_floor`` in its
-  guards: then it is not taking its half), it is listed, and it is not vanished: its ``setpoint.velocity`` is
+  latest one carried one, said its drone guards were acting (one of :data:`DRONE_GUARDS` in its
+  guards: a drone that brakes for nobody is not taking its half, whatever this one's view of the
+  pair) and did not say the person floor held it (``separation_floor``: then it is not taking its
+  half either), it is listed, and it is not vanished: its ``setpoint.velocity`` is
   ``drones_setpoint`` and it takes half of each pair correction; otherwise the model uses its
   measured velocity and this drone takes the whole correction;
 - margin m_k = min(``margin_max_m``, ``margin_rate_mps`` · u_k) [m] added to the pair's
@@ -218,9 +220,11 @@ class _Neighbour:
     # its latest telemetry says the person floor held its command: it is not taking its half of
     # a pair's correction, so this drone takes the whole (not sharing)
     floor_held: bool = False
+    braking: bool = False  # its latest telemetry listed a drone guard (DRONE_GUARDS)
 
 
 _KIND_CODE = {"human": 0, "pedestrian": 1, "drone": 2, "obstacle": 3}
+DRONE_GUARDS = ("drone_limit", "drone_escape")  # the names of the drone guards in Telemetry.guards
 _ch = itertools.chain.from_iterable
 
 
@@ -743,6 +747,7 @@ class Tracker:
         nb.tel_seq, nb.tel_recv_s, nb.state = tel.seq, recv_s, tel.state
         nb.commanding = v is not None
         nb.floor_held = "separation_floor" in tel.guards
+        nb.braking = any(g in tel.guards for g in DRONE_GUARDS)
         if v is not None:
             nb.setpoint, nb.setpoint_recv_s = v, recv_s
         self.counters.neighbour_telemetry += 1
@@ -808,8 +813,8 @@ class Tracker:
             nb.vanished = held
             present = fresh or held
             tel_age = now_s - nb.setpoint_recv_s
-            share = (present and not held and nb.rank >= 0 and nb.commanding and not nb.floor_held
-                     and tel_age <= self.telemetry_timeout_s)
+            share = (present and not held and nb.rank >= 0 and nb.commanding and nb.braking
+                     and not nb.floor_held and tel_age <= self.telemetry_timeout_s)
             if present:
                 mask[k] = True
                 pos[k] = self._pos[i]

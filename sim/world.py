@@ -536,9 +536,10 @@ class World:
             self.drone_pos[:, 2] = cp.height_m
         self.drone_vel = np.zeros((R, 3))
         self._sent = np.zeros((R, 3))  # every drone's last command (what its telemetry tells the others)
-        # … and whether the person floor held it (its telemetry's guards): a held drone does not take
-        # its half of a pair's correction, so the others take the whole of it (not sharing)
-        self._held = np.zeros(R, dtype=bool)
+        # … and whether it is not taking its half of a pair's correction (its telemetry's guards):
+        # the person floor held it, or it braked for no drone (asfm.daemon.tracker's rule); the
+        # others then take the whole of it
+        self._held = np.ones(R, dtype=bool)
         self._vehicle = ResponseModel.at_rest_with(self.drone_vel, vehicle, self.dt_s)
         self.t = 0.0
         self.steps = 0
@@ -729,7 +730,9 @@ class World:
             self._vehicle = m
             self.drone_vel = m.vel.copy()
             self._sent = out.velocity  # the others learn it from this drone's telemetry, a tick late
-            self._held = np.asarray(out.floor_active, dtype=bool).reshape(self._held.shape)
+            if self.F > 1:
+                braking = np.asarray(out.drone_limited, dtype=bool) | np.asarray(out.drone_escape, dtype=bool)
+                self._held = (np.asarray(out.floor_active, dtype=bool) | ~braking).reshape(self._held.shape)
 
         if self.ctrl_state is None:
             cp = self.params.companion

@@ -58,9 +58,11 @@ def _frame(seq: int, t: float, others: dict[str, tuple] | None = None, kind: str
     return MocapFrame(seq=seq, stamp_s=t, source="test", bodies=bodies)
 
 
-def _tel(seq: int, state: str = "FOLLOW", velocity=SP, source: str = "bravo") -> Telemetry:
+def _tel(seq: int, state: str = "FOLLOW", velocity=SP, source: str = "bravo",
+         guards=("drone_limit",)) -> Telemetry:
+    """bravo's telemetry; by default braking for a drone (a drone guard on), so it shares."""
     return Telemetry(seq=seq, state=state, setpoint=None if velocity is None else Setpoint(velocity=velocity),
-                     source=source)
+                     source=source, guards=list(guards))
 
 
 def _report(tr: Tracker, name: str):
@@ -214,8 +216,8 @@ def test_a_neighbour_held_by_its_person_floor_does_not_share():
     taking its half of the pair's correction, so this drone takes the whole; the next message
     without it: sharing again."""
     tr = _tracker()
-    held = Telemetry(seq=1, state="FOLLOW", setpoint=Setpoint(velocity=SP), guards=["separation_floor"],
-                     source="bravo")
+    held = Telemetry(seq=1, state="FOLLOW", setpoint=Setpoint(velocity=SP),
+                     guards=["separation_floor", "drone_limit"], source="bravo")
     assert tr.neighbour_telemetry("bravo", held, 1.0)
     assert tr.ingest(_frame(1, 1.05, {"bravo": (3.0, 0.0, 1.5)}), 1.05)
     s = tr.scene(1.05)
@@ -223,6 +225,20 @@ def test_a_neighbour_held_by_its_person_floor_does_not_share():
     assert tr.neighbour_telemetry("bravo", _tel(2), 1.1)
     assert tr.ingest(_frame(2, 1.15, {"bravo": (3.0, 0.0, 1.5)}), 1.15)
     assert tr.scene(1.15).drones_sharing.tolist() == [True]
+
+
+def test_a_neighbour_braking_for_no_drone_does_not_share():
+    """Its telemetry lists no drone guard: whatever this drone's view of the pair, it is not
+    braking for it, so this drone takes the whole correction; braking (drone_limit or
+    drone_escape) again: sharing."""
+    tr = _tracker()
+    for seq, guards, share in ((1, (), False), (2, ("approach",), False), (3, ("drone_limit",), True),
+                               (4, ("drone_escape",), True), (5, (), False)):
+        t = seq * 0.1
+        assert tr.neighbour_telemetry("bravo", _tel(seq, guards=guards), t)
+        assert tr.ingest(_frame(seq, t + 0.01, {"bravo": (3.0, 0.0, 1.5)}), t + 0.01)
+        assert tr.scene(t + 0.01).drones_sharing.tolist() == [share], guards
+        assert _report(tr, "bravo").sharing is share
 
 
 def test_a_neighbour_that_vanishes_while_flying_is_held_where_it_was_then_dropped(caplog):

@@ -121,8 +121,9 @@ class NeighbourTelemetry(threading.Thread):
 
 
 def _telemetry(seq: int, velocity=SP, source: str = "bravo") -> Telemetry:
+    """bravo's daemon's telemetry, braking for a drone (its drone guard on: it shares)."""
     return Telemetry(seq=seq, stamp_s=time.monotonic(), state="FOLLOW", setpoint=Setpoint(velocity=velocity),
-                     source=source)
+                     source=source, guards=["drone_limit"])
 
 
 class Rig(DaemonRig):
@@ -270,7 +271,7 @@ def test_two_daemons_rank_alike_see_each_other_and_ctl_drone_commands_each(capsy
     """alpha and bravo, each its own daemon and simulated vehicle, on one site through a router:
     each daemon sees the other with the rank the other gives itself; `asfm ctl status --drone`
     answers for the drone named; `asfm ctl takeoff --drone alpha` flies alpha alone, and bravo's
-    daemon then flies with alpha's setpoints, sharing; `asfm watch --all --once` prints one line
+    daemon counts on alpha's half (sharing, alpha's setpoints) only while alpha brakes for a drone; `asfm watch --all --once` prints one line
     per drone; a third config naming alpha again is refused in one line naming the drone."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     udp = {n: free_port(socket.SOCK_DGRAM) for n in NAMES}
@@ -334,12 +335,10 @@ def test_two_daemons_rank_alike_see_each_other_and_ctl_drone_commands_each(capsy
             rc, out = await asyncio.to_thread(cli, "ctl", "status", "--drone", "bravo")
             assert json.loads(out)["state"] == "IDLE"  # only alpha was told
 
-            # bravo's daemon flies with alpha's commands: sharing, alpha's own last setpoint
-            await wait(lambda: (a := sees("bravo", "alpha")) is not None and a.sharing
-                       and a.state == "FOLLOW", "bravo seeing alpha share")
-            scene = daemons["bravo"].tracker.scene(time.monotonic())
-            assert scene.drones_sharing.tolist() == [True]
-            assert tuple(scene.drones_setpoint[0].tolist()) in alpha_setpoints
+            # alpha follows, braking for no drone: bravo's daemon does not count on it taking a half
+            await wait(lambda: (a := sees("bravo", "alpha")) is not None and a.state == "FOLLOW",
+                       "bravo seeing alpha follow")
+            assert not sees("bravo", "alpha").sharing
 
             # a drone no daemon of the site flies, put beside alpha: avoided, with the full margin (never
             # heard), and alpha's drone guards say so in its telemetry and its status
@@ -357,6 +356,11 @@ def test_two_daemons_rank_alike_see_each_other_and_ctl_drone_commands_each(capsy
                     return []
 
                 assert set(await asyncio.to_thread(guards_in_status)) <= {"drone_limit", "drone_escape"}
+                # alpha braking for a drone: bravo's daemon flies with alpha's commands, sharing
+                await wait(lambda: sees("bravo", "alpha").sharing, "bravo seeing alpha share")
+                scene = daemons["bravo"].tracker.scene(time.monotonic())
+                assert scene.drones_sharing.tolist() == [True, False]  # alpha; zulu, whom no daemon flies
+                assert tuple(scene.drones_setpoint[0].tolist()) in alpha_setpoints
                 assert await asyncio.to_thread(guards_in_status)
             zulu = sees("alpha", "zulu")
             assert zulu.present and zulu.rank == -1 and not zulu.sharing and zulu.margin_m == 1.0
