@@ -1,7 +1,9 @@
 """The drone and its own human: the way to a swung companion point goes round them.
 
 In the sweep's arena with nobody else (density 0), the human walks random waypoints and turns
-24–115° at each; the companion point swings round them, and a drone flying straight to it cuts
+24–115° at each; the companion point swings round them (at once for a classic walker, the human
+these levers were measured on; over a second or two for the shipped human, who turns as real
+walkers do), and a drone flying straight to it cuts
 through them (bench/RESULTS.md, the crowd section). With ``companion.around_radius_m`` the way goes
 round them; and the approach braking towards them allows for the vehicle's reaction time
 (``guards.approach_reaction_human_s``). Together they give fewer floor breaches and contacts with
@@ -16,6 +18,7 @@ import dataclasses
 import pytest
 
 from asfm.daemon.model.params import ControllerParams
+from asfm.sim.crowd import CrowdParams
 from asfm.sim.scenario import load_scenario
 from asfm.sim.sweep import BatchSpec, run_batch
 
@@ -33,10 +36,19 @@ def _fly(radius_m: float, reaction_s: float = 0.0) -> dict:
         "close": sum(r["min_separation_m"] < 0.3 for r in rows)}
 
 
+def _classic_human(monkeypatch) -> None:
+    """The world's crowd with the accompanied human a classic walker (its intention changes at
+    once: ``CrowdParams.human_desired_accel_mps2`` 0), the human these levers were measured on."""
+    make = CrowdParams.for_reaction.__func__
+    monkeypatch.setattr(CrowdParams, "for_reaction", classmethod(
+        lambda cls, reaction, **fields: make(cls, reaction, **{"human_desired_accel_mps2": 0.0, **fields})))
+
+
 @pytest.mark.slow
-def test_the_two_levers_halve_the_contacts_with_the_human():
+def test_the_two_levers_halve_the_contacts_with_a_human_who_turns_at_once(monkeypatch):
     # 128 seeds, 60 s each (breaches, the drone closing, contacts): neither lever 108, 78, 44; the
     # shipped defaults 72, 42, 21 (bench/RESULTS.md has each lever alone)
+    _classic_human(monkeypatch)
     assert ControllerParams().companion.around_radius_m == 0.9
     assert ControllerParams().guards.approach_reaction_human_s == 0.65
     neither, both = _fly(0.0, 0.0), _fly(0.9, 0.65)
@@ -45,3 +57,15 @@ def test_the_two_levers_halve_the_contacts_with_the_human():
     assert both["floor_breaches"] <= 0.8 * neither["floor_breaches"]
     assert both["breaches_drone_closed"] <= 0.7 * neither["breaches_drone_closed"]
     assert both["close"] < neither["close"]
+
+
+@pytest.mark.slow
+def test_a_human_who_turns_like_a_real_walker_is_never_touched_on_these_seeds():
+    """The shipped crowd: the human's sharp turns peak as real walkers' do (a_w 0.5 m/s²,
+    bench/human_turns.py). On the seeds where the classic human was touched 21 times with the
+    levers on, nobody comes inside 0.3 m (bench/RESULTS.md, "The accompanied human turns like a
+    real walker": 0 contacts in 556 experiments at 0 /m²)."""
+    assert CrowdParams().human_desired_accel_mps2 == 0.5
+    shipped = _fly(0.9, 0.65)
+    assert shipped["contacts"] == 0 and shipped["close"] == 0
+    assert shipped["floor_breaches"] <= 2
