@@ -271,8 +271,9 @@ def test_two_daemons_rank_alike_see_each_other_and_ctl_drone_commands_each(capsy
     """alpha and bravo, each its own daemon and simulated vehicle, on one site through a router:
     each daemon sees the other with the rank the other gives itself; `asfm ctl status --drone`
     answers for the drone named; `asfm ctl takeoff --drone alpha` flies alpha alone, and bravo's
-    daemon counts on alpha's half (sharing, alpha's setpoints) only while alpha brakes for a drone; `asfm watch --all --once` prints one line
-    per drone; a third config naming alpha again is refused in one line naming the drone."""
+    daemon counts on alpha's half (sharing, alpha's setpoints) only while alpha brakes for a
+    drone; `asfm watch --all --once` prints one line per drone; a third config naming alpha again
+    is refused in one line naming the drone."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     udp = {n: free_port(socket.SOCK_DGRAM) for n in NAMES}
     homes = {"alpha": (0.0, 0.0, 0.0), "bravo": (-3.0, 3.0, 0.0)}
