@@ -165,7 +165,6 @@ class Daemon:
         self._sent_times: deque[float] = deque(maxlen=256)
         self._stream_in_takeoff = False
         self._descending = False  # LANDING's guarded descent streams (_land_sequence)
-        self._descent_target = np.zeros(3)
         self._vehicle_seq = 0
         self._tasks: set[asyncio.Task] = set()
         self._guided_task: asyncio.Task | None = None
@@ -545,8 +544,7 @@ class Daemon:
                     if self._ctrl is None:
                         self._ctrl = ControllerState.initial(scene, self.cfg.model)
                     # LANDING's guarded descent: straight down, through HOLD's guards
-                    model, target = ((self._descent_model, self._descent_target) if descending
-                                     else (self.cfg.model, None))
+                    model, target = self._descent if descending else (self.cfg.model, None)
                     held, self._ctrl = hold_step(scene, self._ctrl, model, target)
                     v, held_nearest = held.velocity, held.nearest_person_m
                     guards = [name for name, on in (("approach", held.approach_limited),
@@ -746,20 +744,24 @@ class Daemon:
                            f"within {c.takeoff_timeout_s:g} s")
 
     @functools.cached_property
-    def _descent_model(self):
-        """The model the guarded descent flies: the configured one with the geofence's floor
-        lowered so that it stops the descent at ``control.land_handover_m`` (its walls as they are)."""
+    def _descent(self):
+        """(model, target velocity (3,) [m/s]) the guarded descent flies, constants of the config:
+        the configured model with the geofence's floor lowered so that it stops the descent at
+        ``control.land_handover_m`` (its walls as they are), and straight down at
+        ``control.land_descent_mps``."""
         m = self.cfg.model
         g = m.guards
         z = min(g.fence_min[2], self.cfg.control.land_handover_m - g.fence_margin_m)
         lo = (g.fence_min[0], g.fence_min[1], z)
-        return dataclasses.replace(m, guards=dataclasses.replace(g, fence_min=lo))
+        target = np.array([0.0, 0.0, -self.cfg.control.land_descent_mps])
+        target.flags.writeable = False
+        return dataclasses.replace(m, guards=dataclasses.replace(g, fence_min=lo)), target
 
     def _descent_floor_m(self) -> float:
-        """Where the guarded descent hands over: ``control.land_handover_m``, or the fence's
-        lowest usable height where that is lower [m]."""
-        g = self.cfg.model.guards
-        return float(min(self.cfg.control.land_handover_m, g.fence_min[2] + g.fence_margin_m))
+        """Where the guarded descent hands over: the lowest height its fence lets the drone fly
+        (``control.land_handover_m``, or the configured fence's where that is higher) [m]."""
+        g = self._descent[0].guards
+        return float(g.fence_min[2] + g.fence_margin_m)
 
     def _may_descend(self) -> bool:
         """The guarded descent needs the vehicle connected, armed, in the air and taking velocity
@@ -772,7 +774,7 @@ class Daemon:
 
     async def _guarded_descent(self) -> None:
         """Descend at ``control.land_descent_mps`` under the guards (the tick streams HOLD's path
-        with a downward target, on :attr:`_descent_model`) until within ``HANDOVER_TOLERANCE_M`` of
+        with a downward target, on :attr:`_descent`'s model) until within ``HANDOVER_TOLERANCE_M`` of
         ``control.land_handover_m`` (the lowered fence floor brakes it to a stop there), or the
         time that takes plus 5 s (a descent the guards hold up: a drone below), or until a
         condition of :meth:`_may_descend` fails; then the autopilot's land takes over."""
@@ -782,7 +784,6 @@ class Daemon:
             return
         floor = self._descent_floor_m()
         budget = max(0.0, float(d[2]) - floor) / rate + 5.0
-        self._descent_target = np.array([0.0, 0.0, -rate])
         self._descending = True
         t0 = time.monotonic()
         why = "timed out"

@@ -454,18 +454,17 @@ def _kernel_env(E: int, drone_pos, drone_mask, drone_owner, cylinders, cylinders
             c(bm, dtype=bool))
 
 
-# The kernels' desired-velocity arguments of a classic crowd: never read (VD_CLASSIC), so any size
+# The kernels' desired-velocity arguments where they are not read (VD_CLASSIC; the limit in VD_GIVEN)
 _NO_DESIRED_VEL = np.zeros((0, 0, 3))
 _NO_DVMAX = np.zeros((0, 0))
 
 
-def _kernel_desired(E: int, A: int, desired_vel, mode: int, dvmax=None) -> tuple[np.ndarray, int, np.ndarray]:
-    """The kernels' desired-velocity array, mode and per-agent step limit (VD_CLASSIC with
-    zeros when ``desired_vel`` is None)."""
-    dv = np.zeros((E, A)) if dvmax is None else np.ascontiguousarray(dvmax, dtype=float)
+def _kernel_desired(desired_vel) -> tuple[np.ndarray, int, np.ndarray]:
+    """:func:`crowd_accel`'s desired-velocity arguments of the kernel: the given velocities
+    (VD_GIVEN), or none (VD_CLASSIC); the step limit is not read in either mode."""
     if desired_vel is None:
-        return np.zeros((E, A, 3)), _kern.VD_CLASSIC, dv
-    return np.ascontiguousarray(desired_vel, dtype=float), mode, dv
+        return _NO_DESIRED_VEL, _kern.VD_CLASSIC, _NO_DVMAX
+    return np.ascontiguousarray(desired_vel, dtype=float), _kern.VD_GIVEN, _NO_DVMAX
 
 
 def crowd_accel(
@@ -518,7 +517,7 @@ def crowd_accel(
             c(np.broadcast_to(v0, (E, A)), dtype=float), c(scale, dtype=float), c(mask, dtype=bool),
             c(nb_idx, dtype=np.int64), c(nb_valid, dtype=bool), _kernel_params(params, 0.0),
             *_kernel_env(E, drone_pos, drone_mask, drone_owner, cylinders, cylinders_mask, boxes, boxes_mask),
-            *_kernel_desired(E, A, desired_vel, _kern.VD_GIVEN))
+            *_kernel_desired(desired_vel))
     P = pos.reshape(E * A, 3)
     acc = _social_accel_numpy(pos, vel, goal, v0, mask, nb_idx, nb_valid, params, person_scale,
                               *_drones(E, drone_pos, drone_mask, drone_owner), desired_vel)
@@ -649,6 +648,7 @@ class Crowd:
         self._dvmax, self._dvmax_dt = None, None
         self.desired_accel = np.broadcast_to(  # a_w per agent [m/s²]: the first ``humans`` are accompanied
             np.where(np.arange(A) < humans, p.human_desired_accel_mps2, p.desired_accel_mps2), (E, A))
+        self._limited = bool((self.desired_accel > 0.0).any())  # any walker's desired velocity limited
         _warm_up()
 
     def desired_speed(self) -> np.ndarray:
@@ -663,7 +663,7 @@ class Crowd:
         the neighbour search in one compiled pass, :func:`asfm.sim.crowd_kernels.crowd_step_core`)."""
         p = self.params
         self._refresh_neighbours()
-        limited = bool((self.desired_accel > 0.0).any())
+        limited = self._limited
         if limited and np.isnan(self.desired_vel).any():  # a walker starts intending what it does
             self.desired_vel = np.where(np.isnan(self.desired_vel), self.vel, self.desired_vel)
         if _kern.ENABLED if jit is None else jit:

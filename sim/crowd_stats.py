@@ -356,15 +356,22 @@ def speed(grid: Grid) -> np.ndarray:
     return out
 
 
-def acceleration(grid: Grid) -> np.ndarray:
-    """(F, N) acceleration magnitude [m/s²]: |v(f+1) − v(f−1)| / (2·dt), v the central-difference
-    velocity of :func:`speed`, so over f−2 … f+2 consecutive frames (1.6 s at 0.4 s: the same
-    smoothing for real and simulated tracks); NaN where undefined."""
+def _velocity(grid: Grid) -> np.ndarray:
+    """(F, N, 2) central-difference velocity (r(f+1) − r(f−1)) / (2·dt) [m/s] over consecutive
+    frames, as :func:`speed`; NaN at a track's ends and where absent."""
     p = grid.pos
     c = _consecutive(grid)
     v = np.full(p.shape, np.nan)
     ok = c[1:-1, None] & c[2:, None]
     v[1:-1] = np.where(ok[..., None], (p[2:] - p[:-2]) / (2.0 * grid.dt_s), np.nan)
+    return v
+
+
+def acceleration(grid: Grid) -> np.ndarray:
+    """(F, N) acceleration magnitude [m/s²]: |v(f+1) − v(f−1)| / (2·dt), v the central-difference
+    velocity of :func:`speed`, so over f−2 … f+2 consecutive frames (1.6 s at 0.4 s: the same
+    smoothing for real and simulated tracks); NaN where undefined."""
+    v = _velocity(grid)
     out = np.full(grid.present.shape, np.nan)
     out[1:-1] = np.linalg.norm(v[2:] - v[:-2], axis=-1) / (2.0 * grid.dt_s)
     return out
@@ -386,16 +393,13 @@ def turn_peaks(grid: Grid, min_turn_rad: float = TURN_MIN_RAD, window: int = TUR
     largest heading change in it. The statistic compares how sharply people turn, whatever how
     often they must (a 12 m arena's random destinations make its walkers turn far more often than
     people crossing a camera's view)."""
-    p = grid.pos
     c = _consecutive(grid)
-    v = np.full(p.shape, np.nan)
-    ok = c[1:-1, None] & c[2:, None]
-    v[1:-1] = np.where(ok[..., None], (p[2:] - p[:-2]) / (2.0 * grid.dt_s), np.nan)
+    v = _velocity(grid)
     acc = acceleration(grid)
     sp = np.linalg.norm(v, axis=-1)
     theta = np.arctan2(v[..., 1], v[..., 0])
     out = []
-    for j in range(p.shape[1]):
+    for j in range(v.shape[1]):
         walking = np.flatnonzero(np.isfinite(theta[:, j]) & (sp[:, j] >= min_speed_mps))
         if walking.size <= window:
             continue

@@ -539,7 +539,7 @@ class World:
         # … and whether it is not taking its half of a pair's correction (its telemetry's guards):
         # the person floor held it, or it braked for no drone (asfm.daemon.tracker's rule); the
         # others then take the whole of it
-        self._held = np.ones(R, dtype=bool)
+        self._not_sharing = np.ones(R, dtype=bool)
         self._vehicle = ResponseModel.at_rest_with(self.drone_vel, vehicle, self.dt_s)
         self.t = 0.0
         self.steps = 0
@@ -647,7 +647,7 @@ class World:
             drones = dict(drones_pos=self._peer_rows(self.drone_pos),
                           drones_vel=self._peer_rows(self.drone_vel),
                           drones_setpoint=self._peer_rows(self._sent), drones_rank=self._peer_rank,
-                          drones_sharing=~self._held.reshape(self.E, self.F)[:, self._peers].reshape(
+                          drones_sharing=~self._not_sharing.reshape(self.E, self.F)[:, self._peers].reshape(
                               self.R, self.F - 1),
                           own_rank=self._rank)
         return build_scene(
@@ -732,7 +732,8 @@ class World:
             self._sent = out.velocity  # the others learn it from this drone's telemetry, a tick late
             if self.F > 1:
                 braking = np.asarray(out.drone_limited, dtype=bool) | np.asarray(out.drone_escape, dtype=bool)
-                self._held = (np.asarray(out.floor_active, dtype=bool) | ~braking).reshape(self._held.shape)
+                held = np.asarray(out.floor_active, dtype=bool)
+                self._not_sharing = (held | ~braking).reshape(self._not_sharing.shape)
 
         if self.ctrl_state is None:
             cp = self.params.companion

@@ -159,8 +159,8 @@ def test_the_crossing_scenario_alternates_and_fits_the_area():
     np.testing.assert_array_equal(s.drones_pos[0, 0], w.drone_pos[1])  # drone 0 sees drone 1
     np.testing.assert_array_equal(s.people_pos[0, 0], w.crowd.pos[0, 1])  # … and human 1 as a person
     assert not s.drones_sharing.any()  # no drone has braked for another yet: none takes its half
-    w._held[:] = False
-    w._held[3] = True  # drone 1 of experiment 1 held by its person floor: drone 0 there takes it all
+    w._not_sharing[:] = False
+    w._not_sharing[3] = True  # drone 1 of experiment 1 held by its person floor: drone 0 there takes it all
     sharing = w.scene().drones_sharing[:, 0]
     assert sharing.tolist() == [True, True, False, True, True, True, True, True]
     assert World(load_scenario("crossing-head-on"), 2, seeds=[1, 2], drones=2).layout == ["head_on"] * 2
