@@ -496,16 +496,16 @@ def test_landing_descends_under_the_guards_then_the_autopilot_lands():
             away = [t for t in rig.since(stepped) if t.state == "LANDING" and "separation_floor" in t.guards]
             assert away[-1].setpoint.velocity[0] < -0.05, away[-1].setpoint  # away from the person (−x)
             floor = cfg.control.land_handover_m
-            landing_z = None
-            while rig.daemon.supervisor.state == "LANDING" and time.monotonic() - start < 15.0:
-                if landing_z is None and sim.mode != "OFFBOARD":
-                    landing_z = sim.true_state().position[2]
-                await asyncio.sleep(0.02)
-            await rig.wait_state("LANDED", 10.0)
-            assert landing_z is not None and landing_z <= floor + 0.25, (landing_z, sim.mode)
+            await rig.wait_state("LANDED", 25.0)
             assert sim.true_state().on_ground and not sim.armed
             streamed = descending()
             assert min(t.drone_position[2] for t in streamed if t.drone_position) <= floor + 0.2
+            # the hand-over, as the daemon saw it (the loop that sends the land command): its first
+            # LANDING tick without a setpoint after the descent finds the drone low already
+            after = [t for t in rig.since(streamed[-1].stamp_s)
+                     if t.state == "LANDING" and t.setpoint is None]
+            assert after and after[0].drone_position is not None, after[:1]
+            assert after[0].drone_position[2] <= floor + 0.25, after[0].drone_position
 
     run(scenario())
 
