@@ -247,7 +247,7 @@ def _world_drones(args, scenario, faults, names: list[str], humans: list[str], u
     homes = [(float(p[0]), float(p[1]), 0.0) for p in world.drone_pos]  # on the floor under their posts
     with contextlib.ExitStack() as stack:
         vehicles = [stack.enter_context(SimVehicle(url, autopilot=args.autopilot, home_enu=home,
-                                                   system_id=k + 1))
+                                                   system_id=k + 1, seed=scenario.seed + k))
                     for k, (url, home) in enumerate(zip(urls, homes, strict=True))]
         session = stack.enter_context(connect(args, wait_s=10.0, what="asfm sim world"))
         feed = MocapFeed(scenario, session, Keys(args.site, names[0]), vehicles, rate_hz=args.rate,

@@ -33,7 +33,9 @@ Close enough to exercise every driver path, and as hard to fly as the real autop
   field, PX4 copies their bytes.
 - Velocity response: :mod:`asfm.daemon.model.response` (the one model the sweep's vehicle and
   the controller's anticipation use too), the wanted velocity reaching it ``delay_s`` late on
-  this vehicle's own clock. Ground contact; auto-disarm after landing.
+  this vehicle's own clock; in the air, a random horizontal acceleration of the autopilot's fitted
+  size (``disturbance``, :class:`asfm.sim.vehicle_flight.Disturbance`; the presets' default,
+  none with a ``response`` given). Ground contact; auto-disarm after landing.
 - LOCAL_POSITION_NED and ATTITUDE at ``telemetry_rate_hz``; SYS_STATUS (draining battery),
   EXTENDED_SYS_STATE, GLOBAL_POSITION_INT, HOME_POSITION, SYSTEM_TIME at ``status_rate_hz``.
 
@@ -83,7 +85,7 @@ from asfm.drivers.mavlink import dialect as dl
 from asfm.drivers.mavlink import frames
 from asfm.schemas import defaults
 
-from .vehicle_flight import FlightModel
+from .vehicle_flight import DISTURBANCES, NO_DISTURBANCE, Disturbance, FlightModel
 from .vehicle_mavlink import (  # noqa: F401  (LANDED_* re-exported: tests set the landed state)
     LANDED_IN_AIR,
     LANDED_LANDING,
@@ -131,6 +133,8 @@ class SimVehicle(MavlinkSide, FlightModel):
         own_position_estimate: bool = False,
         vision_timeout_s: float = 0.5,
         response: VehicleResponse | None = None,
+        disturbance: Disturbance | None = None,
+        seed: int = 0,
         velocity_tau_s: float | None = None,
         max_accel_mps2: float | None = None,
         streams: Literal["always", "on_request"] | None = None,
@@ -168,6 +172,8 @@ class SimVehicle(MavlinkSide, FlightModel):
                                        4.0 if max_accel_mps2 is None else max_accel_mps2)
             else:
                 response = RESPONSES[autopilot]
+                # the autopilot as a whole, as hard as the real one: its fitted disturbance too
+                disturbance = DISTURBANCES[autopilot] if disturbance is None else disturbance
         elif velocity_tau_s is not None or max_accel_mps2 is not None:
             raise ValueError("give response or velocity_tau_s/max_accel_mps2, not both")
         for name, value in (
@@ -191,6 +197,9 @@ class SimVehicle(MavlinkSide, FlightModel):
         self.home_lon_deg = float(home_lon_deg)
         self.vision_timeout_s = float(vision_timeout_s)
         self.response = response
+        self.disturbance = NO_DISTURBANCE if disturbance is None else disturbance
+        self._rng = np.random.default_rng(seed)  # the disturbance's: the same flight for a seed
+        self._w = np.zeros(2)  # the disturbance's acceleration now [m/s²]
         self.streams = streams
         self.max_speed_mps = float(max_speed_mps)
         self.max_yaw_rate_radps = float(max_yaw_rate_radps)

@@ -11,6 +11,8 @@ rad/s) once per tick:
 - capped at ``max_speed_mps``, delayed by ``response.delay_s`` on the vehicle's own clock, then
   through :func:`asfm.daemon.model.response.response_step` (the one response model the sweep's
   vehicle and the controller's anticipation use too); position integrated, yaw rate capped;
+- a horizontal disturbance in the air (:class:`Disturbance`: what the real autopilots' velocity
+  does that the response model does not, as a random acceleration);
 - ground contact at the home height, the landed state, auto-disarm after landing, the battery
   draining while armed; roll and pitch from the horizontal acceleration (:meth:`_tilt_enu`).
 
@@ -20,11 +22,13 @@ Mode changes and status texts are :mod:`asfm.sim.vehicle_mavlink`'s.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from asfm.daemon.model.response import response_step
 from asfm.drivers.mavlink import frames
+from asfm.schemas.tunables import check, tunable
 
 from .vehicle_mavlink import (
     LANDED_IN_AIR,
@@ -36,6 +40,37 @@ from .vehicle_mavlink import (
 )
 
 GRAVITY = 9.81  # m/s²
+
+
+@dataclass(frozen=True, slots=True)
+class Disturbance:
+    """A random horizontal acceleration w on the airborne vehicle, each axis a first-order
+    Gauss–Markov process (Ornstein–Uhlenbeck) of standard deviation σ_w and correlation time τ_w::
+
+        w ← φ w + σ_w √(1 − φ²) n,   φ = e^(−dt/τ_w),   n ~ N(0, 1);   v ← v + w dt
+
+    The velocity loop (:func:`~asfm.daemon.model.response.response_step`) sees the velocity it
+    causes and rejects it as the real loop does. It stands for what the real vehicles' velocity
+    does that the response model does not (unmodelled dynamics, estimator noise): the presets
+    below are fitted so that the simulated vehicle's velocity leaves the response model's replay
+    of its own setpoints as far as the real SITL vehicle's does (bench/RESULTS.md, "The simulated
+    autopilots against the real ones")."""
+
+    accel_sd_mps2: tunable(float, "standard deviation σ_w of each horizontal axis [m/s²]", ge=0, le=10) = 0.0
+    tau_s: tunable(float, "correlation time τ_w [s]", gt=0, le=60) = 0.4
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+NO_DISTURBANCE = Disturbance(accel_sd_mps2=0.0)
+# Fitted with bench/vehicle_residual.py on the real SITL flights: their velocity's rms residual
+# 0.17–0.20 m/s on PX4 1.15.2 SIH, 0.08–0.10 m/s on ArduCopter 4.8-dev; the simulated autopilots
+# 0.12 and 0.10 m/s without it, 0.20 and 0.12 m/s with it. ArduCopter's is there for its
+# following error, 4 % easier than the real one's in median without it.
+PX4_DISTURBANCE = Disturbance(accel_sd_mps2=0.35, tau_s=0.4)
+ARDUCOPTER_DISTURBANCE = Disturbance(accel_sd_mps2=0.14, tau_s=0.15)
+DISTURBANCES: dict[str, Disturbance] = {"px4": PX4_DISTURBANCE, "ardupilot": ARDUCOPTER_DISTURBANCE}
 
 
 class FlightModel:
@@ -139,6 +174,18 @@ class FlightModel:
         # The newest wanted velocity at least delay_s old; none yet (just booted): standing still.
         return h[0][1] if h[0][0] <= now - delay else np.zeros_like(v_des)
 
+    def _disturb(self, dt: float) -> None:
+        """Advance the disturbance (:class:`Disturbance`) and push the vehicle by it, in the air only."""
+        d = self.disturbance
+        if d.accel_sd_mps2 <= 0.0:
+            return
+        if self._landed_state == LANDED_ON_GROUND:
+            self._w[:] = 0.0
+            return
+        phi = math.exp(-dt / d.tau_s)
+        self._w = phi * self._w + d.accel_sd_mps2 * math.sqrt(1.0 - phi * phi) * self._rng.standard_normal(2)
+        self._v[:2] += self._w * dt
+
     def _step(self, now: float, dt: float) -> None:
         if dt <= 0:
             return
@@ -151,6 +198,7 @@ class FlightModel:
         v_des, ff = seen[:3], seen[3:]
         self._v, self._a, self._v_int = response_step(self._v, self._a, v_des, dt, self.response,
                                                       self._v_int, ff if ff.any() else None)
+        self._disturb(dt)
         self._p = self._p + self._v * dt
         self._yaw_rate = float(np.clip(yaw_rate, -self.max_yaw_rate_radps, self.max_yaw_rate_radps))
         self._yaw = float(frames.wrap_angle(self._yaw + self._yaw_rate * dt))

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 BENCH = Path(__file__).resolve().parents[1] / "bench"
@@ -143,3 +144,33 @@ def test_polite_sets_the_drone_against_real_pedestrians_at_the_same_density(tmp_
     assert closed == "100.0 %" and contacts == "1"
     assert cells[9] == "6.00, 77.8 %, 3, 0.633" and cells[10].startswith("+0.0667 ±")
     assert (tmp_path / "fig.png").stat().st_size > 0
+
+
+def test_vehicle_residual_finds_what_the_model_does_not_explain(tmp_path):
+    """A trace flown exactly by the PX4 preset leaves no residual; the same with 0.1 m/s of noise
+    per axis leaves √2 · 0.1; the fit's grid stops at a disturbance adding at least the target."""
+    sys.path.insert(0, str(BENCH))
+    import vehicle_residual as vr
+
+    from asfm.daemon.model.response import PX4_RESPONSE
+
+    rng = np.random.default_rng(3)
+    n = 1500  # 30 s at the daemon's 50 Hz
+    t = np.arange(n) * vr.DT_S
+    sp = np.zeros((n, 3))
+    sp[:, :2] = np.cumsum(rng.normal(0.0, 0.03, (n, 2)), axis=0)  # a wandering velocity command
+    exact = vr._fly(sp, PX4_RESPONSE, np.zeros(3))
+    noisy = exact.copy()
+    noisy[:, :2] += rng.normal(0.0, 0.1, (n, 2))
+    paths = []
+    for name, v in (("exact", exact), ("noisy", noisy)):
+        paths.append(tmp_path / f"{name}.npz")
+        np.savez(paths[-1], t=t, setpoint=sp, drone_velocity=v)
+    assert vr.residual(dict(np.load(paths[0])), PX4_RESPONSE)["rms_mps"] < 1e-9
+    noisy_rms = vr.residual(dict(np.load(paths[1])), PX4_RESPONSE)["rms_mps"]
+    assert noisy_rms == pytest.approx(0.1 * 2 ** 0.5, rel=0.1)
+    p = run([str(BENCH / "vehicle_residual.py"), "--autopilot", "px4", *map(str, paths),
+             "--fit-target", "0.1"])
+    adds = [float(ln.split("adds ")[1].split()[0]) for ln in p.stdout.splitlines() if "adds " in ln]
+    assert adds and adds[-1] >= 0.1 and all(a < 0.1 for a in adds[:-1])
+    assert adds == sorted(adds)

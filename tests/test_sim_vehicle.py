@@ -21,6 +21,7 @@ from asfm.sim.vehicle import (
     ARDUCOPTER_RESPONSE,
     LANDED_IN_AIR,
     PX4_RESPONSE,
+    RESPONSES,
     SimSetpoint,
     SimVehicle,
     VehicleResponse,
@@ -261,3 +262,45 @@ def test_a_nan_acceleration_feedforward_is_no_feedforward():
     msg.afx = 0.5
     sim._on_setpoint(msg, 1000.02)
     assert sim.last_setpoint().accel_ned == (0.5, 0.0, 0.0)
+
+
+def _hover_velocities(autopilot: str, seconds: float, **kw) -> np.ndarray:
+    """The horizontal velocity of a vehicle told to stand still in the air, every DT."""
+    sim = SimVehicle("udpout:127.0.0.1:9", autopilot=autopilot, rate_hz=1 / DT, **kw)
+    sim._armed, sim._mode, sim._landed_state = True, sim.dialect.guided_mode, LANDED_IN_AIR
+    sim._p = np.array([0.0, 0.0, 2.0])
+    out = []
+    for k in range(int(seconds / DT)):
+        now = 1000.0 + k * DT
+        sim._setpoint = SimSetpoint(now, 0, 1, None, (0.0, 0.0, 0.0), None, None)
+        sim._step(now, DT)
+        out.append(sim._v[:2].copy())
+    return np.array(out)
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_the_autopilot_presets_are_disturbed_as_the_real_ones_are(autopilot):
+    """The preset vehicle is pushed by its fitted random acceleration (Disturbance): its velocity
+    wanders from the command by as much as the real SITL vehicle's left the response model
+    (0.20 m/s rms on PX4, 0.10 on ArduCopter, replayed: bench/RESULTS.md); the same flight for a
+    seed, another for another seed; with a response given, or NO_DISTURBANCE, none at all."""
+    from asfm.sim.vehicle_flight import DISTURBANCES, NO_DISTURBANCE, Disturbance
+
+    v = _hover_velocities(autopilot, 60.0)
+    rms = float(np.sqrt((v[int(5 / DT):] ** 2).sum(axis=1).mean()))
+    want = {"px4": (0.08, 0.4), "ardupilot": (0.02, 0.15)}[autopilot]
+    assert want[0] < rms < want[1]
+    assert np.array_equal(v, _hover_velocities(autopilot, 60.0, seed=0))
+    assert not np.array_equal(v, _hover_velocities(autopilot, 60.0, seed=1))
+    assert not _hover_velocities(autopilot, 5.0, disturbance=NO_DISTURBANCE).any()
+    assert not _hover_velocities(autopilot, 5.0, response=RESPONSES[autopilot]).any()
+    assert DISTURBANCES[autopilot].accel_sd_mps2 > 0
+    with pytest.raises(ValueError, match="accel_sd_mps2"):
+        Disturbance(accel_sd_mps2=-1.0)
+
+
+def test_no_disturbance_on_the_ground():
+    sim = SimVehicle("udpout:127.0.0.1:9", autopilot="px4", rate_hz=1 / DT)
+    for k in range(200):
+        sim._step(1000.0 + k * DT, DT)
+    assert not sim._v.any() and not sim._p[:2].any()
