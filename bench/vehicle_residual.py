@@ -2,6 +2,7 @@
 the difference.
 
     python bench/vehicle_residual.py --autopilot px4 TRACE.npz [TRACE.npz ...]
+    python bench/vehicle_residual.py --autopilot px4 --shifts TRACE.npz
     python bench/vehicle_residual.py --autopilot px4 --fit-target 0.18 TRACE.npz
 
 A trace is the daemon's FOLLOW ticks (``bench/sitl_flights.py --trace``, ``bench/
@@ -12,7 +13,9 @@ autopilot's response preset (``asfm.daemon.model.response``), and the horizontal
 r = v_measured − v_model is summarised after 3 s: rms |r| [m/s], per-axis σ, and the lag at
 which its autocorrelation falls below 1/e [s]. The residual of a simulated autopilot's trace is
 what the measurement path (mocap, tracker, timing) leaves; a real autopilot's, that plus what
-the model does not know.
+the model does not know. ``--shifts``: the same with the preset's dead time moved by −0.15 …
++0.15 s; the shift of the least residual is how much later (or earlier) the vehicle answers, as
+measured, than the preset says.
 
 ``--fit-target R``: on the first trace's setpoints, the residual the preset's random acceleration
 (``asfm.sim.vehicle_flight.Disturbance``, σ_w over a grid, ``--tau`` its correlation time) adds
@@ -95,6 +98,7 @@ def main() -> None:
     ap.add_argument("--autopilot", choices=sorted(RESPONSES), required=True)
     ap.add_argument("--fit-target", type=float, default=0.0, metavar="R",
                     help="the real residual [m/s] to reach: grid σ_w on the first trace")
+    ap.add_argument("--shifts", action="store_true", help="the residual with the dead time moved by ±0.15 s")
     ap.add_argument("--tau", type=float, default=0.4, help="the disturbance's correlation time [s]")
     ap.add_argument("--sim-residual", type=float, default=0.0, metavar="S",
                     help="the simulated autopilot's own residual [m/s] (the measurement path's)")
@@ -103,6 +107,13 @@ def main() -> None:
     for path in args.traces:
         s = residual(dict(np.load(path)), r)
         print(f"{path}: rms {s['rms_mps']:.3f} m/s, σ x/y {s['sd_mps']}, 1/e after {s['corr_s']:.2f} s")
+        if args.shifts:
+            tr = dict(np.load(path))
+            rows = [(x, residual(tr, dataclasses.replace(r, delay_s=max(r.delay_s + x, 0.0)))["rms_mps"])
+                    for x in np.arange(-0.15, 0.151, 0.05)]
+            best = min(rows, key=lambda row: row[1])[0]
+            print("  dead time shifted: " + "  ".join(f"{x:+.2f} s {v:.3f}" for x, v in rows)
+                  + f"  (least at {best:+.2f} s)")
     if args.fit_target > 0:
         want = math.sqrt(max(args.fit_target ** 2 - args.sim_residual ** 2, 0.0))
         print(f"added residual wanted: {want:.3f} m/s")

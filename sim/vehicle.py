@@ -34,8 +34,10 @@ Close enough to exercise every driver path, and as hard to fly as the real autop
 - Velocity response: :mod:`asfm.daemon.model.response` (the one model the sweep's vehicle and
   the controller's anticipation use too), the wanted velocity reaching it ``delay_s`` late on
   this vehicle's own clock; in the air, a random horizontal acceleration of the autopilot's fitted
-  size (``disturbance``, :class:`asfm.sim.vehicle_flight.Disturbance`; the presets' default,
-  none with a ``response`` given). Ground contact; auto-disarm after landing.
+  size (``disturbance``, :class:`asfm.sim.vehicle_flight.Disturbance`). Without a ``response``
+  given, the autopilot's preset with the vehicle's own dead time
+  (:data:`asfm.sim.vehicle_flight.DEAD_TIMES_S`) and its disturbance; with one, that response and
+  no disturbance. Ground contact; auto-disarm after landing.
 - LOCAL_POSITION_NED and ATTITUDE at ``telemetry_rate_hz``; SYS_STATUS (draining battery),
   EXTENDED_SYS_STATE, GLOBAL_POSITION_INT, HOME_POSITION, SYSTEM_TIME at ``status_rate_hz``.
 
@@ -63,6 +65,7 @@ This module holds :class:`SimVehicle` (settings, state, lifecycle, test hooks, i
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import math
 import threading
@@ -85,7 +88,7 @@ from asfm.drivers.mavlink import dialect as dl
 from asfm.drivers.mavlink import frames
 from asfm.schemas import defaults
 
-from .vehicle_flight import DISTURBANCES, NO_DISTURBANCE, Disturbance, FlightModel
+from .vehicle_flight import DEAD_TIMES_S, DISTURBANCES, NO_DISTURBANCE, Disturbance, FlightModel
 from .vehicle_mavlink import (  # noqa: F401  (LANDED_* re-exported: tests set the landed state)
     LANDED_IN_AIR,
     LANDED_LANDING,
@@ -171,8 +174,9 @@ class SimVehicle(MavlinkSide, FlightModel):
                 response = first_order(0.25 if velocity_tau_s is None else velocity_tau_s,
                                        4.0 if max_accel_mps2 is None else max_accel_mps2)
             else:
-                response = RESPONSES[autopilot]
-                # the autopilot as a whole, as hard as the real one: its fitted disturbance too
+                # the autopilot as a whole, as hard as the real one: its own dead time (the
+                # preset's less what the measurement path adds) and its fitted disturbance
+                response = dataclasses.replace(RESPONSES[autopilot], delay_s=DEAD_TIMES_S[autopilot])
                 disturbance = DISTURBANCES[autopilot] if disturbance is None else disturbance
         elif velocity_tau_s is not None or max_accel_mps2 is not None:
             raise ValueError("give response or velocity_tau_s/max_accel_mps2, not both")

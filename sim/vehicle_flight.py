@@ -66,11 +66,20 @@ class Disturbance:
 NO_DISTURBANCE = Disturbance(accel_sd_mps2=0.0)
 # Fitted with bench/vehicle_residual.py on the real SITL flights: their velocity's rms residual
 # 0.17–0.20 m/s on PX4 1.15.2 SIH, 0.08–0.10 m/s on ArduCopter 4.8-dev; the simulated autopilots
-# 0.12 and 0.10 m/s without it, 0.20 and 0.12 m/s with it. ArduCopter's is there for its
-# following error, 4 % easier than the real one's in median without it.
-PX4_DISTURBANCE = Disturbance(accel_sd_mps2=0.35, tau_s=0.4)
+# (DEAD_TIMES_S) 0.06 and 0.10 m/s without it. ArduCopter's is there for its following error,
+# 4 % easier than the real one's in median without it.
+PX4_DISTURBANCE = Disturbance(accel_sd_mps2=0.45, tau_s=0.4)
 ARDUCOPTER_DISTURBANCE = Disturbance(accel_sd_mps2=0.14, tau_s=0.15)
 DISTURBANCES: dict[str, Disturbance] = {"px4": PX4_DISTURBANCE, "ardupilot": ARDUCOPTER_DISTURBANCE}
+
+# The preset vehicles' own dead time [s]. PX4_RESPONSE's 0.20 s was fitted on what the daemon
+# measures (the real flights' setpoints replayed against the velocity its tracker saw), so it
+# holds the measurement path too: the mocap feed, Zenoh, the tracker's filter, 0.10 s (the
+# simulated PX4's own trace, replayed: best fit 0.10 s above its dead time). The simulated PX4
+# flies 0.10 s, and through the same path shows the real one's 0.48–0.50 s command → velocity
+# delay. The ArduCopter preset was calibrated on the simulated vehicle's following error, path
+# included: it is flown as it is.
+DEAD_TIMES_S: dict[str, float] = {"px4": 0.10, "ardupilot": 0.15}
 
 
 class FlightModel:

@@ -148,7 +148,8 @@ def test_polite_sets_the_drone_against_real_pedestrians_at_the_same_density(tmp_
 
 def test_vehicle_residual_finds_what_the_model_does_not_explain(tmp_path):
     """A trace flown exactly by the PX4 preset leaves no residual; the same with 0.1 m/s of noise
-    per axis leaves √2 · 0.1; the fit's grid stops at a disturbance adding at least the target."""
+    per axis leaves √2 · 0.1, and no shift of the dead time explains the first better; the fit's
+    grid stops at a disturbance adding at least the target."""
     sys.path.insert(0, str(BENCH))
     import vehicle_residual as vr
 
@@ -170,7 +171,9 @@ def test_vehicle_residual_finds_what_the_model_does_not_explain(tmp_path):
     noisy_rms = vr.residual(dict(np.load(paths[1])), PX4_RESPONSE)["rms_mps"]
     assert noisy_rms == pytest.approx(0.1 * 2 ** 0.5, rel=0.1)
     p = run([str(BENCH / "vehicle_residual.py"), "--autopilot", "px4", *map(str, paths),
-             "--fit-target", "0.1"])
+             "--fit-target", "0.1", "--shifts"])
+    # the exact trace's dead time is the preset's: no shift explains it better
+    assert "(least at +0.00 s)" in [ln for ln in p.stdout.splitlines() if "least at" in ln][0]
     adds = [float(ln.split("adds ")[1].split()[0]) for ln in p.stdout.splitlines() if "adds " in ln]
     assert adds and adds[-1] >= 0.1 and all(a < 0.1 for a in adds[:-1])
     assert adds == sorted(adds)

@@ -304,3 +304,24 @@ def test_no_disturbance_on_the_ground():
     for k in range(200):
         sim._step(1000.0 + k * DT, DT)
     assert not sim._v.any() and not sim._p[:2].any()
+
+
+def test_the_simulated_px4_flies_its_own_dead_time_not_the_measured_one():
+    """PX4_RESPONSE's 0.20 s dead time holds the daemon's measurement path (it was fitted on what
+    the daemon measured); the preset vehicle itself answers after DEAD_TIMES_S (0.10 s), the rest
+    of the response unchanged."""
+    from asfm.sim.vehicle_flight import DEAD_TIMES_S, NO_DISTURBANCE
+
+    sim = SimVehicle("udpout:127.0.0.1:9", autopilot="px4", rate_hz=1 / DT, disturbance=NO_DISTURBANCE)
+    assert sim.response == dataclasses.replace(PX4_RESPONSE, delay_s=DEAD_TIMES_S["px4"])
+    assert DEAD_TIMES_S["px4"] < PX4_RESPONSE.delay_s
+    sim._armed, sim._mode, sim._landed_state = True, sim.dialect.guided_mode, LANDED_IN_AIR
+    sim._p = np.array([0.0, 0.0, 2.0])
+    moved = None
+    for k in range(int(0.5 / DT)):
+        now = 1000.0 + k * DT
+        sim._setpoint = SimSetpoint(now, 0, 1, None, tuple(frames.enu_to_ned((2.0, 0.0, 0.0))), None, None)
+        sim._step(now, DT)
+        if moved is None and abs(sim._v[0]) > 1e-9:
+            moved = k * DT
+    assert moved == pytest.approx(DEAD_TIMES_S["px4"], abs=2 * DT)
