@@ -67,6 +67,9 @@ class MavlinkSection(_Section, frozen=True):
         defaults.MAVLINK_URL
     heartbeat_timeout_s: tunable(float, "no heartbeat for this long: the link is down [s]",
                                  **_TIMEOUT_S) = 3.0
+    stream_silence_s: tunable(float, "a vehicle that streams (more than its heartbeat) and then sends "
+                              "nothing for this long: the link is down, before the heartbeat time-out "
+                              "(0: heartbeats only) [s]", ge=0, le=60) = 1.0
     command_timeout_s: tunable(float, "wait this long for a COMMAND_ACK [s]", **_TIMEOUT_S) = 1.0
     command_retries: tunable(int, "a command unanswered is sent again this many times", ge=0, le=100) = 3
     vision_rate_hz: tunable(float, "the drone's mocap pose → the autopilot's estimator "

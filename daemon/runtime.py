@@ -132,6 +132,7 @@ class Daemon:
             from_vehicle = m.drone_pose == "vehicle"
             # stream_rate_hz: ArduPilot sends LOCAL_POSITION_NED & co. only when asked.
             vehicle = Vehicle(m.url, heartbeat_timeout_s=m.heartbeat_timeout_s,
+                              stream_silence_s=m.stream_silence_s,
                               command_timeout_s=m.command_timeout_s, command_retries=m.command_retries,
                               vision_rate_hz=(m.vision_rate_hz or None) if not from_vehicle else None,
                               stream_rate_hz=m.stream_rate_hz,

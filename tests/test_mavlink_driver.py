@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
+import logging
 import math
 import socket
 import time
@@ -538,6 +539,38 @@ def test_link_loss_and_return_are_reported(autopilot):
             sim.resume_link()
             await next_event(v, lambda e: e.kind == "link_restored", "link_restored")
             assert v.state().connected and v.counters["link_lost"] == 1
+
+    run(body())
+
+
+@pytest.mark.parametrize("autopilot", AUTOPILOTS)
+def test_a_streaming_vehicle_gone_quiet_is_lost_before_its_heartbeat_times_out(autopilot, caplog):
+    """A link silent without closing (a relay that drops every byte, a radio out of range): the
+    vehicle streamed, then sent nothing. With a 60 s heartbeat time-out it is reported lost after
+    ``stream_silence_s``, the reason named (a real PX4 fails safe after COM_OF_LOSS_T, long before
+    a 3 s heartbeat time-out would tell the daemon)."""
+    async def body():
+        drv = {"heartbeat_timeout_s": 60.0, "stream_silence_s": 0.3}
+        async with pair(autopilot, None, drv) as (sim, v):
+            await wait_until(lambda: v._link.streaming, "the vehicle to be streaming")
+            sim.pause_link()
+            await next_event(v, lambda e: e.kind == "link_lost", "link_lost, long before 60 s")
+            assert "streams silent for" in caplog.text and not v.state().connected
+            sim.resume_link()
+            await next_event(v, lambda e: e.kind == "link_restored", "link_restored")
+
+    with caplog.at_level(logging.WARNING, logger="asfm.drivers.mavlink.link"):
+        run(body())
+
+
+def test_a_vehicle_that_sends_only_heartbeats_is_not_lost_between_them():
+    """Streams never asked (ArduCopter sends only HEARTBEAT then): a 1 s gap between heartbeats is
+    no silence, whatever ``stream_silence_s``; only the heartbeat time-out counts."""
+    async def body():
+        drv = {"heartbeat_timeout_s": 5.0, "stream_silence_s": 0.3, "stream_rate_hz": None}
+        async with pair("ardupilot", {"heartbeat_rate_hz": 1.0}, drv) as (_sim, v):
+            await asyncio.sleep(3.5)
+            assert not v._link.streaming and v.state().connected and v.counters["link_lost"] == 0
 
     run(body())
 

@@ -13,8 +13,12 @@ Threads (all daemon threads, stopped by :meth:`Link.close`):
 - ``mavlink-hb``: sends the GCS HEARTBEAT (MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID) at
   ``gcs_heartbeat_rate_hz`` while ``gcs_healthy`` is set.
 - ``mavlink-wd``: the vehicle watchdog. No vehicle HEARTBEAT for ``heartbeat_timeout_s`` →
-  ``on_link_state("lost")``; so does the stream closing, at once; the next HEARTBEAT →
-  ``"restored"``; the first ever → ``"connected"``. Nothing it does can wait on a send. Open but
+  ``on_link_state("lost")``; so does a vehicle that was streaming (between its last two
+  heartbeats no gap in its messages longer than half ``stream_silence_s``) falling silent for
+  ``stream_silence_s`` (0: off), since a link that goes quiet without closing (a radio out of
+  range, a relay gone silent) is otherwise noticed only at the heartbeat timeout, after the
+  autopilot's own link-loss failsafe has long acted; and the stream closing, at once; the next
+  HEARTBEAT → ``"restored"``; the first ever → ``"connected"``. Nothing it does can wait on a send. Open but
   no autopilot HEARTBEAT yet (a UDP link binds with nobody there): one "waiting for the
   autopilot's first HEARTBEAT on URL" line after ``heartbeat_timeout_s``, then one every
   ``log_summary_s``.
@@ -195,6 +199,7 @@ class Link:
         source_system: int = 255,
         source_component: int = MAV_COMP_ID_MISSIONPLANNER,
         heartbeat_timeout_s: float = 3.0,
+        stream_silence_s: float = 0.0,
         gcs_heartbeat_rate_hz: float = 1.0,
         target_system: int | None = None,
         reconnect_min_s: float = 0.5,
@@ -209,6 +214,8 @@ class Link:
             raise ValueError(f"source_system must be 1..255, got {source_system}")
         if heartbeat_timeout_s <= 0:
             raise ValueError(f"heartbeat_timeout_s must be > 0, got {heartbeat_timeout_s}")
+        if not stream_silence_s >= 0:
+            raise ValueError(f"stream_silence_s must be >= 0, got {stream_silence_s}")
         if gcs_heartbeat_rate_hz <= 0:
             raise ValueError(f"gcs_heartbeat_rate_hz must be > 0, got {gcs_heartbeat_rate_hz}")
         if not 0 < reconnect_min_s <= reconnect_max_s:
@@ -222,6 +229,7 @@ class Link:
         self.source_system = source_system
         self.source_component = source_component
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
+        self.stream_silence_s = float(stream_silence_s)
         self.gcs_heartbeat_period_s = 1.0 / float(gcs_heartbeat_rate_hz)
         self.reconnect_min_s = float(reconnect_min_s)
         self.reconnect_max_s = float(reconnect_max_s)
@@ -253,6 +261,9 @@ class Link:
         self.autopilot_id: int | None = None
         self.vehicle_type: int | None = None
         self.last_heartbeat_s: float | None = None  # monotonic time of the last vehicle HEARTBEAT
+        self.last_vehicle_rx_s: float | None = None  # … of the last message of any kind from it
+        self._rx_gap_max_s = 0.0  # the longest gap between its messages since its last HEARTBEAT
+        self.streaming = False  # no gap over half stream_silence_s between its last two heartbeats
         self.lost = False
         self.open_since_s: float | None = None  # monotonic time the current connection opened
         self._ever_open = False
@@ -544,7 +555,11 @@ class Link:
                 restored = self.lost
                 self.autopilot_id = msg.autopilot
                 self.vehicle_type = msg.type
-                self.last_heartbeat_s = time.monotonic()
+                now = time.monotonic()
+                gap = self._rx_gap(now)
+                self.streaming = not first and gap <= 0.5 * self.stream_silence_s
+                self.last_heartbeat_s = self.last_vehicle_rx_s = now
+                self._rx_gap_max_s = 0.0
                 self.lost = False
             # Hand the message on first so that the state the callback reads includes it.
             self._on_message(msg)
@@ -557,7 +572,16 @@ class Link:
                 log.info("MAVLink: vehicle heartbeat back on %s", self.url)
                 self._notify("restored")
             return
+        if msg.get_srcSystem() == self.target_system and msg.get_srcComponent() == self.target_component:
+            now = time.monotonic()
+            self._rx_gap_max_s = self._rx_gap(now)
+            self.last_vehicle_rx_s = now
         self._on_message(msg)
+
+    def _rx_gap(self, now: float) -> float:
+        """The longest gap between the vehicle's messages since its last HEARTBEAT, up to now."""
+        last = self.last_vehicle_rx_s
+        return self._rx_gap_max_s if last is None else max(self._rx_gap_max_s, now - last)
 
     def _notify(self, state: str) -> None:
         try:
@@ -565,14 +589,14 @@ class Link:
         except Exception:
             log.exception("link state callback failed (%s)", state)
 
-    def _declare_lost(self) -> None:
+    def _declare_lost(self, why: str = "") -> None:
         with self._state_lock:
             lost = self.last_heartbeat_s is not None and not self.lost
             if lost:
                 self.lost = True
                 self.counters["link_lost"] += 1
         if lost:
-            log.warning("MAVLink: vehicle lost on %s", self.url)
+            log.warning("MAVLink: vehicle lost on %s%s", self.url, f" ({why})" if why else "")
             self._notify("lost")
 
     def _heartbeat_loop(self) -> None:
@@ -609,9 +633,14 @@ class Link:
         period = min(0.02, self.heartbeat_timeout_s / 10.0)
         while not self._stop.wait(period):
             self._say_waiting(time.monotonic())
-            last = self.last_heartbeat_s
-            if last is not None and not self.lost and time.monotonic() - last > self.heartbeat_timeout_s:
-                self._declare_lost()
+            last, now = self.last_heartbeat_s, time.monotonic()
+            if last is None or self.lost:
+                continue
+            if now - last > self.heartbeat_timeout_s:
+                self._declare_lost(f"no heartbeat for {now - last:.1f} s")
+            elif (self.stream_silence_s > 0 and self.streaming and self.last_vehicle_rx_s is not None
+                  and now - self.last_vehicle_rx_s > self.stream_silence_s):
+                self._declare_lost(f"its streams silent for {now - self.last_vehicle_rx_s:.1f} s")
 
 
 __all__ = ["Link", "open_connection", "is_stream_url", "MAV_TYPE_GCS", "MAV_AUTOPILOT_INVALID"]

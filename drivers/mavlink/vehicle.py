@@ -94,6 +94,7 @@ class Vehicle:
         heartbeat_timeout_s: float = 3.0,
         command_timeout_s: float = 1.0,
         command_retries: int = 3,
+        stream_silence_s: float = 0.0,
         gcs_heartbeat_rate_hz: float = 1.0,
         vision_rate_hz: float | None = 50.0,
         vision_message: VisionMessage = "vision_position_estimate",
@@ -116,8 +117,10 @@ class Vehicle:
         default; fixed for the driver's life). ``ekf_origin``: (latitude deg, longitude deg,
         altitude m AMSL) sent as SET_GPS_GLOBAL_ORIGIN on every (re)connection, so an EKF fed
         only vision poses has an origin (ArduPilot needs one to use them). ``reconnect_*``:
-        back-off of the link's reconnection. ``offboard_stream_margin_s`` [s]: setpoints stream
-        this much longer than PX4's own window before OFFBOARD is asked; ``offboard_start_extra_s``
+        back-off of the link's reconnection. ``stream_silence_s`` [s]: a streaming vehicle silent
+        this long is lost before the heartbeat time-out (:class:`~.link.Link`; 0: heartbeats only).
+        ``offboard_stream_margin_s`` [s]: setpoints stream this much longer than PX4's own window
+        before OFFBOARD is asked; ``offboard_start_extra_s``
         [s]: how much longer than that :meth:`start_guided` waits for the stream (:mod:`.offboard`).
         ``failsafe``: what to make of the autopilot's link-loss failsafe parameters (default: read
         and report them only); parameter reads and sets use the command time-out and retries."""
@@ -130,6 +133,7 @@ class Vehicle:
             source_system=source_system,
             source_component=source_component,
             heartbeat_timeout_s=heartbeat_timeout_s,
+            stream_silence_s=stream_silence_s,
             gcs_heartbeat_rate_hz=gcs_heartbeat_rate_hz,
             target_system=target_system,
             reconnect_min_s=reconnect_min_s,
