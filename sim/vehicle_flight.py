@@ -53,8 +53,8 @@ class Disturbance:
     causes and rejects it as the real loop does. It stands for what the real vehicles' velocity
     does that the response model does not (unmodelled dynamics, estimator noise): the presets
     below are fitted so that the simulated vehicle's velocity leaves the response model's replay
-    of its own setpoints as far as the real SITL vehicle's does (bench/RESULTS.md, "The simulated
-    autopilots against the real ones")."""
+    of its own setpoints as far as the real SITL vehicle's does (bench/vehicle_residual.py;
+    bench/RESULTS.md, "Again with the human turning like a real walker")."""
 
     accel_sd_mps2: tunable(float, "standard deviation σ_w of each horizontal axis [m/s²]", ge=0, le=10) = 0.0
     tau_s: tunable(float, "correlation time τ_w [s]", gt=0, le=60) = 0.4
