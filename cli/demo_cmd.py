@@ -418,6 +418,52 @@ def _wait(pred, timeout_s: float, kids: _Children, what: str) -> None:
     raise CliError(f"timed out after {timeout_s:g} s waiting for {what} (logs in {kids.log_dir})")
 
 
+class OwnDaemons:
+    """The demo's own daemons told apart from another asfm daemon answering on the same keys (a
+    second daemon on the machine, on the same endpoint): :meth:`status` is ours or None, a
+    foreign instance's reply noted in ``foreign``; :meth:`answered` waits for ours at start,
+    :meth:`confirmed` before each command. ``whose``: " for NAME" in a several-drone demo's lines."""
+
+    def __init__(self, session, instance: str, kids: _Children, endpoint: str, log_dir) -> None:
+        self.session, self.instance, self.kids = session, instance, kids
+        self.endpoint, self.log_dir = endpoint, log_dir
+        self.foreign: list[str] = []
+
+    def status(self, keys: Keys):
+        st = query_status(self.session, keys, 0.5)
+        if st is not None and st.instance != self.instance:
+            self.foreign.append(st.instance or "(none)")
+            return None
+        return st
+
+    def answered(self, keys: Keys, what: str, whose: str = "") -> None:
+        """Wait for our daemon's first answer; another's instead ends the demo, nothing sent."""
+        try:
+            _wait(lambda: self.status(keys) is not None, START_TIMEOUT_S, self.kids, what)
+        except CliError:
+            if self.foreign:
+                raise CliError(f"another asfm daemon (instance {self.foreign[-1]}) answers{whose} at "
+                               f"{self.endpoint}, not the demo's; nothing was sent to it. Logs in "
+                               f"{self.log_dir}") from None
+            raise
+
+    def confirmed(self, keys: Keys, what: str, whose: str = ""):
+        """Our daemon's status before a command; a busy machine may take a few tries, a foreign
+        daemon's reply or none for CONFIRM_TIMEOUT_S ends the demo, nothing sent."""
+        deadline = time.monotonic() + CONFIRM_TIMEOUT_S
+        n_foreign = len(self.foreign)
+        while ((st := self.status(keys)) is None and len(self.foreign) == n_foreign
+               and time.monotonic() < deadline):
+            self.kids.check()
+            time.sleep(0.1)
+        if st is None:
+            self.kids.check()
+            who = f"another asfm daemon (instance {self.foreign[-1]})" if self.foreign else "nobody"
+            raise CliError(f"{who} answers{whose} at {self.endpoint} instead of the demo's daemon; nothing "
+                           f"was sent ({what}). Logs in {self.log_dir}")
+        return st
+
+
 # ============================================================================ the demo
 def _demo(args) -> int:
     import tempfile
@@ -479,38 +525,12 @@ def _demo(args) -> int:
             sub_t = session.declare_subscriber(keys.telemetry, rec.on_tel)
             sub_e = session.declare_subscriber(keys.events, rec.on_evt)
             sub_m = session.declare_subscriber(keys.mocap, rec.on_mocap)
-            foreign: list[str] = []
+            own = OwnDaemons(session, instance, kids, endpoint, log_dir)
 
             def ours():
-                """The status of the demo's own daemon, or None (a reply of another is noted)."""
-                st = query_status(session, keys, 0.5)
-                if st is not None and st.instance != instance:
-                    foreign.append(st.instance or "(none)")
-                    return None
-                return st
+                return own.status(keys)
 
-            def confirmed(what: str):
-                """Our daemon's status before a command; a busy machine may take a few tries, a
-                foreign daemon's reply or none for CONFIRM_TIMEOUT_S ends the demo, nothing sent."""
-                deadline = time.monotonic() + CONFIRM_TIMEOUT_S
-                n_foreign = len(foreign)
-                while (st := ours()) is None and len(foreign) == n_foreign and time.monotonic() < deadline:
-                    kids.check()
-                    time.sleep(0.1)
-                if st is None:
-                    kids.check()
-                    who = f"another asfm daemon (instance {foreign[-1]})" if foreign else "nobody"
-                    raise CliError(f"{who} answers at {endpoint} instead of the demo's daemon; nothing was "
-                                   f"sent ({what}). Logs in {log_dir}")
-                return st
-
-            try:
-                _wait(lambda: ours() is not None, START_TIMEOUT_S, kids, "the demo's daemon to answer")
-            except CliError:
-                if foreign:
-                    raise CliError(f"another asfm daemon (instance {foreign[-1]}) answers at {endpoint}, "
-                                   f"not the demo's; nothing was sent to it. Logs in {log_dir}") from None
-                raise
+            own.answered(keys, "the demo's daemon to answer")
             # The daemon binds its MAVLink port just after it starts answering: wait for that
             # before the simulated vehicle starts sending there.
             _wait(lambda: not port_is_free(port, socket.SOCK_DGRAM), START_TIMEOUT_S, kids,
@@ -551,7 +571,7 @@ def _demo(args) -> int:
             land_at = t_request + max(args.duration - LAND_BEFORE_END_S, 5.0)
 
             def command(verb: str):
-                confirmed(verb)
+                own.confirmed(keys, verb)
                 return send_control(session, keys, verb, operator="operator" if args.secure else "cli")
 
             say("take-off requested")

@@ -43,7 +43,7 @@ from asfm.sim.metrics import DroneMetricAccumulator, MetricParams
 from asfm.sim.verdict import verdict, verdict_line
 
 from . import demo_cmd as one
-from .common import CliError, connect, query_status, send_control
+from .common import CliError, connect, send_control
 
 
 class DroneRecorder(one._Recorder):
@@ -367,38 +367,13 @@ def demo_drones(args) -> int:
                         pass
 
             subs.append(session.declare_subscriber(keys[names[0]].mocap, on_mocap))
-            foreign: list[str] = []
+            own = one.OwnDaemons(session, instance, kids, endpoint, log_dir)
 
             def ours(d: str):
-                st = query_status(session, keys[d], 0.5)
-                if st is not None and st.instance != instance:
-                    foreign.append(st.instance or "(none)")
-                    return None
-                return st
-
-            def confirmed(d: str, what: str):
-                deadline = time.monotonic() + one.CONFIRM_TIMEOUT_S
-                n_foreign = len(foreign)
-                while (st := ours(d)) is None and len(foreign) == n_foreign and time.monotonic() < deadline:
-                    kids.check()
-                    time.sleep(0.1)
-                if st is None:
-                    kids.check()
-                    who = f"another asfm daemon (instance {foreign[-1]})" if foreign else "nobody"
-                    raise CliError(f"{who} answers for {d} at {endpoint} instead of the demo's daemon; "
-                                   f"nothing was sent ({what}). Logs in {log_dir}")
-                return st
+                return own.status(keys[d])
 
             def answered(d: str) -> None:
-                try:
-                    one._wait(lambda: ours(d) is not None, one.START_TIMEOUT_S, kids,
-                              f"the daemon of {d} to answer")
-                except CliError:
-                    if foreign:
-                        raise CliError(f"another asfm daemon (instance {foreign[-1]}) answers for {d} at "
-                                       f"{endpoint}, not the demo's; nothing was sent to it. Logs in "
-                                       f"{log_dir}") from None
-                    raise
+                own.answered(keys[d], f"the daemon of {d} to answer", f" for {d}")
 
             answered(names[0])
             for d, p in zip(names[1:], ports[1:], strict=True):
@@ -437,7 +412,7 @@ def demo_drones(args) -> int:
             land_at = t_request + max(args.duration - one.LAND_BEFORE_END_S, 5.0)
 
             def command(d: str, verb: str):
-                confirmed(d, verb)
+                own.confirmed(keys[d], verb, f" for {d}")
                 return send_control(session, keys[d], verb, operator="cli")
 
             pairs.scoring = True
