@@ -32,6 +32,7 @@ import numpy as np
 
 from asfm.daemon.model.params import AnticipationParams
 from asfm.daemon.model.response import RESPONSES, ResponseModel, VehicleResponse, model_step
+from asfm.sim.vehicle_flight import Disturbance
 
 DT_S = 0.02  # the daemon's tick
 SKIP_S = 3.0
@@ -80,11 +81,11 @@ def added_residual(trace, r: VehicleResponse, sd_mps2: float, tau_s: float, seed
     """What the disturbance (σ_w, τ_w) adds to the preset's own response on the trace's setpoints."""
     _, sp, _ = _setpoints(trace)
     rng = np.random.default_rng(seed)
-    phi = math.exp(-DT_S / tau_s)
+    dist = Disturbance(accel_sd_mps2=sd_mps2, tau_s=tau_s)
     w = np.zeros(3)
 
     def push(_k: int) -> np.ndarray:
-        w[:2] = phi * w[:2] + sd_mps2 * math.sqrt(1.0 - phi * phi) * rng.standard_normal(2)
+        w[:2] = dist.step(w[:2], DT_S, rng)
         return w
 
     zero = np.zeros(3)

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from asfm.daemon.model.response import response_step
+from asfm.daemon.model.response import ARDUCOPTER_RESPONSE, PX4_RESPONSE, response_step
 from asfm.drivers.mavlink import frames
 from asfm.schemas.tunables import check, tunable
 
@@ -62,6 +62,11 @@ class Disturbance:
     def __post_init__(self) -> None:
         check(self)
 
+    def step(self, w: np.ndarray, dt: float, rng: np.random.Generator) -> np.ndarray:
+        """The next w (..., 2) [m/s²] after dt [s]: the update above."""
+        phi = math.exp(-dt / self.tau_s)
+        return phi * w + self.accel_sd_mps2 * math.sqrt(1.0 - phi * phi) * rng.standard_normal(np.shape(w))
+
 
 NO_DISTURBANCE = Disturbance(accel_sd_mps2=0.0)
 # Fitted with bench/vehicle_residual.py on the real SITL flights: their velocity's rms residual
@@ -72,14 +77,16 @@ PX4_DISTURBANCE = Disturbance(accel_sd_mps2=0.45, tau_s=0.4)
 ARDUCOPTER_DISTURBANCE = Disturbance(accel_sd_mps2=0.14, tau_s=0.15)
 DISTURBANCES: dict[str, Disturbance] = {"px4": PX4_DISTURBANCE, "ardupilot": ARDUCOPTER_DISTURBANCE}
 
-# The preset vehicles' own dead time [s]. PX4_RESPONSE's 0.20 s was fitted on what the daemon
-# measures (the real flights' setpoints replayed against the velocity its tracker saw), so it
-# holds the measurement path too: the mocap feed, Zenoh, the tracker's filter, 0.10 s (the
+# The preset vehicles' own dead time [s]. PX4_RESPONSE's was fitted on what the daemon measures
+# (the real flights' setpoints replayed against the velocity its tracker saw), so it holds the
+# measurement path too: the mocap feed, Zenoh, the tracker's filter, MEASUREMENT_PATH_S (the
 # simulated PX4's own trace, replayed: best fit 0.10 s above its dead time). The simulated PX4
-# flies 0.10 s, and through the same path shows the real one's 0.48–0.50 s command → velocity
-# delay. The ArduCopter preset was calibrated on the simulated vehicle's following error, path
-# included: it is flown as it is.
-DEAD_TIMES_S: dict[str, float] = {"px4": 0.10, "ardupilot": 0.15}
+# flies its preset's less that, and through the same path shows the real one's 0.48–0.50 s
+# command → velocity delay. The ArduCopter preset was calibrated on the simulated vehicle's
+# following error, path included: it is flown as it is.
+MEASUREMENT_PATH_S = 0.10
+DEAD_TIMES_S: dict[str, float] = {"px4": PX4_RESPONSE.delay_s - MEASUREMENT_PATH_S,
+                                  "ardupilot": ARDUCOPTER_RESPONSE.delay_s}
 
 
 class FlightModel:
@@ -191,8 +198,7 @@ class FlightModel:
         if self._landed_state == LANDED_ON_GROUND:
             self._w[:] = 0.0
             return
-        phi = math.exp(-dt / d.tau_s)
-        self._w = phi * self._w + d.accel_sd_mps2 * math.sqrt(1.0 - phi * phi) * self._rng.standard_normal(2)
+        self._w = d.step(self._w, dt, self._rng)
         self._v[:2] += self._w * dt
 
     def _step(self, now: float, dt: float) -> None:
