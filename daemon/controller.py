@@ -50,7 +50,7 @@ from .model.guards import (
 from .model.params import ControllerParams
 from .model.response import ResponseModel, VehicleResponse, model_step
 from .model.scene import Scene  # noqa: F401  (re-exported: the step's input)
-from .model.shaping import ShapingState, limit_velocity, lowpass
+from .model.shaping import ShapingState, carried_acceleration, limit_velocity, lowpass
 
 
 class Predictor(Protocol):
@@ -280,7 +280,8 @@ def shape_and_guard(
 ) -> Guarded:
     """The one path from a method's velocity target (..., 3) [m/s] to the command sent.
 
-    approach envelope → the other drones' envelope → speed/accel/jerk limits → separation floor
+    approach envelope → the other drones' envelope → speed/accel/jerk limits → the approach
+    envelope on the shaped command (``guards.approach_hard_brake_mps2``) → separation floor
     and the drones' escape → the drones' hard limit → geofence clamp
     (``asfm.daemon.model.guards``, ``asfm.daemon.model.shaping``). Other drones are the scene's
     (``Scene.drones_*``, :func:`~asfm.daemon.model.drones.drone_pairs`); each pair correction is
@@ -317,6 +318,18 @@ def shape_and_guard(
     if pairs is not None:  # the pair envelope shapes the target too: braking for a drone is smooth
         target, drone_env = drone_limit(target, shaping.vel, pairs, gp, hard=False)
     v_shaped, a_shaped = limit_velocity(shaping, target, params.dt_s, sp)
+    # The shaper lags its target: the envelope again on what is sent, at the vehicle's braking.
+    hard = no
+    if gp.approach_hard_brake_mps2 > 0.0:
+        v_hard, hard = approach_limit(v_shaped, n_people, d_people, people_mask, gp, people_vel, away_xy,
+                                      _others(people_mask), brake_mps2=gp.approach_hard_brake_mps2)
+        if hard.any():
+            # the shaper carries on from the cut command, not from rest: a restart at rest
+            # acceleration rings where a target keeps pressing against someone's envelope
+            v_hard = fm.clip_speed(v_hard, sp.max_speed_h_mps, sp.max_speed_v_mps)
+            v_shaped = np.where(hard[..., None], v_hard, v_shaped)
+            a_shaped = np.where(hard[..., None], carried_acceleration(v_shaped, a_shaped, params.dt_s, sp),
+                                a_shaped)
     # Guards: safety beats smoothness.
     away = escape_direction(n_people, d_people, people_mask, dist, away, gp)
     v_cmd, floor_on = separation_floor(v_shaped, dist, away, gp,
@@ -341,7 +354,7 @@ def shape_and_guard(
     new_vel = np.where(overridden[..., None], fm.clip_speed(v_cmd, sp.max_speed_h_mps, sp.max_speed_v_mps),
                        v_shaped)
     new_acc = np.where(overridden[..., None], 0.0, a_shaped)
-    return Guarded(v_cmd, new_vel, new_acc, dist, braking, floor_on, fenced, outside, nearest_drone,
+    return Guarded(v_cmd, new_vel, new_acc, dist, braking | hard, floor_on, fenced, outside, nearest_drone,
                    drone_limited, escaping)
 
 

@@ -3,6 +3,7 @@ through ``controller.shape_and_guard``, so on any scene where a guard decides, t
 same. Random scenes, seeded."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -222,3 +223,76 @@ def test_world_flies_to_the_controllers_own_companion_point_and_heading():
         w.step(drone_pos=[0.0, 0.0, 5.0])
         turn = max(turn, float(np.abs(np.remainder(w.human_heading - h0 + np.pi, 2 * np.pi) - np.pi).max()))
     assert 0.0 < turn <= cp.heading_rate_max_radps * w.dt_s + 1e-12
+
+
+# -- the approach envelope on the command sent (guards.approach_hard_brake_mps2) ----------------
+
+
+def _fast_towards_a_person(rng, hard_brake):
+    """A drone flying 2 m/s east at head height with its shaper at that speed; a walker 1.3 m
+    ahead, standing. Returns the guarded output of one tick with the target still 2 m/s east."""
+    from asfm.daemon.controller import people_with_human, shape_and_guard
+    from asfm.daemon.model import forces as fm
+
+    params = dataclasses.replace(PARAMS, guards=dataclasses.replace(PARAMS.guards,
+                                                                    approach_hard_brake_mps2=hard_brake))
+    drone = np.array([10.0, 0.0, 1.8])
+    sc = scene(rng, drone, [[11.3, 0.0, 0.0]], human=np.array([8.0, 3.0, 0.0]))
+    sc = dataclasses.replace(sc, drone_vel=np.array([2.0, 0.0, 0.0]), people_vel=np.zeros((1, 3)),
+                             human_vel=np.zeros(3))
+    st = ControllerState.initial(sc, params)
+    shaping = dataclasses.replace(st.shaping, vel=np.array([2.0, 0.0, 0.0]), acc=np.zeros(3))
+    ppl, mask = people_with_human(sc)
+    n, d = fm.pair_geometry(drone[None, :], 0.0, ppl, params.person_height_m, shaping.vel[None, :])
+    g = shape_and_guard(np.array([2.0, 0.0, 0.0]), sc, shaping, params, ppl, n[0], d[0], mask)
+    return g, params, float(d[0, 1])
+
+
+def test_the_command_sent_closes_no_faster_than_the_envelope_at_the_vehicles_braking():
+    """The first envelope cuts the shaper's target, but the shaper slows down at its acceleration
+    and jerk limits: one tick later the command still closes at almost 2 m/s. The envelope on the
+    command sent holds it to the stopping speed at approach_hard_brake_mps2, the cut given back
+    sideways (the closing speed limit holds: the push is ⟂ to the line)."""
+    g_off, p, r = _fast_towards_a_person(np.random.default_rng(0), 0.0)
+    gp = p.guards
+    room = r - gp.separation_floor_m - gp.approach_buffer_m
+    assert 0.0 < room < 1.0
+    u_hard = math.sqrt(2 * 1.2 * room)
+    assert g_off.velocity[0] > u_hard + 0.5  # the shaper alone: still ≈ 1.9 m/s at the walker
+    g_on, _, _ = _fast_towards_a_person(np.random.default_rng(0), 1.2)
+    assert g_on.velocity[0] == pytest.approx(u_hard, abs=1e-9)
+    assert abs(g_on.velocity[1]) > 0.5  # the cut, sideways (give way)
+    assert g_on.approach_limited and not g_on.floor_active
+    # the shaper carries on from the cut command (no restart at rest)
+    np.testing.assert_allclose(g_on.shaper_vel, g_on.velocity, atol=1e-12)
+
+
+def test_the_envelope_on_the_command_leaves_a_steady_command_inside_the_first_curve_alone():
+    """A drone already flying a command the first envelope allows (the shaper at it, at rest
+    acceleration) near one walker: the second envelope, at a harder braking, never acts — the
+    command is the same to the bit with it on or off."""
+    from asfm.daemon.controller import _others, people_with_human, shape_and_guard
+    from asfm.daemon.model import forces as fm
+    from asfm.daemon.model.guards import approach_limit
+
+    off = dataclasses.replace(PARAMS, guards=dataclasses.replace(PARAMS.guards, approach_hard_brake_mps2=0.0))
+    cut = 0
+    for seed in range(40):
+        rng = np.random.default_rng(900 + seed)
+        drone = np.r_[rng.uniform(-8, 8, 2), 1.5]
+        walker = np.r_[drone[:2] + rng.uniform(-2.5, 2.5, 2), 0.0]
+        sc = scene(rng, drone, [walker], human=np.r_[drone[:2] + [6.0, 6.0], 0.0])
+        ppl, mask = people_with_human(sc)
+        st = ControllerState.initial(sc, PARAMS)
+        n, d = fm.pair_geometry(drone[None, :], 0.0, ppl, PARAMS.person_height_m, st.shaping.vel[None, :])
+        pv = np.concatenate([sc.human_vel[None, :], sc.people_vel])
+        wanted = np.r_[rng.uniform(-2, 2, 2), 0.0]
+        target, braked = approach_limit(wanted, n[0], d[0], mask, PARAMS.guards, pv,
+                                        drone[:2] - sc.human_pos[:2], _others(mask))
+        cut += bool(braked)
+        shaping = dataclasses.replace(st.shaping, vel=target, acc=np.zeros(3))
+        a = shape_and_guard(target, sc, shaping, PARAMS, ppl, n[0], d[0], mask)
+        b = shape_and_guard(target, sc, shaping, off, ppl, n[0], d[0], mask)
+        np.testing.assert_array_equal(a.velocity, b.velocity)
+        np.testing.assert_array_equal(a.shaper_acc, b.shaper_acc)
+    assert cut >= 5  # the first envelope did cut in some of them

@@ -94,14 +94,15 @@ def give_way_sides(
 def approach_limit(
     vel_cmd: np.ndarray, n_hat: np.ndarray, dist: np.ndarray, mask: np.ndarray, params: GuardParams,
     people_vel: np.ndarray | None = None, away_xy: np.ndarray | None = None,
-    give_way_mask: np.ndarray | None = None,
+    give_way_mask: np.ndarray | None = None, brake_mps2: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Limit the closing speed towards each person j to the stopping speed
     u_j ≤ −a_b T + √((a_b T)² + 2·a_b·max(0, r_j − r_floor − buffer)) [m/s] (:func:`_stopping_speed`;
     T = ``approach_reaction_s``, 0: u_j ≤ √(2·a_b·(r_j − r_floor − buffer))), u_j = −(v − v_j)·n̂_j
     − (1 − c)·min(0, v_j·n̂_j), a_b ``approach_brake_mps2``, v_j the person's velocity (0 when
     unknown), c ``approach_receding_credit`` (the share of a walker's speed away from the drone
-    that counts as room: 1 all, 0 none, a walker who may stop at once): near someone walking
+    that counts as room: 1 all, 0 none, a walker who may stop at once; ``brake_mps2``, when
+    given, in place of a_b: the hard envelope after the shaper): near someone walking
     at the drone, the drone gives way before the hard floor has to act; T is the time a lagging
     vehicle keeps its speed before it brakes: ``approach_reaction_s``, and for the person outside
     ``give_way_mask`` (the accompanied human) the larger of it and ``approach_reaction_human_s``.
@@ -121,7 +122,8 @@ def approach_limit(
     if give_way_mask is not None and params.approach_reaction_human_s > reaction:
         # the accompanied human is the one person not given way to (the controller's mask)
         reaction = np.where(give_way_mask, reaction, params.approach_reaction_human_s)
-    u_max = _stopping_speed(room, params.approach_brake_mps2, reaction)
+    a_b = params.approach_brake_mps2 if brake_mps2 is None else brake_mps2
+    u_max = _stopping_speed(room, a_b, reaction)
     rel = vel_cmd[..., None, :] if people_vel is None else vel_cmd[..., None, :] - people_vel
     u = -(n_hat * rel).sum(axis=-1)
     c = params.approach_receding_credit

@@ -174,7 +174,15 @@ class GuardParams:
     √(2·approach_brake_mps2·max(0, r − floor − approach_buffer_m)) (with approach_reaction_s, the
     stopping speed after that reaction time; towards the accompanied human after the larger of it
     and approach_reaction_human_s), so the drone can stop (the buffer covers the vehicle's lag)
-    and goes round people instead of through them. The closing speed is relative to the person;
+    and goes round people instead of through them. The envelope shapes the shaper's target, and
+    the shaper's acceleration and jerk limits then let the command sent lag it: a person who
+    steps into the way, or a drone turning towards them at speed, gets a command closing faster
+    than the curve for the 0.2–0.4 s the shaper takes to slow down, on top of the vehicle's own
+    lag. So the same envelope acts again on the shaped command, at the vehicle's braking
+    approach_hard_brake_mps2 (above a_b: it only catches what the shaper cannot follow), its cut
+    given back sideways as the first one's, and the shaper carries on from the cut command
+    (0: off; bench/RESULTS.md, "The approach envelope on the command sent"). The closing speed
+    is relative to the person;
     of a person's speed away from the drone only the share approach_receding_credit counts (1:
     all, the person keeps walking; 0: none, they may stop at once): safety bought with ρ
     (bench/RESULTS.md, "The contacts with the drone's own human").
@@ -229,6 +237,9 @@ class GuardParams:
                                  "before the vehicle brakes (0: none) [s]", ge=0, le=5) = 0.0
     approach_reaction_human_s: tunable(float, "the approach braking towards the accompanied human allows "
                                        "for this long (the larger of the two) [s]", ge=0, le=5) = 0.65
+    approach_hard_brake_mps2: tunable(float, "the command sent, after the shaper, closes on a person at most "
+                                      "at the envelope's stopping speed at this braking (0: off) [m/s²]",
+                                      ge=0, le=100) = 1.2
     approach_receding_credit: tunable(float, "share of a person's speed away from the drone the approach "
                                       "braking counts as room (1: all; 0: none, a walker may stop at "
                                       "once) [-]", ge=0, le=1) = 1.0

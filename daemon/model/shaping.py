@@ -108,6 +108,14 @@ def _keeps_invariant(v0: np.ndarray, a: np.ndarray, dt: float, p: ShapingParams)
     return within_speed(v, p) & within_speed(rest_velocity(v, a, dt, p.max_jerk_mps3), p)
 
 
+def carried_acceleration(vel: np.ndarray, acc: np.ndarray, dt: float, p: ShapingParams) -> np.ndarray:
+    """The acceleration (..., 3) the shaper carries on with from a velocity a guard has cut
+    (``vel``, ``acc`` (..., 3)): ``acc`` where the state keeps the invariant (the velocity and its
+    rest velocity inside the speed limits), else at rest (0), the restart's own invariant."""
+    ok = within_speed(vel, p) & within_speed(rest_velocity(vel, acc, dt, p.max_jerk_mps3), p)
+    return np.where(ok[..., None], acc, 0.0)
+
+
 def limit_velocity(
     state: ShapingState, target: np.ndarray, dt: float, params: ShapingParams
 ) -> tuple[np.ndarray, np.ndarray]:

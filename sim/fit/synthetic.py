@@ -29,7 +29,7 @@ def simulate_recordings(out_dir: str | Path, params: ControllerParams, *, scenar
     points, the command before and after shaping, the guards that acted). ``anticipation``
     False flies the plain ASFM (the controller's lead on its own vehicle off), the model the
     recordings fit explains the motion with. ``daemon_shaping`` False also lifts the command's
-    acceleration and jerk limits, the approach envelope and the floor's early reaction (the
+    acceleration and jerk limits, the approach envelopes and the floor's early reaction (the
     drone is the ASFM, as in the thesis's model; the speed limits, the separation floor at its
     distance and the geofence stay, reported in the telemetry); True flies the daemon's shaping
     as configured in ``params``."""
@@ -52,8 +52,8 @@ def simulate_recordings(out_dir: str | Path, params: ControllerParams, *, scenar
         params = dataclasses.replace(
             params,
             shaping=dataclasses.replace(params.shaping, max_accel_mps2=math.inf, max_jerk_mps3=math.inf),
-            guards=dataclasses.replace(params.guards, approach_brake_mps2=1e6, approach_buffer_m=0.0,
-                                       floor_reaction_m=0.0, give_way_gain=0.0))
+            guards=dataclasses.replace(params.guards, approach_brake_mps2=1e6, approach_hard_brake_mps2=0.0,
+                                       approach_buffer_m=0.0, floor_reaction_m=0.0, give_way_gain=0.0))
     if not anticipation and hasattr(params, "anticipation"):
         params = dataclasses.replace(
             params, anticipation=dataclasses.replace(params.anticipation, lead_gain=0.0))
