@@ -106,6 +106,7 @@ import numpy as np
 from asfm.schemas import Box, Cylinder, MocapFrame, Neighbour, Telemetry
 
 from . import ratelog
+from .model.drones import takes_its_half
 from .model.scene import BOX as _BOX
 from .model.scene import CYLINDER as _CYLINDER
 from .model.scene import NO_SHAPE as _NO_SHAPE
@@ -813,8 +814,9 @@ class Tracker:
             nb.vanished = held
             present = fresh or held
             tel_age = now_s - nb.setpoint_recv_s
-            share = (present and not held and nb.rank >= 0 and nb.commanding and nb.braking
-                     and not nb.floor_held and tel_age <= self.telemetry_timeout_s)
+            share = bool(present and not held and nb.rank >= 0 and nb.commanding
+                         and takes_its_half(nb.floor_held, nb.braking)
+                         and tel_age <= self.telemetry_timeout_s)
             if present:
                 mask[k] = True
                 pos[k] = self._pos[i]

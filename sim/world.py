@@ -60,6 +60,7 @@ import numpy as np
 
 from asfm.daemon import controller as ctl
 from asfm.daemon.model.companion import companion_point, update_heading
+from asfm.daemon.model.drones import takes_its_half
 from asfm.daemon.model.params import CompanionParams, ControllerParams
 from asfm.daemon.model.predictor import ConstantVelocity
 from asfm.daemon.model.response import ARDUCOPTER_RESPONSE, ResponseModel, VehicleResponse, model_step
@@ -537,8 +538,8 @@ class World:
         self.drone_vel = np.zeros((R, 3))
         self._sent = np.zeros((R, 3))  # every drone's last command (what its telemetry tells the others)
         # … and whether it is not taking its half of a pair's correction (its telemetry's guards):
-        # the person floor held it, or it braked for no drone (asfm.daemon.tracker's rule); the
-        # others then take the whole of it
+        # the person floor held it, or it braked for no drone (``drones.takes_its_half``, the
+        # tracker's rule too); the others then take the whole of it
         self._not_sharing = np.ones(R, dtype=bool)
         self._vehicle = ResponseModel.at_rest_with(self.drone_vel, vehicle, self.dt_s)
         self.t = 0.0
@@ -733,7 +734,7 @@ class World:
             if self.F > 1:
                 braking = np.asarray(out.drone_limited, dtype=bool) | np.asarray(out.drone_escape, dtype=bool)
                 held = np.asarray(out.floor_active, dtype=bool)
-                self._not_sharing = (held | ~braking).reshape(self._not_sharing.shape)
+                self._not_sharing = ~takes_its_half(held, braking).reshape(self._not_sharing.shape)
 
         if self.ctrl_state is None:
             cp = self.params.companion

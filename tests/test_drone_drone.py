@@ -484,3 +484,13 @@ def test_the_drone_keys_load():
     assert cfg.model.guards.drone_separation_m == 1.5 and cfg.model.guards.downwash_depth_m == 2.0
     assert cfg.model.drone_drone.A == 2.0
     assert GuardParams().drone_separation_m == 1.0  # the issue's default
+
+
+def test_takes_its_half_only_braking_for_a_drone_and_not_held_by_the_floor():
+    """The one sharing rule of the tracker and the world, on bools and on arrays alike."""
+    from asfm.daemon.model.drones import takes_its_half
+
+    assert takes_its_half(False, True) and not takes_its_half(True, True)
+    assert not takes_its_half(False, False) and not takes_its_half(True, False)
+    held, braking = np.array([False, True, False, True]), np.array([True, True, False, False])
+    np.testing.assert_array_equal(takes_its_half(held, braking), [True, False, False, False])

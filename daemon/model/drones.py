@@ -54,6 +54,15 @@ from .params import ControllerParams, GuardParams
 _EPS = 1e-9
 
 
+def takes_its_half(floor_held, braking_for_a_drone):
+    """Whether a neighbour drone takes its half of a pair's correction (it shares), from the guards
+    its own step reported last: it braked for a drone (its drone envelope, hard limit or escape
+    acted) and the person floor did not hold its command. Otherwise the other drone takes the
+    whole. The one rule of the daemon's tracker (from the neighbour's telemetry) and the
+    simulated world (from the step's flags). bools or arrays of them → the same shape."""
+    return np.logical_and(braking_for_a_drone, np.logical_not(floor_held))
+
+
 def has_drones(scene) -> bool:
     """Does ``scene`` hold any other drone (present in some row)? False: the single-drone step."""
     return (scene.drones_pos is not None and scene.drones_pos.shape[-2] > 0
