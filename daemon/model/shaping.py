@@ -104,16 +104,20 @@ def _desired_accel(err: np.ndarray, dt: float, p: ShapingParams) -> np.ndarray:
 def _keeps_invariant(v0: np.ndarray, a: np.ndarray, dt: float, p: ShapingParams) -> np.ndarray:
     """Does the step with acceleration ``a`` from ``v0`` keep the velocity and its rest velocity
     inside the speed limits?"""
-    v = v0 + a * dt
+    return _state_within(v0 + a * dt, a, dt, p)
+
+
+def _state_within(v: np.ndarray, a: np.ndarray, dt: float, p: ShapingParams) -> np.ndarray:
+    """The shaper's invariant on a state (v, a): the velocity and its rest velocity inside the
+    speed limits."""
     return within_speed(v, p) & within_speed(rest_velocity(v, a, dt, p.max_jerk_mps3), p)
 
 
 def carried_acceleration(vel: np.ndarray, acc: np.ndarray, dt: float, p: ShapingParams) -> np.ndarray:
     """The acceleration (..., 3) the shaper carries on with from a velocity a guard has cut
-    (``vel``, ``acc`` (..., 3)): ``acc`` where the state keeps the invariant (the velocity and its
-    rest velocity inside the speed limits), else at rest (0), the restart's own invariant."""
-    ok = within_speed(vel, p) & within_speed(rest_velocity(vel, acc, dt, p.max_jerk_mps3), p)
-    return np.where(ok[..., None], acc, 0.0)
+    (``vel``, ``acc`` (..., 3)): ``acc`` where the state keeps the invariant
+    (:func:`_state_within`), else at rest (0), the restart's own invariant."""
+    return np.where(_state_within(vel, acc, dt, p)[..., None], acc, 0.0)
 
 
 def limit_velocity(
