@@ -312,8 +312,8 @@ def shape_and_guard(
     if scene.people_vel is not None:
         people_vel = np.concatenate([scene.human_vel[..., None, :], scene.people_vel], axis=-2)
     # No stepping round the accompanied human (person 0): the companion goal places the drone.
-    target, braking = approach_limit(target, n_people, d_people, people_mask, gp, people_vel,
-                                     away_xy, _others(people_mask))
+    others = _others(people_mask)
+    target, braking = approach_limit(target, n_people, d_people, people_mask, gp, people_vel, away_xy, others)
     pairs = drone_pairs(scene, gp) if has_drones(scene) else None
     if pairs is not None:  # the pair envelope shapes the target too: braking for a drone is smooth
         target, drone_env = drone_limit(target, shaping.vel, pairs, gp, hard=False)
@@ -322,7 +322,7 @@ def shape_and_guard(
     hard = no
     if gp.approach_hard_brake_mps2 > 0.0:
         v_hard, hard = approach_limit(v_shaped, n_people, d_people, people_mask, gp, people_vel, away_xy,
-                                      _others(people_mask), brake_mps2=gp.approach_hard_brake_mps2)
+                                      others, brake_mps2=gp.approach_hard_brake_mps2)
         if hard.any():
             # the shaper carries on from the cut command, not from rest: a restart at rest
             # acceleration rings where a target keeps pressing against someone's envelope
