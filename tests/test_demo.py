@@ -35,6 +35,26 @@ FLOOR_M = GuardParams().separation_floor_m
 # flight on a busy machine scores worse (the NatNet demo in CI at load 3: 0.90 m); 1.0 m is
 # still "beside its person" (the companion point is 1.2 m from them).
 FOLLOW_ERROR_BOUND_M = 1.0
+# A daemon starved of CPU (the suite's other worker, or another asfm, on a 2-core machine) flies
+# late, and then the bound above measures the machine: the two-drone plaza demo scored 0.44-0.50 m
+# with its daemons overrunning <= 0.5 % of their ticks, and 0.56-1.27 m (drone2; CI: 1.11 m) with
+# three such demos at once, 16-22 % of the ticks overrun and setpoints down to 25 Hz. Past
+# STARVED_OVERRUN_SHARE the run is judged on STARVED_FOLLOW_ERROR_BOUND_M: still with its person
+# (the companion point is 1.2 m from them; a drone left hovering is metres behind within seconds).
+STARVED_OVERRUN_SHARE = 0.05
+STARVED_FOLLOW_ERROR_BOUND_M = 1.5
+
+
+def follow_error_bound_m(ticks: int, overruns: int) -> float:
+    """The median companion-error bound for a run whose daemon ran ``ticks`` ticks and missed
+    ``overruns`` tick slots (its own counters)."""
+    starved = overruns > STARVED_OVERRUN_SHARE * max(ticks + overruns, 1)
+    return STARVED_FOLLOW_ERROR_BOUND_M if starved else FOLLOW_ERROR_BOUND_M
+
+
+def report_bound_m(report: dict) -> float:
+    """:func:`follow_error_bound_m` from a demo report's (or one drone's part of it) counters."""
+    return follow_error_bound_m(int(report["counters"]["ticks"]), int(report["overruns"]))
 
 
 class Listener:
@@ -92,7 +112,9 @@ def check_flight(rows: list[tuple[float, Telemetry]], rate_hz: float = 50.0) -> 
             if now - t0 >= 5.0 and t.distance_companion_m is not None]
     assert len(errs) >= 50, f"only {len(errs)} scored companion errors"
     med = statistics.median(errs)
-    assert med <= FOLLOW_ERROR_BOUND_M, f"median companion error {med:.2f} m"
+    end = follow[-1][1].counters
+    bound = follow_error_bound_m(end["ticks"], end.get("overruns", 0))
+    assert med <= bound, f"median companion error {med:.2f} m ({end.get('overruns', 0)} overruns)"
     seps = [t.nearest_person_m for _, t in rows if t.state in ("FOLLOW", "HOLD") and t.nearest_person_m]
     assert min(seps) >= FLOOR_M, f"minimum separation {min(seps):.2f} m"
 
@@ -146,13 +168,14 @@ def test_demo_takes_off_accompanies_and_lands(autopilot, tmp_path):
     assert m, lines[0]
     assert m["verdict"] == "PASS" and m["took"] == "took off" and m["landed"] == "landed"
     assert 10 <= int(m["followed_s"]) <= 30
-    assert float(m["error_m"]) <= FOLLOW_ERROR_BOUND_M and float(m["closest_m"]) >= FLOOR_M
+    report = json.loads(report_path.read_text())
+    bound = report_bound_m(report)
+    assert float(m["error_m"]) <= bound and float(m["closest_m"]) >= FLOOR_M, (lines[0], report["overruns"])
 
     check_flight(listener.rows)
 
-    report = json.loads(report_path.read_text())
     assert report["took_off"] and report["landed"]
-    assert report["median_companion_error_m"] <= FOLLOW_ERROR_BOUND_M
+    assert report["median_companion_error_m"] <= bound
     assert report["min_separation_m"] >= FLOOR_M
     errors = [report[f"{k}_companion_error_m"] for k in ("median", "p90", "max")]
     assert errors == sorted(errors)  # after settling, in FOLLOW: median ≤ p90 ≤ max

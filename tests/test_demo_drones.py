@@ -10,7 +10,7 @@ import sys
 from types import SimpleNamespace
 
 import pytest
-from test_demo import FOLLOW_ERROR_BOUND_M
+from test_demo import report_bound_m
 
 from asfm.cli.demo_cmd import VERDICT_RE
 from asfm.cli.demo_drones import (
@@ -207,13 +207,14 @@ def test_demo_with_two_drones_takes_off_accompanies_and_lands(tmp_path):
     assert p.returncode == 0, f"stdout:{p.stdout[-2000:]}\nstderr:{p.stderr[-3000:]}\nlogs:{logs}"
     lines = p.stdout.strip().splitlines()
     assert len(lines) == 3, p.stdout  # --quiet: a verdict line per drone and one for the drones together
+    report = json.loads(report_path.read_text())
     for name, line in zip(NAMES, lines, strict=False):
         assert line.startswith(f"{name}  ")
         m = VERDICT_RE.match(line.removeprefix(f"{name}  "))
         assert m and m["verdict"] == "PASS" and m["took"] == "took off" and m["landed"] == "landed", line
-        assert float(m["error_m"]) <= FOLLOW_ERROR_BOUND_M
+        r = report["drones"][name]
+        assert float(m["error_m"]) <= report_bound_m(r), (line, r["overruns"], r["counters"]["ticks"])
     assert lines[2].startswith("PASS  2 drones, 2 passed")
-    report = json.loads(report_path.read_text())
     assert report["verdict"] == "PASS" and set(report["drones"]) == set(NAMES)
     assert report["drone_drone_min_separation_m"] >= G.drone_separation_m
     assert report["downwash_incursions"] == 0 and report["drone_pair_frames"] > 0

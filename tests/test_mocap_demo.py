@@ -14,7 +14,7 @@ import time
 
 import pytest
 from daemon_rig import free_port
-from test_demo import FLOOR_M, FOLLOW_ERROR_BOUND_M  # the default demo's floors
+from test_demo import FLOOR_M, report_bound_m  # the default demo's floors
 
 from asfm.schemas import Keys, MocapFrame, SchemaError, decode
 
@@ -90,7 +90,7 @@ def test_demo_through_natnet(tmp_path):
 
     report = json.loads(report_path.read_text())
     assert report["took_off"] and report["landed"]
-    assert report["median_companion_error_m"] <= FOLLOW_ERROR_BOUND_M
+    assert report["median_companion_error_m"] <= report_bound_m(report)
     assert report["min_separation_m"] >= FLOOR_M
     assert report["setpoint_rate_hz_min"] >= 20
     assert report["dropped_frames"] == 0, report.get("faults")
