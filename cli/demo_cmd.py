@@ -145,7 +145,8 @@ def register(sub) -> None:
                    "(asfm.cli.demo_drones)")
     p.add_argument("--secure", action="store_true",
                    help="a hardened site: generate one (asfm site init) in the log folder and run every "
-                   "process with its role's config (mutual TLS, user/password, access control)")
+                   "process with its role's config (mutual TLS, user/password, access control); with "
+                   "--drones N an identity per daemon and the site router as the hub")
     p.set_defaults(func=_demo, zenoh_config=None, site=defaults.SITE, drone=defaults.DRONE)
 
 

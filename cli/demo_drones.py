@@ -38,12 +38,14 @@ import msgspec
 import numpy as np
 
 from asfm.daemon.model.params import GuardParams
+from asfm.drivers.zenoh_site_drones import daemon_name
 from asfm.schemas import Keys, MocapFrame, SchemaError, decode
 from asfm.sim.metrics import DroneMetricAccumulator, MetricParams
 from asfm.sim.verdict import verdict, verdict_line
 
 from . import demo_cmd as one
 from .common import CliError, connect, send_control
+from .site_cmd import drones_site
 
 
 class DroneRecorder(one._Recorder):
@@ -210,14 +212,15 @@ def _toml(v) -> str:
 
 
 def daemon_config(site: str, drone: str, human: str, names: list[str], port: int, endpoint: str,
-                  client_config: Path | None) -> str:
+                  zenoh_file: Path | None) -> str:
     """The TOML config of drone ``drone``'s daemon: its name and body, its human's body, every
     drone of the site, its MAVLink port, its Zenoh session (the endpoint it listens on, or the
-    client config of the first daemon's clients), the built-in fence (the one-drone demo's)."""
+    Zenoh config file it connects with: the first daemon's clients', or its identity on a hardened
+    site), the built-in fence (the one-drone demo's)."""
     g = GuardParams()
     zenoh = f"endpoint = {_toml(endpoint)}"
-    if client_config is not None:
-        zenoh += f"\nconfig_file = {_toml(str(client_config))}"
+    if zenoh_file is not None:
+        zenoh += f"\nconfig_file = {_toml(str(zenoh_file))}"
     return f"""# asfm demo --drones {len(names)}: the daemon of {drone}
 site = {_toml(site)}
 drone = {_toml(drone)}
@@ -288,11 +291,9 @@ def demo_drones(args) -> int:
         if not quiet:
             print(f"[{time.monotonic() - t_start:5.1f}s] {msg}", flush=True)
 
-    if args.secure:
-        raise CliError(f"--secure with --drones {n}: a hardened demo site has one daemon identity; per-drone "
-                       "identities (asfm site init) are not there yet: run it without --secure")
-    if args.mocap != "zenoh":
-        raise CliError(f"--mocap {args.mocap} with --drones {n}: several drones publish over Zenoh only")
+    if args.secure and args.record:
+        raise CliError("--record with --secure: a hardened site lets a viewer subscribe to named keys "
+                       "only, not to the asfm/<site>/** a recording takes; record without --secure")
     from asfm.sim.world import check_drones
 
     from .scenario_arg import scenario_from_arg
@@ -303,15 +304,17 @@ def demo_drones(args) -> int:
     except ValueError as exc:
         raise CliError(f"--drones {n}: {exc}") from None
     if args.zenoh_endpoint is None:
-        endpoint = f"tcp/127.0.0.1:{one.free_port()}"
+        endpoint = f"{'tls' if args.secure else 'tcp'}/127.0.0.1:{one.free_port()}"
     else:
         endpoint = args.zenoh_endpoint
         import re
 
-        m = re.fullmatch(r"tcp/127\.0\.0\.1:(\d+)", endpoint)
+        m = re.fullmatch(r"(?:tcp|tls)/127\.0\.0\.1:(\d+)", endpoint)
         if m and not one.port_is_free(int(m.group(1))):
             raise CliError(f"--zenoh-endpoint {endpoint}: that port is already in use (another asfm "
                            "daemon?); leave the option out and the demo picks a free one")
+        if args.secure:  # the site router listens there, TLS only
+            endpoint = "tls/" + endpoint.split("/", 1)[-1]
     args.zenoh_endpoint = endpoint
     from .sim_cmd import drone_names, human_names  # the sim world's default names
 
@@ -320,12 +323,20 @@ def demo_drones(args) -> int:
     keys = {d: Keys(args.site, d) for d in names}
     log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix="asfm-demo-"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    client = log_dir / "zenoh-client.json5"
-    client.write_text(client_config(endpoint))
+    site = None
+    if args.secure:  # every session a client of the site router, each with its own identity
+        site = drones_site(log_dir / "site", args.site, names, endpoint)
+        args.zenoh_config = str(site / "operator.json5")
+        client = site / "mocap.json5"  # the world publishes the mocap as the site's bridge
+        zenoh_files = {d: site / f"{daemon_name(d)}.json5" for d in names}
+    else:  # the first daemon listens, everyone else is its client
+        client = log_dir / "zenoh-client.json5"
+        client.write_text(client_config(endpoint))
+        zenoh_files = {d: client if k else None for k, d in enumerate(names)}
     configs = {}
-    for k, (d, h, p) in enumerate(zip(names, humans, ports, strict=True)):
+    for d, h, p in zip(names, humans, ports, strict=True):
         configs[d] = log_dir / f"{d}.toml"
-        configs[d].write_text(daemon_config(args.site, d, h, names, p, endpoint, client if k else None))
+        configs[d].write_text(daemon_config(args.site, d, h, names, p, endpoint, zenoh_files[d]))
     instance = secrets.token_hex(6)
     kids = one._Children(log_dir, instance)
     if not quiet:
@@ -343,8 +354,21 @@ def demo_drones(args) -> int:
         p = kids.spawn(f"daemon of {d}", argv, f"daemon-{d}.log")
         pids[d] = p.pid
 
-    say(f"starting the daemon of {names[0]} on {endpoint} (MAVLink udp 127.0.0.1:{ports[0]})")
-    spawn_daemon(names[0])
+    if site is not None:
+        say(f"starting the site router on {endpoint} (site {site}: mutual TLS, a password and an "
+            "identity per member, access control)")
+        kids.spawn("site router", ["site", "router", "--zenoh-config", str(site / "router.json5")],
+                   "router.log")
+        port = int(endpoint.rsplit(":", 1)[1])
+        one._wait(lambda: not one.port_is_free(port), one.START_TIMEOUT_S, kids,
+                  f"the site router to listen on {endpoint}")
+        first = names
+    else:
+        first = names[:1]
+    for d in first:
+        say(f"starting the daemon of {d} " + (f"as {daemon_name(d)}" if site else f"on {endpoint}")
+            + f" (MAVLink udp 127.0.0.1:{ports[names.index(d)]})")
+        spawn_daemon(d)
     try:
         try:
             session = connect(args, wait_s=one.START_TIMEOUT_S, what="asfm demo", role="client")
@@ -376,22 +400,30 @@ def demo_drones(args) -> int:
                 own.answered(keys[d], f"the daemon of {d} to answer", f" for {d}")
 
             answered(names[0])
-            for d, p in zip(names[1:], ports[1:], strict=True):
+            for d, p in zip(names[len(first):], ports[len(first):], strict=True):
                 say(f"starting the daemon of {d} (a client of the first; MAVLink udp 127.0.0.1:{p})")
                 spawn_daemon(d)
             for d, p in zip(names, ports, strict=True):
                 answered(d)
                 one._wait(lambda p=p: not one.port_is_free(p, socket.SOCK_DGRAM), one.START_TIMEOUT_S, kids,
                           f"the daemon of {d} to open MAVLink udp 127.0.0.1:{p}")
+            watch = f"--zenoh-config {site / 'viewer.json5'}" if site else f"--zenoh-endpoint {endpoint}"
             say(f"daemons up ({', '.join(f'{d} pid {pids[d]}' for d in names)}); watch them live: "
-                f"asfm watch --all --zenoh-endpoint {endpoint}")
+                f"asfm watch --all {watch}")
             if args.record:
                 from .record_cmd import start_recorder
 
                 start_recorder(kids, args, endpoint, one._wait)
                 say(f"recording into {args.record}")
             say(f"starting the world: scenario {args.scenario}, {n} simulated {args.autopilot}")
-            kids.spawn("simulated world", world_argv(args, endpoint, names, ports, client), "world.log")
+            world = world_argv(args, endpoint, names, ports, client)
+            if args.mocap == "natnet":
+                from .mocap_cmd import demo_natnet
+
+                world += demo_natnet(args, kids, endpoint, log_dir, humans=humans, drones=names,
+                                     zenoh_config=client)
+                say("mocap through NatNet: world -> NatNet UDP -> asfm mocap natnet -> Zenoh")
+            kids.spawn("simulated world", world, "world.log")
             say("waiting for every vehicle's heartbeat and the mocap of every human and drone")
             seen: set[str] = set()
 
@@ -413,7 +445,7 @@ def demo_drones(args) -> int:
 
             def command(d: str, verb: str):
                 own.confirmed(keys[d], verb, f" for {d}")
-                return send_control(session, keys[d], verb, operator="cli")
+                return send_control(session, keys[d], verb, operator="operator" if site else "cli")
 
             pairs.scoring = True
             for d in names:

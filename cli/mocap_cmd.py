@@ -12,6 +12,7 @@ import math
 import signal
 import threading
 import time
+from dataclasses import replace
 
 from asfm.schemas import defaults
 
@@ -135,6 +136,10 @@ class _Printer:
 
 
 def _run(args, make_bridge) -> int:
+    """The bridges' common run: body map, Zenoh session and sink, then ``make_bridge(body_map,
+    sink, stats, source)``; ``source`` is the one the frames are published under (on a hardened
+    site the session's identity, :func:`~asfm.cli.common.mocap_source_name`), for their own
+    ``MocapFrame.source`` too, so key and payload agree (the daemon drops a frame where they do not)."""
     from asfm.drivers.mocap.bodymap import BodyMapError, load_body_map
     from asfm.drivers.mocap.common import BridgeStats, ZenohSink
     from asfm.schemas import Keys
@@ -173,7 +178,7 @@ def _run(args, make_bridge) -> int:
                 printer(frame)
 
         try:
-            bridge = make_bridge(body_map, sink, stats)
+            bridge = make_bridge(body_map, sink, stats, args.source)
         except (ValueError, OSError) as exc:
             raise CliError(str(exc)) from None
         try:
@@ -204,8 +209,8 @@ def _natnet(args) -> int:
                          timeout_s=args.timeout, report_s=args.report_every, max_age_s=args.max_age,
                          version=version)
 
-    def make(body_map, sink, stats):
-        return NatNetBridge(opts, body_map, sink, stats).open()
+    def make(body_map, sink, stats, source):
+        return NatNetBridge(replace(opts, source=source), body_map, sink, stats).open()
 
     return _run(args, make)
 
@@ -232,8 +237,8 @@ def _motioncapture(args) -> int:
                                 source=args.source or "motioncapture", timeout_s=args.timeout,
                                 report_s=args.report_every, max_age_s=args.max_age)
 
-    def make(body_map, sink, stats):
-        return MotionCaptureBridge(opts, body_map, sink, stats)
+    def make(body_map, sink, stats, source):
+        return MotionCaptureBridge(replace(opts, source=source), body_map, sink, stats)
 
     return _run(args, make)
 
@@ -269,10 +274,10 @@ def _ros2(args) -> int:
         raise CliError(str(exc)) from None
     sessions = []
 
-    def make(body_map, sink, stats):
+    def make(body_map, sink, stats, source):
         ros = open_ros_session(args, "asfm mocap ros2")
         sessions.append(ros)
-        return Ros2MocapBridge(opts, body_map, sink, ros, stats).open()
+        return Ros2MocapBridge(replace(opts, source=source), body_map, sink, ros, stats).open()
 
     try:
         return _run(args, make)
@@ -281,11 +286,15 @@ def _ros2(args) -> int:
             ros.close()
 
 
-def demo_natnet(args, kids, endpoint: str, log_dir) -> list[str]:
+def demo_natnet(args, kids, endpoint: str, log_dir, *, humans=("human",), drones=None,
+                 zenoh_config=None) -> list[str]:
     """``asfm demo --mocap natnet``: start the bridge; return the world's extra arguments.
 
     The world serves NatNet (unicast, Y-up) on a free loopback port instead of publishing on
     Zenoh; ``asfm mocap natnet`` with the scenario's body map turns it back into MocapFrames.
+    Several drones: ``humans`` and ``drones`` name the world's people and drones for the body
+    map, and ``zenoh_config`` is the session the bridge publishes with (default: the secure
+    site's mocap identity, else a peer of ``endpoint``).
     """
     import socket
 
@@ -297,11 +306,14 @@ def demo_natnet(args, kids, endpoint: str, log_dir) -> list[str]:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     body_map = log_dir / "natnet-bodies.toml"
-    body_map.write_text(body_map_toml(scenario_from_arg(args.scenario), drone=args.drone))
+    drones = [args.drone] if drones is None else list(drones)
+    body_map.write_text(body_map_toml(scenario_from_arg(args.scenario), human=humans, drone=drones))
     site = getattr(args, "secure_site", None)
+    if zenoh_config is None and site:
+        zenoh_config = site / "mocap.json5"
     argv = ["mocap", "natnet", "--unicast", "--server", "127.0.0.1", "--local", "127.0.0.1",
             "--command-port", str(port), "--body-map", str(body_map), "--zenoh-endpoint", endpoint,
-            "--site", args.site, "--drone", args.drone,
-            *(["--zenoh-config", str(site / "mocap.json5")] if site else [])]
+            "--site", args.site, "--drone", drones[0],
+            *(["--zenoh-config", str(zenoh_config)] if zenoh_config else [])]
     kids.spawn("NatNet bridge", argv, "natnet-bridge.log")
     return ["--mocap", "natnet", "--natnet-port", str(port)]

@@ -122,21 +122,7 @@ def _world(args) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    natnet = sink = None
-    if args.mocap == "natnet":
-        from pathlib import Path
-
-        from asfm.sim.natnet_feed import NatNetFeedSink, NatNetServer, body_map_toml
-
-        if args.natnet_body_map:
-            Path(args.natnet_body_map).write_text(body_map_toml(scenario, drone=args.drone))
-        try:
-            natnet = NatNetServer("127.0.0.1", args.natnet_port,
-                                  version=tuple(int(v) for v in args.natnet_version.split("."))).start()
-        except OSError as exc:
-            raise CliError(f"NatNet command port 127.0.0.1:{args.natnet_port}: "
-                           f"{exc.strerror or exc}") from None
-        sink = NatNetFeedSink(natnet)
+    natnet, sink = _natnet(args, scenario, "human", args.drone)
     home = (start[0], start[1], 0.0)
     try:
         with _drone_source(args, home) as veh:
@@ -216,10 +202,28 @@ def drone_plan(args) -> tuple[list[str], list[str], list[str]] | None:
     if args.vehicle != "sim":
         raise CliError(f"--vehicle {args.vehicle}: several drones are simulated vehicles only "
                        "(--vehicle sim)")
-    if args.mocap != "zenoh":
-        raise CliError("--mocap natnet: several drones publish over Zenoh only (--mocap zenoh)")
     names = names or drone_names(n)
     return names, human_names(n), mavlink_urls(args.mavlink_url, n)
+
+
+def _natnet(args, scenario, humans, drones):
+    """``--mocap natnet``: the simulated Motive (NatNet server on 127.0.0.1:``--natnet-port``) and
+    the feed's sink into it, and the body map written if asked; (None, None) with Zenoh."""
+    if args.mocap != "natnet":
+        return None, None
+    from pathlib import Path
+
+    from asfm.sim.natnet_feed import NatNetFeedSink, NatNetServer, body_map_toml
+
+    if args.natnet_body_map:
+        Path(args.natnet_body_map).write_text(body_map_toml(scenario, human=humans, drone=drones))
+    try:
+        natnet = NatNetServer("127.0.0.1", args.natnet_port,
+                              version=tuple(int(v) for v in args.natnet_version.split("."))).start()
+    except OSError as exc:
+        raise CliError(f"NatNet command port 127.0.0.1:{args.natnet_port}: "
+                       f"{exc.strerror or exc}") from None
+    return natnet, NatNetFeedSink(natnet)
 
 
 def _world_drones(args, scenario, faults, names: list[str], humans: list[str], urls: list[str]) -> int:
@@ -246,6 +250,9 @@ def _world_drones(args, scenario, faults, names: list[str], humans: list[str], u
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     homes = [(float(p[0]), float(p[1]), 0.0) for p in world.drone_pos]  # on the floor under their posts
     with contextlib.ExitStack() as stack:
+        natnet, sink = _natnet(args, scenario, humans, names)
+        if natnet is not None:
+            stack.callback(natnet.close)
         vehicles = [stack.enter_context(SimVehicle(url, autopilot=args.autopilot, home_enu=home,
                                                    system_id=k + 1, seed=scenario.seed + k))
                     for k, (url, home) in enumerate(zip(urls, homes, strict=True))]
@@ -253,7 +260,7 @@ def _world_drones(args, scenario, faults, names: list[str], humans: list[str], u
         feed = MocapFeed(scenario, session, Keys(args.site, names[0]), vehicles, rate_hz=args.rate,
                          noise_m=args.noise, drone_name=names, human_name=humans,
                          start_height_m=args.start_height, wait_for_follow=args.wait_for_follow,
-                         faults=faults, source=mocap_source_name(args, "sim"), world=world).start()
+                         faults=faults, sink=sink, source=mocap_source_name(args, "sim"), world=world).start()
         for d, u, h, (x, y, _) in zip(names, urls, humans, homes, strict=True):
             log.info("%s: MAVLink %s, accompanies %s, home (%.2f, %.2f)", d, u, h, x, y)
         wait_until_stopped(stop, args.duration)

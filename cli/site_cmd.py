@@ -230,24 +230,45 @@ def _router(args) -> int:
         os._exit(0)
 
 
-def demo_site(folder, keys, endpoint: str, record: bool = False):
-    """``asfm demo --secure``: a fresh site for the demo's daemon at ``endpoint`` (members
-    ``operator``, ``viewer``, ``mocap``) in ``folder``, or in a new folder beside it if that
-    exists (a log folder used before). Returns (site folder, the demo's own config: operator)."""
+def _demo_folder(folder):
+    """The demo's site folder: ``folder``, or a new folder beside it if that exists (a log folder
+    used before: site init writes only into a new folder)."""
     import os
     import tempfile
     from pathlib import Path
 
+    folder = Path(folder)
+    if os.path.lexists(folder):
+        folder = Path(tempfile.mkdtemp(prefix=f"{folder.name}-", dir=folder.parent))
+    return folder
+
+
+def demo_site(folder, keys, endpoint: str, record: bool = False):
+    """``asfm demo --secure``: a fresh site for the demo's daemon at ``endpoint`` (members
+    ``operator``, ``viewer``, ``mocap``) in ``folder`` (:func:`_demo_folder`). Returns (site
+    folder, the demo's own config: operator)."""
     from asfm.drivers.zenoh_site import write_site
 
     if record:
         raise CliError("--record with --secure: a hardened site lets a viewer subscribe to named keys "
                        "only, not to the asfm/<site>/** a recording takes; record without --secure")
-    folder = Path(folder)
     try:
-        if os.path.lexists(folder):  # a reused log folder: site init writes only into a new folder
-            folder = Path(tempfile.mkdtemp(prefix=f"{folder.name}-", dir=folder.parent))
+        folder = _demo_folder(folder)
         write_site(folder, keys, daemon_endpoint=endpoint, daemon_hosts=("localhost", "127.0.0.1"))
     except (ValueError, FileExistsError, OSError) as exc:
         raise CliError(f"demo --secure: {exc}") from None
     return folder, str(folder / "operator.json5")
+
+
+def drones_site(folder, site: str, drones, endpoint: str):
+    """``asfm demo --secure --drones N``: a fresh several-drone site in ``folder``
+    (:func:`_demo_folder`): a daemon identity per drone, ``operator``, ``viewer``, ``mocap``, and
+    the router at ``endpoint`` as its hub (:mod:`asfm.drivers.zenoh_site_drones`). Returns the folder."""
+    from asfm.drivers.zenoh_site_drones import write_drone_site
+
+    try:
+        folder = _demo_folder(folder)
+        write_drone_site(folder, site, tuple(drones), endpoint=endpoint, hosts=("localhost", "127.0.0.1"))
+    except (ValueError, FileExistsError, OSError) as exc:
+        raise CliError(f"demo --secure: {exc}") from None
+    return folder

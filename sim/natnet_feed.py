@@ -19,6 +19,7 @@ import socket
 import struct
 import threading
 import time
+from collections.abc import Sequence
 
 from asfm.drivers.mocap import natnet_protocol as nn
 from asfm.drivers.mocap.axes import enu_to_yup
@@ -213,12 +214,18 @@ class NatNetFeedSink:
         self.server.send(self.server.frame_packet(frame.seq, bodies, frame.stamp_s))
 
 
-def body_map_toml(scenario: Scenario, human: str = "human", drone: str = defaults.DRONE) -> str:
-    """The body map of the simulated world's bodies (names as :class:`MocapFeed` gives them)."""
-    lines = ["# body map of the simulated world (written by asfm)", "",
-             f'[bodies."{human}"]', 'kind = "human"', "",
-             f'[bodies."{drone}"]', 'kind = "drone"', "",
-             '[bodies."ped*"]', 'kind = "pedestrian"', ""]
+def body_map_toml(scenario: Scenario, human: str | Sequence[str] = "human",
+                  drone: str | Sequence[str] = defaults.DRONE) -> str:
+    """The body map of the simulated world's bodies (names as :class:`MocapFeed` gives them; a
+    world of several drones: ``human`` and ``drone`` name each of its people and drones)."""
+    humans = [human] if isinstance(human, str) else list(human)
+    drones = [drone] if isinstance(drone, str) else list(drone)
+    lines = ["# body map of the simulated world (written by asfm)", ""]
+    for h in humans:
+        lines += [f'[bodies."{h}"]', 'kind = "human"', ""]
+    for d in drones:
+        lines += [f'[bodies."{d}"]', 'kind = "drone"', ""]
+    lines += ['[bodies."ped*"]', 'kind = "pedestrian"', ""]
     for b in obstacle_bodies(scenario):
         lines += [f'[bodies."{b.name}"]', 'kind = "obstacle"']
         if isinstance(b.shape, Cylinder):

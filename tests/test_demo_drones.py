@@ -5,8 +5,10 @@ refusals, and a short two-drone demo end to end."""
 from __future__ import annotations
 
 import json
+import stat
 import subprocess
 import sys
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -183,8 +185,7 @@ def _demo(*argv: str, timeout_s: float = 60.0):
 
 
 @pytest.mark.parametrize("argv, words", [
-    (["--drones", "2", "--secure"], "per-drone identities"),
-    (["--drones", "2", "--mocap", "natnet"], "Zenoh only"),
+    (["--drones", "2", "--secure", "--record", "x.mcap"], "--record with --secure"),
     (["--drones", "5", "--scenario", "crossing"], "1 to 4"),
     (["--drones", "0"], "--drones"),
     (["--drones", "two"], "--drones"),
@@ -227,3 +228,42 @@ def test_demo_with_two_drones_takes_off_accompanies_and_lands(tmp_path):
     for name in NAMES:  # each daemon ran with its generated config
         cfg = load_config(tmp_path / f"{name}.toml")
         assert cfg.drone == name and cfg.drones.names == NAMES
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_secure_demo_with_two_drones_over_natnet_flies_each_on_its_own_identity(tmp_path):
+    """``--secure --mocap natnet --drones 2``: one site (asfm site init, several drones), its router
+    the hub, each daemon on its own identity, the world serving NatNet as Motive does and the
+    bridge publishing every drone and person as the site's mocap identity, the demo commanding as
+    the operator."""
+    log_dir = tmp_path / "demo"
+    p = _demo("--drones", "2", "--secure", "--mocap", "natnet", "--scenario", "plaza", "--duration", "20",
+              "--autopilot", "px4",
+              "--report", str(tmp_path / "report.json"), "--log-dir", str(log_dir), timeout_s=300)
+    logs = {f.name: f.read_text() for f in log_dir.glob("*.log")}
+    tails = "".join(f"\n--- {k}\n{v[-2000:]}" for k, v in logs.items())
+    assert p.returncode == 0, p.stdout + p.stderr + tails
+    assert "starting the site router on tls/127.0.0.1:" in p.stdout, p.stdout
+    assert f"asfm watch --all --zenoh-config {log_dir / 'site' / 'viewer.json5'}" in p.stdout
+    bridge = logs["natnet-bridge.log"]
+    assert "connected to asfm simulated Motive" in bridge and "malformed 0" in bridge, bridge[-2000:]
+    assert "not in the body map" not in bridge, bridge[-2000:]
+    site = log_dir / "site"
+    assert stat.S_IMODE((site / "ca.key").stat().st_mode) == 0o600
+    for name in NAMES:
+        assert f"starting the daemon of {name} as daemon-{name}" in p.stdout
+        cfg = load_config(log_dir / f"{name}.toml")
+        assert Path(cfg.zenoh.config_file) == site / f"daemon-{name}.json5"
+        assert stat.S_IMODE((site / f"daemon-{name}.key").stat().st_mode) == 0o600
+        log = logs[f"daemon-{name}.log"]
+        # commanded as the site's operator, fed by the site's mocap identity (the only source the
+        # router lets publish mocap), and its neighbour heard
+        assert "operator operator takeoff" in log and "operator operator land" in log, log[-2000:]
+        assert "new mocap source 'mocap'" in log, log[-2000:]
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["verdict"] == "PASS" and report["drone_pair_frames"] > 0
+    for name in NAMES:
+        r = report["drones"][name]
+        assert r["took_off"] and r["landed"] and r["verdict"] == "PASS"
+        assert r["median_companion_error_m"] <= report_bound_m(r)

@@ -261,7 +261,6 @@ def test_drone_names_humans_and_mavlink_ports():
                       (dict(drone_names="a,a"), "twice"),
                       (dict(drones=2, drone="x"), "--drone-names"),
                       (dict(drones=2, vehicle="none"), "simulated vehicles only"),
-                      (dict(drones=2, mocap="natnet"), "Zenoh only"),
                       (dict(drones=0), ">= 1"),
                       (dict(drones=2, drone_names="a/b,c"), "--drone-names"),
                       (dict(drones=1, mavlink_url=["a:1", "b:2"]), "more than once")):
@@ -273,3 +272,21 @@ def test_sim_world_refuses_a_scenario_without_routes_for_the_drones_in_one_line(
     assert main(["sim", "world", "--scenario", "crossing", "--drones", "5", "--duration", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--drones 5" in err[0] and "1 to 4" in err[0], err
+
+
+def test_the_natnet_body_map_of_a_world_of_drones_names_each_person_and_drone(tmp_path):
+    """``--mocap natnet --drones N``: the bridge's body map lists every accompanied person and every
+    drone with its kind, as the world's Zenoh frames carry them."""
+    from asfm.drivers.mocap.bodymap import load_body_map
+    from asfm.sim.natnet_feed import body_map_toml
+
+    scenario = load_scenario("plaza")
+    path = tmp_path / "bodies.toml"
+    path.write_text(body_map_toml(scenario, human=["human1", "human2"], drone=["drone1", "drone2"]))
+    bodies = load_body_map(path)
+    assert [bodies.lookup(n).kind for n in ("human1", "human2", "drone1", "drone2", "ped7")] == [
+        "human", "human", "drone", "drone", "pedestrian"]
+    world = World(scenario, experiments=1, drone="external", dt_s=0.01, drones=2, shared_route=True)
+    assert world.F == 2
+    one = body_map_toml(scenario, drone="alpha")  # one drone: as before
+    assert '[bodies."human"]' in one and '[bodies."alpha"]' in one and "human1" not in one
