@@ -138,6 +138,10 @@ class ControlSection(_Section, frozen=True):
     frame_grace_s: tunable(float, "wait this long past a tick deadline for a fresh frame: one mocap "
                            "period (≥ 8.3 ms at 120 Hz) makes every tick use a frame that arrived after its "
                            "deadline; below one control period [s]", ge=0, lt=1) = 0.010
+    hold_frames_between_ticks: tunable(bool, "mocap frames that arrive after a tick wait, and are "
+                                       "ingested in one batch just before the next deadline (fewer cold "
+                                       "wake-ups; the tick still fires on the first frame after its "
+                                       "deadline); false: each batch at once") = True
     takeoff_height_m: tunable(float, "take-off height [m]", gt=0, le=100) = 1.8
     # 30 s: PX4 v1.15.2 in SITL took 9–19 s from arming to the height; 20 s left no margin.
     takeoff_timeout_s: tunable(float, "a take-off not done by then (from NAV_TAKEOFF accepted) is "

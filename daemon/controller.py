@@ -46,6 +46,7 @@ from .model.guards import (
     nearest_of,
     no_way_over_heads,
     separation_floor,
+    stranger_speed_cap,
 )
 from .model.params import ControllerParams
 from .model.response import ResponseModel, VehicleResponse, model_step
@@ -314,6 +315,9 @@ def shape_and_guard(
     # No stepping round the accompanied human (person 0): the companion goal places the drone.
     others = _others(people_mask)
     target, braking = approach_limit(target, n_people, d_people, people_mask, gp, people_vel, away_xy, others)
+    if gp.stranger_speed_mps > 0.0 and d_people.shape[-1] > 1:
+        d_stranger = np.where(people_mask & others, d_people, np.inf).min(axis=-1)
+        target = stranger_speed_cap(target, d_stranger, gp, sp.max_speed_h_mps)
     pairs = drone_pairs(scene, gp) if has_drones(scene) else None
     if pairs is not None:  # the pair envelope shapes the target too: braking for a drone is smooth
         target, drone_env = drone_limit(target, shaping.vel, pairs, gp, hard=False)

@@ -69,6 +69,10 @@ log = logging.getLogger("asfm.daemon")
 
 SWITCH_INTERVAL_S = 0.0005
 HANDOVER_TOLERANCE_M = 0.1  # the guarded descent hands over this close above land_handover_m [m]
+# The frames held since the last tick are ingested this long before the next deadline, so the
+# frame that fires the tick does not wait behind them (a tick's 4-5 frames at 240 Hz, warm: 0.3-0.5
+# ms); those that come in between go straight in, as without the hold [s]
+HOLD_RELEASE_LEAD_S = 0.003
 KEY_SOURCES_KEPT = 64  # mocap keys whose source is remembered (more are parsed frame by frame)
 LINK_TRAIL_TICKS = 512  # the drone's recent positions kept (> heartbeat_timeout_s at 50 Hz: 10 s)
 
@@ -159,6 +163,7 @@ class Daemon:
         self._armed = False
         self._stopped = False
         self._fallback: asyncio.TimerHandle | None = None
+        self._frames_in: BatchHandoff | None = None  # the mocap hand-off (held between ticks)
         self._last_tick_frames = -1  # tracker.counters.accepted when the tick was armed
         self._airborne_reported = False
         self._pose_seq = 0
@@ -221,7 +226,7 @@ class Daemon:
             self._pub_tel = session.declare_publisher(self.keys.telemetry)
             self._pub_veh = session.declare_publisher(self.keys.vehicle)
             self._pub_evt = session.declare_publisher(self.keys.events)
-            handoff = BatchHandoff(loop, self._on_frames)
+            handoff = self._frames_in = BatchHandoff(loop, self._on_frames)
             self._sub = session.declare_subscriber(  # every source: asfm/<site>/mocap/*/frame
                 self.keys.mocap, lambda s: handoff.push(
                     (time.monotonic(), s.payload.to_bytes(), str(s.key_expr), publisher_of(s)))
@@ -409,6 +414,8 @@ class Daemon:
     def _arm(self) -> None:
         if self._stopped:
             return
+        if self._frames_in is not None:  # the frames since the last tick, ingested in one batch
+            self._frames_in.release()
         self._armed = True
         # Wait for a frame newer than the deadline (it fires the tick the moment it is ingested);
         # the fallback runs the tick on the latest data if none comes within the grace period.
@@ -422,6 +429,11 @@ class Daemon:
         if self._fallback is not None:
             self._fallback.cancel()
             self._fallback = None
+        held = self._frames_in is not None and self.cfg.control.hold_frames_between_ticks
+        if held:
+            # until just before the next deadline: the tick is what uses them; a status reply or
+            # the take-off's height wait sees the tracker at most one period old
+            self._frames_in.hold()
         try:
             self._tick()
         except Exception as exc:  # a tick must never take the daemon down, nor stop the tick loop
@@ -434,6 +446,8 @@ class Daemon:
                 missed = int((now - self._next_deadline) / self._period_s) + 1
                 self.counters["overruns"] += missed
                 self._next_deadline += missed * self._period_s
+            if held:
+                self._loop.call_at(self._next_deadline - HOLD_RELEASE_LEAD_S, self._frames_in.release)
             self._loop.call_at(self._next_deadline, self._arm)
 
     def _tick_failed(self, exc: Exception) -> None:

@@ -96,25 +96,47 @@ class BatchHandoff:
     The Zenoh callback only appends under a lock; the first item of a batch schedules
     ``drain`` on the loop with ``call_soon_threadsafe``. Measured on this machine (NOTES.md)
     this keeps p99 latency low and keeps up under floods, where one wake-up per message drops.
+
+    :meth:`hold` (from the loop) makes items wait without waking it, up to ``max_held`` of them
+    (then the batch is handed over as usual); :meth:`release` hands over what waited, at once,
+    and wakes the loop per batch again. The daemon holds its mocap between a tick and the next
+    deadline: the frames of a tick period are then decoded and ingested back to back, warm,
+    instead of each on a cold wake-up of an idle core.
     """
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, drain: Callable[[list[Any]], None]) -> None:
+    def __init__(self, loop: asyncio.AbstractEventLoop, drain: Callable[[list[Any]], None], *,
+                 max_held: int = 64) -> None:
         self._loop = loop
         self._drain = drain
         self._lock = threading.Lock()
         self._items: list[Any] = []
         self._scheduled = False
+        self._held = False
+        self._max_held = max_held
 
     def push(self, item: Any) -> None:
         with self._lock:
             self._items.append(item)
-            if self._scheduled:
+            if self._scheduled or (self._held and len(self._items) < self._max_held):
                 return
             self._scheduled = True
         try:
             self._loop.call_soon_threadsafe(self._run)
         except RuntimeError:  # loop closed during shutdown
             pass
+
+    def hold(self) -> None:
+        """On the loop: from now on items wait for :meth:`release` (at most ``max_held``)."""
+        with self._lock:
+            self._held = True
+
+    def release(self) -> None:
+        """On the loop: hand over what waited now, and wake the loop per batch again."""
+        with self._lock:
+            self._held = False
+            items, self._items = self._items, []
+        if items:
+            self._drain(items)
 
     def _run(self) -> None:
         with self._lock:

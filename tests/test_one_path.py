@@ -296,3 +296,49 @@ def test_the_envelope_on_the_command_leaves_a_steady_command_inside_the_first_cu
         np.testing.assert_array_equal(a.velocity, b.velocity)
         np.testing.assert_array_equal(a.shaper_acc, b.shaper_acc)
     assert cut >= 5  # the first envelope did cut in some of them
+
+
+def test_past_a_stranger_the_target_is_slowed_on_the_ramp_and_its_own_human_does_not_count():
+    """v_cap(d) = v_s + (v_h − v_s)·clip((d − R)/R, 0, 1): within R of a pedestrian's body the
+    target flies at most v_s horizontally, from 2R on it is left alone (to the bit), the direction
+    and the vertical kept; the accompanied human (person 0) does not slow the drone."""
+    from asfm.daemon.controller import _others, people_with_human, shape_and_guard
+    from asfm.daemon.model import forces as fm
+    from asfm.daemon.model.guards import stranger_speed_cap
+
+    gp = PARAMS.guards
+    vs, R, vh = gp.stranger_speed_mps, gp.stranger_radius_m, PARAMS.shaping.max_speed_h_mps
+    assert 0 < vs < vh
+    v = np.array([[2.4, 0.0, 0.3], [0.0, -2.4, 0.0], [0.8, 0.8, 0.0], [2.4, 0.0, 0.0]])
+    d = np.array([0.5 * R, 1.5 * R, 0.2 * R, 2.0 * R])
+    out = stranger_speed_cap(v, d, gp, vh)
+    np.testing.assert_allclose(out[0], [vs, 0.0, 0.3])  # inside R: v_s, the climb kept
+    np.testing.assert_allclose(out[1], [0.0, -(vs + 0.5 * (vh - vs)), 0.0])  # half-way up the ramp
+    np.testing.assert_array_equal(out[2], v[2])  # already slower than v_s
+    np.testing.assert_array_equal(out[3], v[3])  # at 2R: no cap
+    slow = v[2:]
+    assert stranger_speed_cap(slow, d[2:], gp, vh) is slow  # nothing capped: the input itself
+
+    # In the step: a stranger 0.5 m from the drone slows a fast target; the same person as the
+    # accompanied human does not (the companion goal places the drone beside them).
+    rng = np.random.default_rng(5)
+    drone = np.array([0.0, 0.0, 1.5])
+    near = np.array([0.0, 0.9, 0.0])  # body distance ≈ 0.9 − 0.25 < R
+    far_human = np.array([8.0, 8.0, 0.0])
+    off = dataclasses.replace(PARAMS, guards=dataclasses.replace(gp, stranger_speed_mps=0.0))
+    target = np.array([2.2, 0.0, 0.0])  # along x: not closing on the walker at +y
+    for human, people, capped in ((far_human, [near], True), (near, [], False)):
+        sc = scene(rng, drone, people, human=human)
+        ppl, mask = people_with_human(sc)
+        st = ControllerState.initial(sc, PARAMS)
+        shaping = dataclasses.replace(st.shaping, vel=target.copy(), acc=np.zeros(3))
+        n, d_ = fm.pair_geometry(drone[None, :], 0.0, ppl, PARAMS.person_height_m, shaping.vel[None, :])
+        a = shape_and_guard(target, sc, shaping, PARAMS, ppl, n[0], d_[0], mask)
+        b = shape_and_guard(target, sc, shaping, off, ppl, n[0], d_[0], mask)
+        assert bool(_others(mask)[1:].all())
+        if capped:
+            # the shaper turns down towards the cap at its acceleration limit; off, it holds 2.2 m/s
+            assert a.shaper_acc[0] < -0.1 and a.shaper_vel[0] < b.shaper_vel[0] - 0.005
+            np.testing.assert_allclose(b.shaper_vel, target)
+        else:
+            np.testing.assert_array_equal(a.velocity, b.velocity)

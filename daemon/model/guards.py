@@ -91,6 +91,30 @@ def give_way_sides(
     return t * sign[..., None]
 
 
+def stranger_speed_cap(v: np.ndarray, d: np.ndarray, params: GuardParams, max_speed_h_mps: float
+                       ) -> np.ndarray:
+    """Slower past strangers: the horizontal speed of v (..., 3) [m/s] at most
+
+        v_cap(d) = v_s + (v_h − v_s)·clip((d − R)/R, 0, 1)
+
+    with d (...) [m] the body distance to the nearest pedestrian other than the accompanied
+    human, v_s ``stranger_speed_mps``, R ``stranger_radius_m`` and v_h ``max_speed_h_mps`` (the
+    shaper's limit: no cap from 2R on). A pedestrian who crosses the drone's way turns its
+    bearing faster, the faster the drone flies, than either approach envelope can brake for
+    (bench/RESULTS.md, "The approach envelope on the command sent"); beside its own human the
+    drone keeps its speed. Returns v itself where nothing is capped."""
+    vs, R = params.stranger_speed_mps, params.stranger_radius_m
+    cap = vs + (max_speed_h_mps - vs) * np.clip((d - R) / R, 0.0, 1.0)
+    sp = np.sqrt(v[..., 0] ** 2 + v[..., 1] ** 2)
+    over = sp > cap
+    if not over.any():
+        return v
+    k = np.where(over, cap / np.maximum(sp, 1e-12), 1.0)
+    out = v.copy()
+    out[..., :2] *= k[..., None]
+    return out
+
+
 def approach_limit(
     vel_cmd: np.ndarray, n_hat: np.ndarray, dist: np.ndarray, mask: np.ndarray, params: GuardParams,
     people_vel: np.ndarray | None = None, away_xy: np.ndarray | None = None,

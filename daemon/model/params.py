@@ -195,6 +195,9 @@ class GuardParams:
     accompanied human; 0 turns it off. Without it a walker heading straight at the drone
     herds it back along their line (the promenade demo, seed 11: 6 s more than 2 m from the
     companion point; 0 s with it).
+    Slower past strangers: within stranger_radius_m of a pedestrian's body the target's
+    horizontal speed is at most stranger_speed_mps, the cap rising linearly to max_speed_h_mps at
+    twice the radius; the accompanied human does not count (``guards.stranger_speed_cap``).
     Other drones (``asfm.daemon.model.guards.drone_limit``, ``drone_escape``): each pair
     constraint is shared, each drone taking half of the correction (all of it against a drone
     that does not share). A pair on a collision course may close at most at the stopping speed
@@ -240,6 +243,12 @@ class GuardParams:
     approach_hard_brake_mps2: tunable(float, "the command sent, after the shaper, closes on a person at most "
                                       "at the envelope's stopping speed at this braking (0: off) [m/s²]",
                                       ge=0, le=100) = 1.2
+    stranger_speed_mps: tunable(float, "within stranger_radius_m of a pedestrian's body (not the "
+                                "accompanied human's) the target flies at most this fast horizontally, "
+                                "the cap rising linearly to the shaper's max_speed_h_mps at twice the "
+                                "radius (0: off) [m/s]", ge=0, le=20) = 1.4
+    stranger_radius_m: tunable(float, "how near a pedestrian's body stranger_speed_mps holds [m]",
+                               gt=0, le=20) = 1.0
     approach_receding_credit: tunable(float, "share of a person's speed away from the drone the approach "
                                       "braking counts as room (1: all; 0: none, a walker may stop at "
                                       "once) [-]", ge=0, le=1) = 1.0
