@@ -120,7 +120,7 @@ class StepOutput:
     companion: np.ndarray  # (..., 3)
     companion_pred: np.ndarray  # (..., 3)
     nearest_person_m: np.ndarray  # (...) including the accompanied human
-    approach_limited: np.ndarray  # (...) bool: the approach-speed envelope cut the target
+    approach_limited: np.ndarray  # (...) bool: the approach envelope or the pace near strangers cut it
     floor_active: np.ndarray  # (...) bool
     fence_clamped: np.ndarray  # (...) bool
     fence_outside: np.ndarray  # (...) bool
@@ -317,7 +317,8 @@ def shape_and_guard(
     target, braking = approach_limit(target, n_people, d_people, people_mask, gp, people_vel, away_xy, others)
     if gp.stranger_speed_mps > 0.0 and d_people.shape[-1] > 1:
         d_stranger = np.where(people_mask & others, d_people, np.inf).min(axis=-1)
-        target = stranger_speed_cap(target, d_stranger, gp, sp.max_speed_h_mps)
+        target, capped = stranger_speed_cap(target, d_stranger, gp, sp.max_speed_h_mps)
+        braking = braking | capped  # reported as the approach guard (telemetry "approach")
     pairs = drone_pairs(scene, gp) if has_drones(scene) else None
     if pairs is not None:  # the pair envelope shapes the target too: braking for a drone is smooth
         target, drone_env = drone_limit(target, shaping.vel, pairs, gp, hard=False)

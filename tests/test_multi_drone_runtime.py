@@ -361,7 +361,10 @@ def test_two_daemons_rank_alike_see_each_other_and_ctl_drone_commands_each(capsy
                 await wait(lambda: sees("bravo", "alpha").sharing, "bravo seeing alpha share")
                 scene = daemons["bravo"].tracker.scene(time.monotonic())
                 assert scene.drones_sharing.tolist() == [True, False]  # alpha; zulu, whom no daemon flies
-                assert tuple(scene.drones_setpoint[0].tolist()) in alpha_setpoints
+                used = tuple(scene.drones_setpoint[0].tolist())
+                # one alpha published (the test's own subscriber may hear it a moment after bravo)
+                await wait(lambda: used in alpha_setpoints, "bravo's setpoint of alpha among alpha's",
+                           timeout_s=2.0)
                 assert await asyncio.to_thread(guards_in_status)
             zulu = sees("alpha", "zulu")
             assert zulu.present and zulu.rank == -1 and not zulu.sharing and zulu.margin_m == 1.0

@@ -311,13 +311,14 @@ def test_past_a_stranger_the_target_is_slowed_on_the_ramp_and_its_own_human_does
     assert 0 < vs < vh
     v = np.array([[2.4, 0.0, 0.3], [0.0, -2.4, 0.0], [0.8, 0.8, 0.0], [2.4, 0.0, 0.0]])
     d = np.array([0.5 * R, 1.5 * R, 0.2 * R, 2.0 * R])
-    out = stranger_speed_cap(v, d, gp, vh)
+    out, capped = stranger_speed_cap(v, d, gp, vh)
+    assert capped.tolist() == [True, True, False, False]
     np.testing.assert_allclose(out[0], [vs, 0.0, 0.3])  # inside R: v_s, the climb kept
     np.testing.assert_allclose(out[1], [0.0, -(vs + 0.5 * (vh - vs)), 0.0])  # half-way up the ramp
     np.testing.assert_array_equal(out[2], v[2])  # already slower than v_s
     np.testing.assert_array_equal(out[3], v[3])  # at 2R: no cap
     slow = v[2:]
-    assert stranger_speed_cap(slow, d[2:], gp, vh) is slow  # nothing capped: the input itself
+    assert stranger_speed_cap(slow, d[2:], gp, vh)[0] is slow  # nothing capped: the input itself
 
     # In the step: a stranger 0.5 m from the drone slows a fast target; the same person as the
     # accompanied human does not (the companion goal places the drone beside them).
@@ -339,6 +340,7 @@ def test_past_a_stranger_the_target_is_slowed_on_the_ramp_and_its_own_human_does
         if capped:
             # the shaper turns down towards the cap at its acceleration limit; off, it holds 2.2 m/s
             assert a.shaper_acc[0] < -0.1 and a.shaper_vel[0] < b.shaper_vel[0] - 0.005
+            assert a.approach_limited and not b.approach_limited  # reported as the approach guard
             np.testing.assert_allclose(b.shaper_vel, target)
         else:
             np.testing.assert_array_equal(a.velocity, b.velocity)

@@ -92,7 +92,7 @@ def give_way_sides(
 
 
 def stranger_speed_cap(v: np.ndarray, d: np.ndarray, params: GuardParams, max_speed_h_mps: float
-                       ) -> np.ndarray:
+                       ) -> tuple[np.ndarray, np.ndarray]:
     """Slower past strangers: the horizontal speed of v (..., 3) [m/s] at most
 
         v_cap(d) = v_s + (v_h − v_s)·clip((d − R)/R, 0, 1)
@@ -102,17 +102,17 @@ def stranger_speed_cap(v: np.ndarray, d: np.ndarray, params: GuardParams, max_sp
     shaper's limit: no cap from 2R on). A pedestrian who crosses the drone's way turns its
     bearing faster, the faster the drone flies, than either approach envelope can brake for
     (bench/RESULTS.md, "The approach envelope on the command sent"); beside its own human the
-    drone keeps its speed. Returns v itself where nothing is capped."""
+    drone keeps its speed. Returns (v, capped (...)): v itself where nothing is capped."""
     vs, R = params.stranger_speed_mps, params.stranger_radius_m
     cap = vs + (max_speed_h_mps - vs) * np.clip((d - R) / R, 0.0, 1.0)
     sp = np.sqrt(v[..., 0] ** 2 + v[..., 1] ** 2)
     over = sp > cap
     if not over.any():
-        return v
+        return v, over
     k = np.where(over, cap / np.maximum(sp, 1e-12), 1.0)
     out = v.copy()
     out[..., :2] *= k[..., None]
-    return out
+    return out, over
 
 
 def approach_limit(

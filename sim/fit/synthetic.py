@@ -53,6 +53,7 @@ def simulate_recordings(out_dir: str | Path, params: ControllerParams, *, scenar
             params,
             shaping=dataclasses.replace(params.shaping, max_accel_mps2=math.inf, max_jerk_mps3=math.inf),
             guards=dataclasses.replace(params.guards, approach_brake_mps2=1e6, approach_hard_brake_mps2=0.0,
+                                       stranger_speed_mps=0.0,
                                        approach_buffer_m=0.0, floor_reaction_m=0.0, give_way_gain=0.0))
     if not anticipation and hasattr(params, "anticipation"):
         params = dataclasses.replace(
