@@ -45,7 +45,7 @@ from asfm.sim.verdict import verdict, verdict_line
 
 from . import demo_cmd as one
 from .common import CliError, connect, send_control
-from .site_cmd import drones_site
+from .site_cmd import drones_site, refuse_record
 
 
 class DroneRecorder(one._Recorder):
@@ -291,9 +291,8 @@ def demo_drones(args) -> int:
         if not quiet:
             print(f"[{time.monotonic() - t_start:5.1f}s] {msg}", flush=True)
 
-    if args.secure and args.record:
-        raise CliError("--record with --secure: a hardened site lets a viewer subscribe to named keys "
-                       "only, not to the asfm/<site>/** a recording takes; record without --secure")
+    if args.secure:
+        refuse_record(bool(args.record))
     from asfm.sim.world import check_drones
 
     from .scenario_arg import scenario_from_arg

@@ -205,7 +205,7 @@ def _natnet(args) -> int:
         version = (major, minor)
     opts = NatNetOptions(server=args.server, local=args.local, multicast=not args.unicast,
                          multicast_group=args.multicast_group, command_port=args.command_port,
-                         data_port=args.data_port, frame=args.frame, source=args.source or "natnet",
+                         data_port=args.data_port, frame=args.frame,
                          timeout_s=args.timeout, report_s=args.report_every, max_age_s=args.max_age,
                          version=version)
 
@@ -234,7 +234,7 @@ def _motioncapture(args) -> int:
             raise CliError(f"--option must be KEY=VALUE, not {kv!r}")
         options[key] = value
     opts = MotionCaptureOptions(backend=args.backend, options=options, frame=args.frame,
-                                source=args.source or "motioncapture", timeout_s=args.timeout,
+                                timeout_s=args.timeout,
                                 report_s=args.report_every, max_age_s=args.max_age)
 
     def make(body_map, sink, stats, source):
@@ -266,7 +266,7 @@ def _ros2(args) -> int:
     from .ros2_cmd import open_ros_session
 
     opts = Ros2MocapOptions(inputs=ros2_inputs(args), domain_id=args.domain_id, frame=args.frame,
-                            source=args.source or "ros2", stamp=args.stamp, report_s=args.report_every,
+                            stamp=args.stamp, report_s=args.report_every,
                             max_age_s=args.max_age, endpoint=args.ros_zenoh_config or args.ros_endpoint)
     try:
         opts.check()

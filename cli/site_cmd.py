@@ -243,15 +243,20 @@ def _demo_folder(folder):
     return folder
 
 
+def refuse_record(record: bool) -> None:
+    """``asfm demo --secure --record``: one line, before anything starts."""
+    if record:
+        raise CliError("--record with --secure: a hardened site lets a viewer subscribe to named keys "
+                       "only, not to the asfm/<site>/** a recording takes; record without --secure")
+
+
 def demo_site(folder, keys, endpoint: str, record: bool = False):
     """``asfm demo --secure``: a fresh site for the demo's daemon at ``endpoint`` (members
     ``operator``, ``viewer``, ``mocap``) in ``folder`` (:func:`_demo_folder`). Returns (site
     folder, the demo's own config: operator)."""
     from asfm.drivers.zenoh_site import write_site
 
-    if record:
-        raise CliError("--record with --secure: a hardened site lets a viewer subscribe to named keys "
-                       "only, not to the asfm/<site>/** a recording takes; record without --secure")
+    refuse_record(record)
     try:
         folder = _demo_folder(folder)
         write_site(folder, keys, daemon_endpoint=endpoint, daemon_hosts=("localhost", "127.0.0.1"))

@@ -414,8 +414,6 @@ class Daemon:
     def _arm(self) -> None:
         if self._stopped:
             return
-        if self._frames_in is not None:  # the frames since the last tick, ingested in one batch
-            self._frames_in.release()
         self._armed = True
         # Wait for a frame newer than the deadline (it fires the tick the moment it is ingested);
         # the fallback runs the tick on the latest data if none comes within the grace period.
