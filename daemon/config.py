@@ -186,7 +186,8 @@ class SupervisorSection(_Section, frozen=True):
     auto_takeoff: tunable(bool, "take off as soon as human, drone and vehicle are seen") = False
     link_back_action: tunable(LinkBack, "the vehicle link back after a link-loss FAILSAFE with the vehicle "
                               "in the air: land it, hold it there until an operator says follow, or wait "
-                              "for an operator (resume / land)") = "land"
+                              "for an operator (resume / land); a landing the loss interrupted, or a "
+                              "battery below battery_land_pct, lands it whatever this says") = "land"
     request_window_s: tunable(float, "an operator request stamped further than this from this host's wall "
                               "clock is refused (a replay, or a clock not synchronised) [s]",
                               gt=0, le=3600) = 10.0

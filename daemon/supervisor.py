@@ -16,7 +16,8 @@ Triggers (thresholds from ``[supervisor]`` in the config):
 - vehicle link lost → FAILSAFE: stop streaming, report (the autopilot's own link-loss failsafe
   flies the vehicle meanwhile); the link back, it says what the vehicle did and, still in the
   air, lands it (``link_back_action``: or holds it until an operator says follow, or waits for
-  ``resume``); on the ground, LANDED;
+  ``resume``; a landing the loss interrupted, or a battery below battery_land_pct, lands it
+  whatever that says); on the ground, LANDED;
 - battery below battery_land_pct → LANDING;
 - the vehicle left OFFBOARD/GUIDED not at our request (pilot takeover) → IDLE: stop
   commanding until the operator asks again (``follow``);
@@ -86,6 +87,7 @@ class Supervisor:
         self._tick_fails: list[float] = []
         self.pending: str = ""  # an operator command queued until it can be carried out
         self._link_failsafe = False  # FAILSAFE because the vehicle link was lost (not a failing tick)
+        self._lost_in = ""  # the state the link loss interrupted
         self._seq = 0
 
     # ------------------------------------------------------------------ transitions
@@ -126,6 +128,7 @@ class Supervisor:
 
     def link_lost(self, now_s: float, why: str = "vehicle link lost") -> None:
         if self.state not in ("IDLE", "LANDED", "FAILSAFE"):
+            self._lost_in = self.state
             self._go("FAILSAFE", why, now_s)
             self._link_failsafe = True
 
@@ -206,7 +209,14 @@ class Supervisor:
         in the air is landed (or held, or left to the operator: ``link_back_action``)."""
         what, now = f"vehicle link back ({f.link_report or 'no report'})", f.now_s
         action = self.cfg.link_back_action
-        if action == "wait":
+        low = f.battery_pct is not None and f.battery_pct < self.cfg.battery_land_pct
+        if (self._lost_in == "LANDING" or low) and (f.in_air or f.armed):
+            # A landing the loss interrupted, or a battery too low to wait on an operator, goes on
+            # whatever link_back_action says: holding or waiting would spend what is left of it.
+            why = (f"battery low ({f.battery_pct:.0f}% < {self.cfg.battery_land_pct:.0f}%)" if low
+                   else "the landing it interrupted")
+            self._go("LANDING", f"{what}: landing ({why})", now)
+        elif action == "wait":
             self._link_failsafe = False
             self._go("FAILSAFE", f"{what}: waiting for an operator (resume or land)", now)
         elif f.in_air and action == "hold":

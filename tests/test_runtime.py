@@ -111,8 +111,10 @@ class Rig(DaemonRig):
     def __init__(self, sim_kw: dict | None = None, **overrides) -> None:
         udp = free_port(socket.SOCK_DGRAM)
         over = {
-            "mavlink": {"url": f"udpin:127.0.0.1:{udp}", "heartbeat_timeout_s": 0.8,
-                        "command_timeout_s": 0.5},
+            # 1.5 s of silence before the link counts as lost: a suite on a busy machine has seen
+            # the simulated vehicle's thread (5 Hz heartbeat and status) starved for 1.0 s.
+            "mavlink": {"url": f"udpin:127.0.0.1:{udp}", "heartbeat_timeout_s": 1.5,
+                        "stream_silence_s": 1.5, "command_timeout_s": 0.5},
             "control": {"rate_hz": RATE_HZ, "takeoff_height_m": 1.5, "takeoff_timeout_s": 10.0,
                         "land_timeout_s": 10.0},
             "supervisor": {"human_timeout_s": HUMAN_TIMEOUT_S, "human_land_timeout_s": HUMAN_LAND_TIMEOUT_S,

@@ -121,6 +121,35 @@ def test_link_lost_with_link_back_wait_is_failsafe_until_operator_resume():
     assert s2.state == "FOLLOW"
 
 
+@pytest.mark.parametrize("action", ["land", "hold", "wait"])
+def test_link_back_goes_on_with_an_interrupted_landing_or_a_low_battery_whatever_the_action(action):
+    cfg = SupervisorSection(**{**msgspec.structs.asdict(CFG), "link_back_action": action})
+    # the link falls silent during a landing: back, the landing goes on
+    s = Supervisor(cfg)
+    assert s.request("takeoff", ok(in_air=False, armed=False))[0]
+    s.takeoff_done(1.0)
+    s.update(ok(2.0, battery_pct=15.0))
+    assert s.state == "LANDING"
+    s.update(ok(2.5, battery_pct=15.0, vehicle_connected=False))
+    assert s.state == "FAILSAFE"
+    s.update(ok(3.5, battery_pct=25.0, link_report="after 1.0 s: AUTO.LOITER, armed, in_air"))
+    assert s.state == "LANDING" and s.reason.endswith("landing (the landing it interrupted)"), s.reason
+    # the link lost while following, back with a battery too low to wait on anyone
+    s = Supervisor(cfg)
+    assert s.request("takeoff", ok(in_air=False, armed=False))[0]
+    s.takeoff_done(1.0)
+    s.link_lost(2.0)
+    s.update(ok(3.0, battery_pct=12.0))
+    assert s.state == "LANDING" and s.reason.endswith("landing (battery low (12% < 20%))"), s.reason
+    # otherwise the action decides (a loss during FOLLOW, the battery fine)
+    s = Supervisor(cfg)
+    assert s.request("takeoff", ok(in_air=False, armed=False))[0]
+    s.takeoff_done(1.0)
+    s.link_lost(2.0)
+    s.update(ok(3.0))
+    assert s.state == {"land": "LANDING", "hold": "HOLD", "wait": "FAILSAFE"}[action]
+
+
 def test_low_battery_lands():
     s = following()
     s.update(ok(2.0, battery_pct=15.0))
