@@ -142,6 +142,10 @@ class ControlSection(_Section, frozen=True):
                                        "ingested in one batch just before the next deadline (fewer cold "
                                        "wake-ups; the tick still fires on the first frame after its "
                                        "deadline); false: each batch at once") = True
+    late_tick_slots_max: tunable(int, "a tick k periods after the last (the slots between missed: a "
+                                 "starved process) steps the controller min(k, this) times on its scene "
+                                 "and sends the last command, so shaping and braking keep wall time "
+                                 "(1: once, whatever the delay)", ge=1, le=10) = 3
     takeoff_height_m: tunable(float, "take-off height [m]", gt=0, le=100) = 1.8
     # 30 s: PX4 v1.15.2 in SITL took 9–19 s from arming to the height; 20 s left no margin.
     takeoff_timeout_s: tunable(float, "a take-off not done by then (from NAV_TAKEOFF accepted) is "

@@ -26,10 +26,12 @@ feed the vehicle's own dynamics back into the damping terms.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, TypeVar
 
 import numpy as np
 
@@ -340,6 +342,16 @@ def shape_and_guard(
     v_cmd, floor_on = separation_floor(v_shaped, dist, away, gp,
                                        escape_chase(people_vel, d_people, people_mask, away, gp,
                                                     sp.max_speed_h_mps))
+    floor_override = floor_on
+    if gp.floor_band_keeps_course and floor_on.any():
+        # in the band the shaper carries on from the command sent (as after the second approach
+        # envelope); inside the floor the escape restarts it at rest, as before
+        floor_override = floor_on & (dist < gp.separation_floor_m)
+        v_cmd = np.where(floor_on[..., None], fm.clip_speed(v_cmd, sp.max_speed_h_mps, sp.max_speed_v_mps),
+                         v_cmd)
+        band = (floor_on & ~floor_override)[..., None]
+        a_shaped = np.where(band, carried_acceleration(v_cmd, a_shaped, params.dt_s, sp), a_shaped)
+        v_shaped = np.where(band, v_cmd, v_shaped)
     nearest_drone = drone_limited = escaping = None
     if pairs is not None:
         v_cmd, escaping = drone_escape(v_cmd, pairs, gp, floor_on, away, sp.max_speed_h_mps)
@@ -351,7 +363,7 @@ def shape_and_guard(
     an = params.anticipation
     v_cmd, fenced, outside = geofence_clamp(r, v_cmd, gp, None if lead is None else r + lead,
                                             fence_reaction_s(an.response, an.lead_gain, gp.fence_brake_mps2))
-    overridden = floor_on | fenced | outside
+    overridden = floor_override | fenced | outside
     if pairs is not None:
         overridden = overridden | escaping | drone_hard
     # An override breaks the shaper's continuity: restart it from the command actually sent,
@@ -398,6 +410,27 @@ def hold_step(
     g = shape_and_guard(v_target, scene, state.shaping, params, people, n_people, d_people,
                         people_mask, lead=params.anticipation.lead_gain * state.vehicle.lead)
     return g, state.after(g, params)
+
+
+_Out = TypeVar("_Out")
+
+
+def late_step(
+    run: Callable[[ControllerState], tuple[_Out, ControllerState]], state: ControllerState,
+    params: ControllerParams, slots: int, held: np.ndarray,
+) -> tuple[_Out, ControllerState]:
+    """A tick ``slots`` periods (dt_s each) after the last (the slots between were missed: a
+    starved process): ``run`` (one :func:`step` or :func:`hold_step` on this tick's scene) once per
+    slot, only the last one's command sent, so the shaper's acceleration and jerk limits, the
+    force low-pass and the vehicle model keep wall time — a braking started late is not also
+    stretched over fewer ticks. In the missed slots the vehicle flew ``held`` (..., 3) [m/s], the
+    last command sent, with its feed-forward: the model is fed that, not the commands never sent.
+    ``slots`` ≤ 1: ``run`` once."""
+    for _ in range(max(slots, 1) - 1):
+        _, nxt = run(state)
+        vehicle = model_step(state.vehicle, held, params.dt_s, params.anticipation.response, state.accel_ff)
+        state = dataclasses.replace(nxt, vehicle=vehicle, accel_ff=state.accel_ff)
+    return run(state)
 
 
 def empty_scene_arrays(batch: tuple[int, ...] = ()) -> dict[str, np.ndarray]:

@@ -9,7 +9,9 @@ Threads and the loop:
 - The loop does everything else, so a status reply proves the loop itself is alive.
 
 Control tick: fixed rate (``control.rate_hz``) on monotonic deadlines (``loop.call_at``; a
-missed deadline is counted as an overrun and skipped, never accumulated as drift). At each
+missed deadline is counted as an overrun and skipped, never accumulated as drift; the next tick
+steps the controller once per slot, up to ``control.late_tick_slots_max``, so a starved daemon's
+shaping and braking keep wall time: :func:`~asfm.daemon.controller.late_step`). At each
 deadline the tick waits up to ``control.frame_grace_s`` for a mocap frame newer than the last
 one it used and runs the moment that frame is ingested, so a setpoint is computed from data
 that is fresh by construction (frame → setpoint latency is processing time, not up to one
@@ -56,7 +58,7 @@ from asfm.schemas import (
 from asfm.schemas.counters import runtime_counters
 
 from .config import DaemonConfig
-from .controller import ControllerState, hold_step, people_with_human, step
+from .controller import ControllerState, hold_step, late_step, people_with_human, step
 from .cpu_latency import CpuLatencyRequest
 from .model.guards import nearest_person
 from .notify import Notifier
@@ -157,6 +159,8 @@ class Daemon:
         # Every runtime counter of the one list (asfm.schemas.counters), so every view shows it.
         self.counters: dict[str, int] = runtime_counters()
         self._ctrl: ControllerState | None = None
+        self._last_sent: np.ndarray | None = None  # the last velocity setpoint sent (ENU m/s)
+        self._skipped_slots = 0  # tick slots skipped since the last tick (overruns)
         self._period_s = 1.0 / cfg.control.rate_hz
         self._drone_from_vehicle = cfg.mavlink.drone_pose == "vehicle"
         self._next_deadline = 0.0
@@ -443,10 +447,20 @@ class Daemon:
             if now > self._next_deadline:
                 missed = int((now - self._next_deadline) / self._period_s) + 1
                 self.counters["overruns"] += missed
+                self._skipped_slots += missed
                 self._next_deadline += missed * self._period_s
             if held:
                 self._loop.call_at(self._next_deadline - HOLD_RELEASE_LEAD_S, self._frames_in.release)
             self._loop.call_at(self._next_deadline, self._arm)
+
+    def _step(self, run, model, slots: int):
+        """One controller step on this tick's scene, or, ``slots`` > 1 periods after the last
+        tick, one per slot (:func:`~asfm.daemon.controller.late_step`, the vehicle having flown the
+        last command sent in between)."""
+        if slots > 1 and self._last_sent is not None:
+            self.counters["caught_up"] += slots - 1
+            return late_step(run, self._ctrl, model, slots, self._last_sent)
+        return run(self._ctrl)
 
     def _tick_failed(self, exc: Exception) -> None:
         """Count, log (the first few with the traceback, then a summary), and answer with HOLD —
@@ -521,6 +535,10 @@ class Daemon:
     def _tick(self) -> None:
         now = time.monotonic()
         self.counters["ticks"] += 1
+        # The grid's slots since the last tick: more than one after slots were skipped (this
+        # process starved of the CPU, or a long tick).
+        slots = min(1 + self._skipped_slots, self.cfg.control.late_tick_slots_max)
+        self._skipped_slots = 0
         self._tick_times.append(now)
         vs = self.vehicle.state()
         facts = self._facts(now, vs)
@@ -541,7 +559,9 @@ class Daemon:
             if state == "FOLLOW" and scene is not None:
                 if self._ctrl is None:
                     self._ctrl = ControllerState.initial(scene, self.cfg.model)
-                out, self._ctrl = step(scene, self._ctrl, self.cfg.model, self.predictor)
+                    slots = 1
+                out, self._ctrl = self._step(
+                    lambda st: step(scene, st, self.cfg.model, self.predictor), self.cfg.model, slots)
                 v = out.velocity
                 if out.approach_limited:
                     guards.append("approach")
@@ -556,9 +576,11 @@ class Daemon:
                 if scene is not None:  # HOLD: brake to zero through the same guards as FOLLOW
                     if self._ctrl is None:
                         self._ctrl = ControllerState.initial(scene, self.cfg.model)
+                        slots = 1
                     # LANDING's guarded descent: straight down, through HOLD's guards
                     model, target = self._descent if descending else (self.cfg.model, None)
-                    held, self._ctrl = hold_step(scene, self._ctrl, model, target)
+                    held, self._ctrl = self._step(lambda st: hold_step(scene, st, model, target), model,
+                                                  slots)
                     v, held_nearest = held.velocity, held.nearest_person_m
                     guards = [name for name, on in (("approach", held.approach_limited),
                                                     ("separation_floor", held.floor_active),
@@ -580,6 +602,7 @@ class Daemon:
             else:
                 self.counters["setpoints"] += 1
                 self._sent_times.append(now)
+                self._last_sent = np.asarray(setpoint.velocity, dtype=float)
             self._maybe_enter_guided(state, vs)
         else:
             sent_s = None

@@ -52,6 +52,8 @@ COUNTERS: tuple[Counter, ...] = (
     Counter("telemetry", RUNTIME, COUNT, "telemetry messages published (one per tick)"),
     Counter("vision_sent", RUNTIME, COUNT, "drone mocap poses forwarded to the autopilot's estimator"),
     Counter("overruns", RUNTIME, FAULT, "control tick slots missed (the loop was late) and skipped"),
+    Counter("caught_up", RUNTIME, FAULT, "missed tick slots the controller stepped through on the next "
+            "tick (control.late_tick_slots_max)"),
     Counter("send_errors", RUNTIME, FAULT, "setpoints or vision poses the vehicle link did not send"),
     Counter("tick_errors", RUNTIME, FAULT, "control ticks that raised (HOLD; FAILSAFE when repeated)"),
     Counter("bad_queries", RUNTIME, FAULT, "control queries whose payload did not decode"),

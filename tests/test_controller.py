@@ -269,16 +269,20 @@ def _check_limits_on_ordinary_ticks(outs, p, v_start):
     ordinary = np.array([not (o.floor_active or o.fence_clamped or o.fence_outside) for o in outs])
     acc = np.diff(v, axis=0) / dt  # acc[i]: into tick i
     acc_prev = np.concatenate([np.zeros((1, 3)), acc[:-1]])
-    # after an override the shaper restarts from the sent command at rest acceleration
+    # after an override the shaper restarts from the sent command at rest acceleration; after the
+    # floor's band (floor_band_keeps_course) it carries on from it with an acceleration of its
+    # own (carried_acceleration), not seen in the commands: no jerk check on the tick after
     prev_ok = np.concatenate([[True], ordinary[:-1]])
     acc_prev = np.where(prev_ok[:, None], acc_prev, 0.0)
+    band = np.array([o.floor_active and o.nearest_person_m >= p.guards.separation_floor_m for o in outs])
+    after_band = np.concatenate([[False], band[:-1]])
     tol = 1e-6
     vel = v[1:][ordinary]
     assert np.all(np.hypot(vel[:, 0], vel[:, 1]) <= sp.max_speed_h_mps + tol)
     assert np.all(np.abs(vel[:, 2]) <= sp.max_speed_v_mps + tol)
     assert np.all(np.linalg.norm(acc[ordinary], axis=1) <= sp.max_accel_mps2 + tol)
     jerk = np.linalg.norm(acc - acc_prev, axis=1) / dt
-    assert np.all(jerk[ordinary] <= sp.max_jerk_mps3 * (1 + 1e-6) + tol)
+    assert np.all(jerk[ordinary & ~after_band] <= sp.max_jerk_mps3 * (1 + 1e-6) + tol)
     return ordinary
 
 
@@ -486,3 +490,38 @@ def test_a_way_through_the_human_is_turned_round_them_and_a_clear_way_is_kept():
     # From inside the circle: out along a bearing 45° round towards the goal's side
     inside = around_person(np.array([[0.0, 0.5, 1.8]]), goal, human, 0.9)
     assert inside[0, 0] > 0 and np.isfinite(inside).all()
+
+
+def test_a_late_tick_steps_through_the_slots_it_missed_and_keeps_wall_time():
+    """late_step: a tick two periods after the last steps twice on its scene — the shaper's
+    command moves as far as two ticks' acceleration allows, not one — and the vehicle model is fed
+    the command that was held in the missed slot, not the one computed there and never sent; one
+    slot is the plain step, bit for bit."""
+    from asfm.daemon.controller import late_step
+    from asfm.daemon.model.response import model_step
+
+    params, pred = ControllerParams(), ConstantVelocity()
+    at, vel = _walker(1.2)
+    scene = _scene([-3.0, -1.0, 1.8], [0.0, 0.0, 0.0], at, vel(0.0), 0.0)
+    st0 = ControllerState.initial(scene, params)
+
+    def run(st):
+        return step(scene, st, params, pred)
+
+    held = np.zeros(3)
+    one_out, one = late_step(run, st0, params, 1, held)
+    plain_out, plain = run(st0)
+    np.testing.assert_array_equal(one_out.velocity, plain_out.velocity)
+    np.testing.assert_array_equal(one.vehicle.lead, plain.vehicle.lead)
+    two_out, two = late_step(run, st0, params, 2, held)
+    _, mid = run(st0)
+    ref_out, ref = run(dataclasses.replace(
+        mid, vehicle=model_step(st0.vehicle, held, params.dt_s, params.anticipation.response, st0.accel_ff),
+        accel_ff=st0.accel_ff))
+    np.testing.assert_array_equal(two_out.velocity, ref_out.velocity)
+    np.testing.assert_array_equal(two.vehicle.lead, ref.vehicle.lead)
+    # from rest towards a goal metres away, jerk-limited: two ticks' worth (3×), not one tick's
+    assert np.linalg.norm(two_out.velocity) > 2.5 * np.linalg.norm(one_out.velocity) > 0.0
+    # the held command, not the unsent one, went through the model
+    unsent = late_step(run, st0, params, 2, mid.shaping.vel)[1]
+    assert not np.array_equal(two.vehicle.lead, unsent.vehicle.lead)

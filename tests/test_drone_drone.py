@@ -494,3 +494,27 @@ def test_takes_its_half_only_braking_for_a_drone_and_not_held_by_the_floor():
     assert not takes_its_half(False, False) and not takes_its_half(True, False)
     held, braking = np.array([False, True, False, True]), np.array([True, True, False, False])
     np.testing.assert_array_equal(takes_its_half(held, braking), [True, False, False, False])
+
+
+@pytest.mark.parametrize("hard", [False, True])
+def test_a_near_pass_faster_than_the_curve_counts_as_a_collision_course(hard):
+    """A pair whose straight paths pass 1.4 m apart (beyond the 1.3 m the envelope keeps) but
+    closing at 1.27 m/s, far above its stopping speed at 2.1 m: one sideways nudge from a course
+    it can no longer brake for, so it is braked now (drone_course_margin_s); the bare miss let it
+    through; a pass wide enough for its excess speed is left alone."""
+    g = dataclasses.replace(G, downwash_radius_m=0.0)
+    v = np.array([-0.85, 0.0, 0.0])
+
+    def cut(miss, params):
+        d = 2.1
+        pi = np.array([math.sqrt(d * d - miss * miss), miss, 1.8])
+        si, _ = _pair(pi, np.array([0.0, 0.0, 1.8]), v, -v)
+        return drone_limit(v, v, drone_pairs(si, params), params, hard=hard)
+
+    out, active = cut(1.4 if not hard else 1.05, g)
+    assert active
+    assert np.linalg.norm(out - v) > 0.05
+    out, active = cut(1.4 if not hard else 1.05, dataclasses.replace(g, drone_course_margin_s=0.0))
+    assert not active and np.array_equal(out, v)
+    out, active = cut(2.05, g)
+    assert not active and np.array_equal(out, v)

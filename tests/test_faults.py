@@ -273,7 +273,8 @@ start = [-2.0, -4.8, 1.5]
 @pytest.mark.slow
 def test_a_control_loop_starved_for_a_while_skips_its_missed_ticks_and_does_not_burst():
     """The event loop blocked for 0.4 s (a starved CPU, a swapped-out process): the missed
-    deadlines are counted as overruns and skipped; no burst of catch-up setpoints follows."""
+    deadlines are counted as overruns and skipped; no burst of catch-up setpoints follows (the
+    controller steps through a few of the slots on the next tick, counted as caught_up)."""
 
     async def scenario():
         async with Flight([]) as fl:
@@ -290,6 +291,9 @@ def test_a_control_loop_starved_for_a_while_skips_its_missed_ticks_and_does_not_
             first = min(after, key=lambda t: t.stamp_s).counters
             # 0.2 s after the stall: at most the ticks due in 0.2 s (+ the one that was late)
             assert c["setpoints"] - first["setpoints"] <= 0.2 * fl.cfg.control.rate_hz + 2
+            # the tick after the skip stepped the controller through some of them (at most
+            # late_tick_slots_max − 1 of the ≈ 20), on one setpoint
+            assert c["caught_up"] - before["caught_up"] >= 1
             assert fl.latest().state in ("FOLLOW", "HOLD")
             await fl.wait(lambda: fl.latest().state == "FOLLOW", 5.0, "FOLLOW after the stall")
 

@@ -180,12 +180,45 @@ def test_a_drone_flying_the_clamped_command_never_leaves_the_fence(start_frac, c
 
 
 def test_floor_acts_a_reaction_distance_early():
-    g = GuardParams(separation_floor_m=0.5, floor_reaction_m=0.3, escape_speed_mps=1.5)
+    g = GuardParams(separation_floor_m=0.5, floor_reaction_m=0.3, escape_speed_mps=1.5,
+                    floor_band_keeps_course=False)
     away = np.array([0.0, 1.0, 0.0])
     v, active = separation_floor(np.array([0.0, -1.0, 0.0]), np.array(0.75), away, g)
     assert active and np.allclose(v, [0.0, 1.5, 0.0])
     v, active = separation_floor(np.array([0.0, -1.0, 0.0]), np.array(0.85), away, g)
     assert not active and np.allclose(v, [0.0, -1.0, 0.0])
+
+
+def test_in_the_floors_band_the_command_fades_into_the_escape():
+    """floor_band_keeps_course: between the floor (0.5 m) and its reach (0.8 m) of depth δ the
+    command keeps (1 − δ) of itself and moves out at least at s·δ (or as fast as a walker follows);
+    at the reach its way past as it came, the whole escape inside the floor."""
+    g = GuardParams(separation_floor_m=0.5, floor_reaction_m=0.3, escape_speed_mps=0.8)
+    assert g.floor_band_keeps_course  # the default
+    away = np.array([0.0, 1.0, 0.0])
+    passing = np.array([1.2, -0.3, 0.0])  # on its way past, a little towards the person
+    dist = np.array([0.85, 0.8 - 1e-9, 0.65, 0.5 + 1e-9, 0.45])
+    v, active = separation_floor(np.broadcast_to(passing, (5, 3)), dist, np.broadcast_to(away, (5, 3)), g)
+    np.testing.assert_array_equal(active, [False, True, True, True, True])
+    np.testing.assert_allclose(v[0], passing)
+    # at the reach: its way past kept, its closing on the person (which the approach envelopes
+    # already hold to a few tenths of a m/s there) dropped
+    np.testing.assert_allclose(v[1], [1.2, 0.0, 0.0], atol=1e-6)
+    depth = (0.8 - 0.65) / 0.3
+    np.testing.assert_allclose(v[2], [(1 - depth) * 1.2, 0.8 * depth, 0.0])  # half its way, out at s/2
+    np.testing.assert_allclose(v[3], [0.0, 0.8, 0.0], atol=1e-6)  # continuous at the floor
+    np.testing.assert_allclose(v[4], [0.0, 0.8, 0.0])  # inside: the escape
+    # already moving out faster than needed: kept as it is (scaled)
+    out_fast = np.array([0.5, 1.0, 0.0])
+    v, _ = separation_floor(out_fast, np.array(0.65), away, g)
+    np.testing.assert_allclose(v, (1 - depth) * out_fast)
+    # a walker following the escape at 1.2 m/s: out at least that fast anywhere in the band
+    v, _ = separation_floor(passing, np.array(0.75), away, g, np.array(1.2))
+    assert v[1] == pytest.approx(1.2) and v[0] == pytest.approx((1 - 0.05 / 0.3) * 1.2)
+    # the classic rule: the whole escape from the reach on
+    classic = GuardParams(separation_floor_m=0.5, floor_reaction_m=0.3, escape_speed_mps=0.8,
+                          floor_band_keeps_course=False)
+    np.testing.assert_allclose(separation_floor(passing, np.array(0.65), away, classic)[0], [0.0, 0.8, 0.0])
 
 
 # ----------------------------------------------------------------------------- approach envelope
@@ -390,7 +423,8 @@ def test_over_a_head_is_as_close_as_beside_it():
 
 # ------------------------------------------------------------------------------ escape chase
 def test_the_escape_outruns_a_walker_who_keeps_coming():
-    g = GuardParams(separation_floor_m=0.5, floor_reaction_m=0.3, escape_speed_mps=0.8)
+    g = GuardParams(separation_floor_m=0.5, floor_reaction_m=0.3, escape_speed_mps=0.8,
+                    floor_band_keeps_course=False)
     away = np.array([-1.0, 0.0, 0.0])  # escaping west from a walker 0.6 m east
     dist, mask = np.array([0.6, 0.7, 3.0]), np.ones(3, bool)
     vel = np.array([[-1.2, 0.0, 0.0],  # walking on at the drone, along the escape

@@ -49,6 +49,7 @@ def test_inside_the_floor_all_three_escape_the_same_way(seed):
     ang = rng.uniform(0, 2 * np.pi, n)
     reach = PARAMS.guards.separation_floor_m + PARAMS.guards.floor_reaction_m
     r = rng.uniform(0.1, reach - 0.05, n)
+    r[0] = rng.uniform(0.1, PARAMS.guards.separation_floor_m - 0.02)  # inside the floor itself
     people = np.c_[drone[0] + r * np.cos(ang), drone[1] + r * np.sin(ang), np.zeros(n)]
     sc = scene(rng, drone, people)
     a, p, h = three(sc)
@@ -60,6 +61,25 @@ def test_inside_the_floor_all_three_escape_the_same_way(seed):
     g, speed = PARAMS.guards, np.linalg.norm(a.velocity)
     chase = max(0.0, float((sc.people_vel @ (a.velocity / speed)).max()))
     assert speed == pytest.approx(max(g.escape_speed_mps, min(chase, PARAMS.shaping.max_speed_h_mps)))
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_in_the_floors_band_each_keeps_part_of_its_way_and_all_move_out(seed):
+    """One person between the floor and its reach, at depth δ: the ASFM, the APF and HOLD each
+    keep (1 − δ) of their own command (floor_band_keeps_course) and all move out at least at
+    escape_speed_mps·δ, or as fast as the person follows."""
+    rng = np.random.default_rng(100 + seed)
+    g = PARAMS.guards
+    drone = np.r_[rng.uniform(-5, 5, 2) + 10.0, rng.uniform(0.5, 1.7)]
+    ang, r = rng.uniform(0, 2 * np.pi), rng.uniform(g.separation_floor_m + 0.02, g.floor_reach_m - 0.02)
+    people = [[drone[0] + r * np.cos(ang), drone[1] + r * np.sin(ang), 0.0]]
+    sc = scene(rng, drone, people)
+    depth = (g.floor_reach_m - r) / (g.floor_reach_m - g.separation_floor_m)
+    out_dir = np.array([-np.cos(ang), -np.sin(ang), 0.0])
+    chase = max(0.0, float(sc.people_vel[0] @ out_dir))
+    for o in three(sc):
+        assert o.floor_active
+        assert o.velocity @ out_dir >= max(g.escape_speed_mps * depth, chase) - 1e-9
 
 
 def test_hold_escapes_from_everyone_close_not_only_the_nearest():

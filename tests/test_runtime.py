@@ -411,6 +411,10 @@ def test_operator_flight_and_losing_the_human():
             following = [t for t in rig.since(time.monotonic() - 0.8) if t.state == "FOLLOW"]
             assert following and all(t.setpoint is not None and t.forces is not None for t in following)
             assert following[-1].setpoint_rate_hz >= 20
+            # The loop stalled for 50 ms (two slots missed): the late tick steps through them.
+            caught0 = rig.latest().counters["caught_up"]
+            time.sleep(0.05)  # blocks the daemon's loop (the test shares it)
+            await rig.wait(lambda: rig.latest().counters["caught_up"] > caught0, 2.0, "a late tick caught up")
 
             # The human disappears: HOLD brakes to zero velocity (within the shaper's acceleration
             # and jerk limits, as every command does), then LANDING.

@@ -228,11 +228,35 @@ def separation_floor(
     :func:`escape_direction` when others are inside the reach too), whatever the forces say, at
     max(``escape_speed_mps``, c) [m/s], c ``chase_mps`` (...) the speed those people follow it at
     (:func:`escape_chase`, 0 when not given): a walker who keeps coming closes in no further.
-    Returns (command (..., 3), active (...))."""
+
+    With ``floor_band_keeps_course`` that holds inside the floor r < r_f; in the band r_f ≤ r <
+    R = r_f + ``floor_reaction_m``, of depth δ = (R − r)/(R − r_f) ∈ (0, 1], the command fades
+    into the escape,
+
+        v ← (1 − δ)·v + max(0, u − (1 − δ)·v·ê)·ê,  u = max(s·δ, c),
+
+    so the part of its way past the person shrinks to nothing at the floor while it moves out
+    along ê at least at u (s ``escape_speed_mps``): at R the command as it came but for any
+    closing on the person (which the approach envelopes hold to a few tenths of a m/s there),
+    at r_f the escape, at least as fast. Returns (command (..., 3), active (...))."""
     active = distance < params.floor_reach_m
     speed = params.escape_speed_mps if chase_mps is None else np.maximum(params.escape_speed_mps,
                                                                          chase_mps[..., None])
     escape = away * speed
+    if params.floor_band_keeps_course and active.any():
+        # Between the floor and its reach the command fades into the escape instead of jumping
+        # to it: a drone passing someone keeps part of its way past, and is pushed out at least
+        # as fast as it is deep in (and as fast as they follow it).
+        band = params.floor_reach_m - params.separation_floor_m
+        depth = np.clip((params.floor_reach_m - distance) / band, 0.0, 1.0) if band > 0 else \
+            np.ones_like(distance)
+        need = np.maximum(params.escape_speed_mps * depth,
+                          0.0 if chase_mps is None else chase_mps * (depth > 0.0))
+        kept = (1.0 - depth)[..., None] * vel_cmd
+        radial = (kept * away).sum(axis=-1)
+        pushed = kept + np.maximum(0.0, need - radial)[..., None] * away
+        inside = distance < params.separation_floor_m
+        return np.where(inside[..., None], escape, np.where(active[..., None], pushed, vel_cmd)), active
     return np.where(active[..., None], escape, vel_cmd), active
 
 
@@ -271,7 +295,8 @@ def drone_limit(vel_cmd: np.ndarray, base: np.ndarray | None, pairs: DronePairs,
     Only a pair on a collision course is braked: where its relative path Δ_k + w·t
     (horizontally, for the downwash) stays at least s_k + buffer (r_dw + m_k + buffer; no buffer
     with ``hard``) from k, both with w = v − v*_k and with the measured relative velocity, it passes
-    untouched (:func:`_line_miss`).
+    untouched (:func:`_line_miss`); a pair closing faster than its curve, max(u⁰_k, measured) −
+    u_max,k = e > 0, needs ``drone_course_margin_s``·e [m] more miss.
 
     Without ``hard`` the cut, times ``drone_give_way_gain``, and at most the pair's measured
     closing speed (two drones pressed together by their goals stop, they do not circle each
@@ -331,7 +356,11 @@ def _pair_cut(vel: np.ndarray, base: np.ndarray, rel0: np.ndarray, pairs: DroneP
                               _line_miss(pairs.offset[..., :2], seen[..., :2]))
         else:
             miss = np.minimum(_line_miss(pairs.offset, rel), _line_miss(pairs.offset, seen))
-        course = miss < clear
+        # A pair already closing faster than its curve cannot shed the excess at once (the
+        # vehicles lag their commands): a near pass at that speed is one sideways nudge (a person
+        # guard's) from a course it can no longer brake for, so it needs that much more miss.
+        late = np.maximum(0.0, np.maximum(u0, pairs.closing) - u_max)
+        course = miss < clear + params.drone_course_margin_s * late
         excess = np.where(course, excess, 0.0)
     active = (excess > 1e-12).any(axis=-1)
     if not active.any():

@@ -232,6 +232,9 @@ class GuardParams:
     floor_reaction_m: tunable(float, "the floor's escape starts this far before it [m]", ge=0, le=10) = 0.3
     escape_speed_mps: tunable(float, "speed of the floor's escape (at least that of people following "
                               "it) [m/s]", ge=0, le=20) = 0.8
+    floor_band_keeps_course: tunable(bool, "between the floor and its reach the command fades into the "
+                                     "escape as it gets deeper, keeping part of its way past the person "
+                                     "(false: the whole escape from the reach on)") = True
     approach_brake_mps2: tunable(float, "approach speed towards a person ≤ √(2·a·(r − floor − buffer)) "
                                  "[m/s²]", ge=0, le=100) = 0.8
     approach_buffer_m: tunable(float, "distance the approach braking keeps for the vehicle's lag [m]",
@@ -266,6 +269,9 @@ class GuardParams:
                               "the pair at twice this) [m/s²]", ge=0, le=100) = 1.0
     drone_reaction_s: tunable(float, "the drone–drone braking allows for this long at full closing speed "
                               "before the vehicles brake [s]", ge=0, le=5) = 1.2
+    drone_course_margin_s: tunable(float, "a pair closing faster than its stopping curve counts as on a "
+                                   "collision course unless its path misses by that excess speed times "
+                                   "this more (0: the bare miss) [s]", ge=0, le=5) = 0.5
     drone_give_way_gain: tunable(float, "the cut drone–drone closing speed, added back sideways, each "
                                  "to its right of the other (0: brake only)", ge=0, le=10) = 1.0
     downwash_radius_m: tunable(float, "radius of the downwash cylinder below another drone: no drone "
