@@ -442,7 +442,9 @@ def test_a_walker_heading_straight_at_the_drone_is_passed_not_followed_backwards
     # round them on the side away from the human, or dropped in behind the human (single file,
     # as a person walking beside a friend does): never alongside, between the two
     assert x < -1.2 - 0.3 or behind > 0.5, passed
-    assert errs.max() < 1.5 and (errs > 1.0).sum() * 0.02 < 1.5
+    # passing a stranger at the pace near strangers (1.2 m/s within 1.5 m) it falls behind for a
+    # while: under 2 s beyond 1 m, against > 3 s for a drone herded back (the test below)
+    assert errs.max() < 1.5 and (errs > 1.0).sum() * 0.02 < 2.0
     assert seps.min() >= 0.5 + 0.2 and nearest.min() >= 0.5 + 0.2  # clear of the floor, the human's too
     assert errs[-50:].max() < 0.3  # and back beside the human
 

@@ -249,9 +249,9 @@ class GuardParams:
     stranger_speed_mps: tunable(float, "within stranger_radius_m of a pedestrian's body (not the "
                                 "accompanied human's) the target flies at most this fast horizontally, "
                                 "the cap rising linearly to the shaper's max_speed_h_mps at twice the "
-                                "radius (0: off) [m/s]", ge=0, le=20) = 1.4
+                                "radius (0: off) [m/s]", ge=0, le=20) = 1.2
     stranger_radius_m: tunable(float, "how near a pedestrian's body stranger_speed_mps holds [m]",
-                               gt=0, le=20) = 1.0
+                               gt=0, le=20) = 1.5
     approach_receding_credit: tunable(float, "share of a person's speed away from the drone the approach "
                                       "braking counts as room (1: all; 0: none, a walker may stop at "
                                       "once) [-]", ge=0, le=1) = 1.0
