@@ -209,13 +209,11 @@ class Supervisor:
         in the air is landed (or held, or left to the operator: ``link_back_action``)."""
         what, now = f"vehicle link back ({f.link_report or 'no report'})", f.now_s
         action = self.cfg.link_back_action
-        low = f.battery_pct is not None and f.battery_pct < self.cfg.battery_land_pct
+        low = self._battery_low(f)
         if (self._lost_in == "LANDING" or low) and (f.in_air or f.armed):
             # A landing the loss interrupted, or a battery too low to wait on an operator, goes on
             # whatever link_back_action says: holding or waiting would spend what is left of it.
-            why = (f"battery low ({f.battery_pct:.0f}% < {self.cfg.battery_land_pct:.0f}%)" if low
-                   else "the landing it interrupted")
-            self._go("LANDING", f"{what}: landing ({why})", now)
+            self._go("LANDING", f"{what}: landing ({low or 'the landing it interrupted'})", now)
         elif action == "wait":
             self._link_failsafe = False
             self._go("FAILSAFE", f"{what}: waiting for an operator (resume or land)", now)
@@ -226,6 +224,13 @@ class Supervisor:
             self._go("LANDING", f"{what}: landing{' (armed on the ground)' if not f.in_air else ''}", now)
         else:
             self._go("LANDED", f"{what}: on the ground, disarmed", now)
+
+    def _battery_low(self, f: Facts) -> str:
+        """The reason to land for the battery ("battery low (15% < 20%)"), or "" when it is fine
+        or unknown."""
+        if f.battery_pct is None or f.battery_pct >= self.cfg.battery_land_pct:
+            return ""
+        return f"battery low ({f.battery_pct:.0f}% < {self.cfg.battery_land_pct:.0f}%)"
 
     # ------------------------------------------------------------------ per tick
     def update(self, f: Facts) -> str:
@@ -247,8 +252,8 @@ class Supervisor:
         if s in ("FOLLOW", "HOLD"):
             if not f.armed and not f.in_air:
                 self._go("LANDED", "vehicle disarmed on the ground: no longer commanding it", now)
-            elif f.battery_pct is not None and f.battery_pct < c.battery_land_pct:
-                self._go("LANDING", f"battery low ({f.battery_pct:.0f}% < {c.battery_land_pct:.0f}%)", now)
+            elif low := self._battery_low(f):
+                self._go("LANDING", low, now)
             elif f.human_age_s >= c.human_land_timeout_s:
                 self._go("LANDING", f"human not seen for {c.human_land_timeout_s:g} s{hc}", now)
             elif f.drone_age_s >= c.drone_land_timeout_s:

@@ -240,24 +240,24 @@ def separation_floor(
     closing on the person (which the approach envelopes hold to a few tenths of a m/s there),
     at r_f the escape, at least as fast. Returns (command (..., 3), active (...))."""
     active = distance < params.floor_reach_m
-    speed = params.escape_speed_mps if chase_mps is None else np.maximum(params.escape_speed_mps,
-                                                                         chase_mps[..., None])
-    escape = away * speed
-    if params.floor_band_keeps_course and active.any():
-        # Between the floor and its reach the command fades into the escape instead of jumping
-        # to it: a drone passing someone keeps part of its way past, and is pushed out at least
-        # as fast as it is deep in (and as fast as they follow it).
-        band = params.floor_reach_m - params.separation_floor_m
-        depth = np.clip((params.floor_reach_m - distance) / band, 0.0, 1.0) if band > 0 else \
-            np.ones_like(distance)
-        need = np.maximum(params.escape_speed_mps * depth,
-                          0.0 if chase_mps is None else chase_mps * (depth > 0.0))
-        kept = (1.0 - depth)[..., None] * vel_cmd
-        radial = (kept * away).sum(axis=-1)
-        pushed = kept + np.maximum(0.0, need - radial)[..., None] * away
-        inside = distance < params.separation_floor_m
-        return np.where(inside[..., None], escape, np.where(active[..., None], pushed, vel_cmd)), active
-    return np.where(active[..., None], escape, vel_cmd), active
+    if not active.any():
+        return vel_cmd, active
+    # The escape is the fade at full depth (δ = 1: nothing kept, out at max(s, c)); without
+    # floor_band_keeps_course it is that throughout the reach. In the band the command fades
+    # into it instead of jumping to it: a drone passing someone keeps part of its way past, and
+    # is pushed out at least as fast as it is deep in (and as fast as they follow it).
+    band = params.floor_reach_m - params.separation_floor_m
+    if params.floor_band_keeps_course and band > 0:
+        depth = np.clip((params.floor_reach_m - distance) / band, 0.0, 1.0)
+    else:
+        depth = np.ones_like(distance)
+    need = params.escape_speed_mps * depth
+    if chase_mps is not None:
+        need = np.maximum(need, chase_mps * (depth > 0.0))
+    kept = (1.0 - depth)[..., None] * vel_cmd
+    radial = (kept * away).sum(axis=-1)
+    pushed = kept + np.maximum(0.0, need - radial)[..., None] * away
+    return np.where(active[..., None], pushed, vel_cmd), active
 
 
 def drone_limit(vel_cmd: np.ndarray, base: np.ndarray | None, pairs: DronePairs, params: GuardParams, *,
